@@ -1,0 +1,104 @@
+"""Shape latent and neural field.
+
+A shape latent is a small feature grid ``(C, R, R, R)`` over the canonical cube
+``[-bound, bound]^3`` (the object's box is ``[-1, 1]^3``). One decoder, shared by all objects,
+maps (trilinearly interpolated grid feature, positional encoding of the point) to a signed
+distance (canonical units) and an RGB colour in [0, 1].
+
+Why a grid: the latent is local (a part of the object changes a part of the latent), which a
+diffusion prior on a flat 2048-vector learns well on a CPU budget, and decoding is one small MLP.
+Trilinear interpolation is written with gathers instead of ``grid_sample`` because torch has no
+forward-mode derivative for ``grid_sampler_3d`` and the factor Jacobians use ``jacfwd``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class LatentSpec:
+    """Shape of a shape latent."""
+
+    channels: int = 4
+    """Feature channels per grid cell."""
+    resolution: int = 8
+    """Grid cells per axis."""
+    bound: float = 1.25
+    """The grid covers the canonical cube [-bound, bound]^3."""
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return (self.channels, self.resolution, self.resolution, self.resolution)
+
+    @property
+    def size(self) -> int:
+        return self.channels * self.resolution ** 3
+
+
+def trilinear(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.Tensor:
+    """Interpolate ``grid`` (C, R, R, R), indexed [x, y, z], at ``points`` (..., 3) -> (..., C).
+
+    Points outside the grid are clamped to its faces.
+    """
+    C, R = grid.shape[0], grid.shape[1]
+    g = (points + bound) / (2 * bound) * (R - 1)
+    g = g.clamp(0, R - 1 - 1e-4)
+    i0 = torch.floor(g.detach()).long()
+    f = g - i0.to(g.dtype)
+    flat = grid.reshape(C, -1)
+    out = 0.0
+    for dx in (0, 1):
+        wx = f[..., 0] if dx else 1 - f[..., 0]
+        for dy in (0, 1):
+            wy = f[..., 1] if dy else 1 - f[..., 1]
+            for dz in (0, 1):
+                wz = f[..., 2] if dz else 1 - f[..., 2]
+                idx = ((i0[..., 0] + dx) * R + (i0[..., 1] + dy)) * R + (i0[..., 2] + dz)
+                feat = flat[:, idx.reshape(-1)].T.reshape(*idx.shape, C)
+                out = out + (wx * wy * wz)[..., None] * feat
+    return out
+
+
+def positional_encoding(points: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """[p, sin(2^k pi p), cos(2^k pi p)] for k < n_freqs."""
+    feats = [points]
+    for k in range(n_freqs):
+        feats += [torch.sin((2.0 ** k) * math.pi * points), torch.cos((2.0 ** k) * math.pi * points)]
+    return torch.cat(feats, -1)
+
+
+class ShapeDecoder(nn.Module):
+    """Shared decoder: (latent grid, canonical points) -> (sdf, rgb)."""
+
+    def __init__(self, spec: LatentSpec = LatentSpec(), hidden: int = 96, n_layers: int = 3,
+                 n_freqs: int = 3) -> None:
+        super().__init__()
+        self.spec = spec
+        self.n_freqs = n_freqs
+        d_in = spec.channels + 3 * (1 + 2 * n_freqs)
+        layers: list[nn.Module] = []
+        for i in range(n_layers):
+            layers += [nn.Linear(d_in if i == 0 else hidden, hidden), nn.Softplus(beta=20)]
+        self.trunk = nn.Sequential(*layers)
+        self.sdf_head = nn.Linear(hidden, 1)
+        self.rgb_head = nn.Linear(hidden, 3)
+
+    def forward(self, latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``latent`` (C, R, R, R), ``points`` (..., 3) canonical -> sdf (...), rgb (..., 3).
+
+        Outside the grid the sdf grows with the distance to the grid, so rays that miss the
+        object still see a smooth field.
+        """
+        b = self.spec.bound
+        inside = points.clamp(-b, b)
+        outside_dist = torch.sqrt(((points - inside) ** 2).sum(-1) + 1e-12) - 1e-6
+        feat = trilinear(latent, inside, b)
+        h = self.trunk(torch.cat([feat, positional_encoding(inside, self.n_freqs)], -1))
+        sdf = self.sdf_head(h)[..., 0] + outside_dist
+        rgb = torch.sigmoid(self.rgb_head(h))
+        return sdf, rgb

@@ -1,0 +1,90 @@
+"""Stateless differentiable volume renderer for SDF fields.
+
+Rays ``p(t) = o + t d`` are given in the object's canonical frame. When they come from camera
+rays with unit z (``geometry.pixel_rays_cam``) mapped by the affine world->object transform,
+``t`` is camera z-depth in metres, so the rendered depth compares directly with a depth image.
+
+Opacity follows NeuS's discrete, unbiased formula: with ``Phi = sigmoid(sharpness * sdf)``,
+``alpha_i = max((Phi(s_i) - Phi(s_{i+1})) / Phi(s_i), 0)``. Samples are evenly spaced over the
+ray's chord through the padded box ``[-pad, pad]^3``; a ray that misses the box is sampled on a
+short segment around its closest approach to the box centre, so ``min_sdf`` (the smallest sdf
+along the ray) stays finite and smooth: a loss on it pulls a missing ray back onto the object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+FieldFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""points (..., 3) canonical -> (sdf (...), rgb (..., 3))."""
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """Volume-rendering settings."""
+
+    n_samples: int = 48
+    """Samples per ray over the ray's chord through the padded box."""
+    sharpness: float = 40.0
+    """Logistic sharpness of the sdf-to-opacity map, in 1 / canonical units."""
+    box_pad: float = 1.1
+    """Rays are sampled inside [-box_pad, box_pad]^3 (the object box is [-1, 1]^3)."""
+    min_t: float = 1e-3
+    """Samples never start behind the camera."""
+
+
+@dataclass
+class RenderOutput:
+    depth: torch.Tensor
+    """(N,) expected ray parameter (z-depth) over the rendered weights, divided by opacity."""
+    opacity: torch.Tensor
+    """(N,) accumulated opacity in [0, 1]: the silhouette."""
+    colour: torch.Tensor
+    """(N, 3) accumulated colour (not normalised by opacity: black background)."""
+    min_sdf: torch.Tensor
+    """(N,) smallest sdf seen along the ray (canonical units)."""
+    hit: torch.Tensor
+    """(N,) bool, the ray crosses the padded box."""
+
+
+def ray_box_interval(rays_o: torch.Tensor, rays_d: torch.Tensor, pad: float,
+                     min_t: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Slab test against [-pad, pad]^3 -> (t_near, t_far, hit); misses get a short segment
+    centred on the ray's closest approach to the origin."""
+    d_safe = torch.where(rays_d.abs() < 1e-9, torch.full_like(rays_d, 1e-9), rays_d)
+    t_a = (-pad - rays_o) / d_safe
+    t_b = (pad - rays_o) / d_safe
+    t_near = torch.minimum(t_a, t_b).amax(-1).clamp_min(min_t)
+    t_far = torch.maximum(t_a, t_b).amin(-1)
+    hit = t_far > t_near
+    d_norm = rays_d.norm(dim=-1)
+    t_closest = (-(rays_o * rays_d).sum(-1) / (d_norm ** 2)).clamp_min(min_t)
+    half = pad / d_norm
+    miss_near = (t_closest - half).clamp_min(min_t)
+    miss_far = miss_near + 2 * half
+    return torch.where(hit, t_near, miss_near), torch.where(hit, t_far, miss_far), hit
+
+
+def render_rays(field: FieldFn, rays_o: torch.Tensor, rays_d: torch.Tensor,
+                config: RenderConfig = RenderConfig()) -> RenderOutput:
+    """Render N rays (``rays_o``, ``rays_d``: (N, 3), canonical frame) through ``field``."""
+    t_near, t_far, hit = ray_box_interval(rays_o, rays_d, config.box_pad, config.min_t)
+    steps = torch.linspace(0.0, 1.0, config.n_samples, dtype=rays_o.dtype)
+    t = t_near[:, None] + (t_far - t_near)[:, None] * steps[None, :]
+    points = rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]
+    sdf, rgb = field(points)
+    phi = torch.sigmoid(config.sharpness * sdf)
+    alpha = ((phi[:, :-1] - phi[:, 1:]) / (phi[:, :-1] + 1e-6)).clamp(0.0, 1.0)
+    alpha = torch.where(hit[:, None], alpha, torch.zeros_like(alpha))
+    transmittance = torch.cumprod(
+        torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-7], -1), -1)[:, :-1]
+    weights = transmittance * alpha
+    t_mid = 0.5 * (t[:, :-1] + t[:, 1:])
+    rgb_mid = 0.5 * (rgb[:, :-1] + rgb[:, 1:])
+    opacity = weights.sum(-1)
+    depth = (weights * t_mid).sum(-1) / opacity.clamp_min(1e-4)
+    colour = (weights[..., None] * rgb_mid).sum(-2)
+    return RenderOutput(depth=depth, opacity=opacity, colour=colour, min_sdf=sdf.amin(-1), hit=hit)
