@@ -13,11 +13,20 @@ forward-mode derivative for ``grid_sampler_3d`` and the factor Jacobians use ``j
 
 from __future__ import annotations
 
+import logging
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 from torch import nn
+
+from gom_graph.errors import InputError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "prior" / "weights" / "decoder.pt"
+"""The bundled decoder, trained on the procedural categories (see docs/shape_model.md)."""
 
 
 @dataclass(frozen=True)
@@ -26,10 +35,10 @@ class LatentSpec:
 
     channels: int = 4
     """Feature channels per grid cell."""
-    resolution: int = 8
-    """Grid cells per axis."""
-    bound: float = 1.25
-    """The grid covers the canonical cube [-bound, bound]^3."""
+    resolution: int = 10
+    """Grid cells per axis (4 x 10^3 = 4000 values: a cell every 0.26 canonical units)."""
+    bound: float = 1.15
+    """The grid covers the canonical cube [-bound, bound]^3 (the object box plus a margin)."""
 
     @property
     def shape(self) -> tuple[int, int, int, int]:
@@ -43,14 +52,22 @@ class LatentSpec:
 def trilinear(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.Tensor:
     """Interpolate ``grid`` (C, R, R, R), indexed [x, y, z], at ``points`` (..., 3) -> (..., C).
 
-    Points outside the grid are clamped to its faces.
+    Points outside the grid are clamped to its faces. A batch of grids ``(B, C, R, R, R)``
+    takes points ``(B, ..., 3)`` (grid b is read at points[b]).
     """
-    C, R = grid.shape[0], grid.shape[1]
+    batched = grid.dim() == 5
+    C, R = grid.shape[-4], grid.shape[-3]
     g = (points + bound) / (2 * bound) * (R - 1)
     g = g.clamp(0, R - 1 - 1e-4)
     i0 = torch.floor(g.detach()).long()
     f = g - i0.to(g.dtype)
-    flat = grid.reshape(C, -1)
+    if batched:
+        B = grid.shape[0]
+        flat = grid.reshape(B, C, -1).transpose(1, 2).reshape(B * R ** 3, C)
+        offset = (torch.arange(B, device=grid.device) * R ** 3).reshape(B, *([1] * (points.dim() - 2)))
+    else:
+        flat = grid.reshape(C, -1).T
+        offset = 0
     out = 0.0
     for dx in (0, 1):
         wx = f[..., 0] if dx else 1 - f[..., 0]
@@ -58,8 +75,8 @@ def trilinear(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.T
             wy = f[..., 1] if dy else 1 - f[..., 1]
             for dz in (0, 1):
                 wz = f[..., 2] if dz else 1 - f[..., 2]
-                idx = ((i0[..., 0] + dx) * R + (i0[..., 1] + dy)) * R + (i0[..., 2] + dz)
-                feat = flat[:, idx.reshape(-1)].T.reshape(*idx.shape, C)
+                idx = ((i0[..., 0] + dx) * R + (i0[..., 1] + dy)) * R + (i0[..., 2] + dz) + offset
+                feat = flat[idx.reshape(-1)].reshape(*idx.shape, C)
                 out = out + (wx * wy * wz)[..., None] * feat
     return out
 
@@ -75,10 +92,14 @@ def positional_encoding(points: torch.Tensor, n_freqs: int) -> torch.Tensor:
 class ShapeDecoder(nn.Module):
     """Shared decoder: (latent grid, canonical points) -> (sdf, rgb)."""
 
-    def __init__(self, spec: LatentSpec = LatentSpec(), hidden: int = 96, n_layers: int = 3,
+    def __init__(self, spec: LatentSpec = LatentSpec(), hidden: int = 128, n_layers: int = 3,
                  n_freqs: int = 3) -> None:
         super().__init__()
+        if spec.size > 4096:
+            raise InputError(f"latent of {spec.size} values is larger than the 4096 allowed")
         self.spec = spec
+        self.hidden = hidden
+        self.n_layers = n_layers
         self.n_freqs = n_freqs
         d_in = spec.channels + 3 * (1 + 2 * n_freqs)
         layers: list[nn.Module] = []
@@ -91,7 +112,7 @@ class ShapeDecoder(nn.Module):
     def forward(self, latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``latent`` (C, R, R, R), ``points`` (..., 3) canonical -> sdf (...), rgb (..., 3).
 
-        Outside the grid the sdf grows with the distance to the grid, so rays that miss the
+        A batch of latents ``(B, C, R, R, R)`` takes points ``(B, ..., 3)``. Outside the grid the sdf grows with the distance to the grid, so rays that miss the
         object still see a smooth field.
         """
         b = self.spec.bound
@@ -102,3 +123,43 @@ class ShapeDecoder(nn.Module):
         sdf = self.sdf_head(h)[..., 0] + outside_dist
         rgb = torch.sigmoid(self.rgb_head(h))
         return sdf, rgb
+
+    def hyper_parameters(self) -> dict:
+        """Plain-dict description from which ``from_hyper_parameters`` rebuilds the network."""
+        return {"spec": asdict(self.spec), "hidden": self.hidden, "n_layers": self.n_layers,
+                "n_freqs": self.n_freqs}
+
+    @staticmethod
+    def from_hyper_parameters(hp: dict) -> "ShapeDecoder":
+        return ShapeDecoder(LatentSpec(**hp["spec"]), hidden=int(hp["hidden"]),
+                            n_layers=int(hp["n_layers"]), n_freqs=int(hp["n_freqs"]))
+
+
+def save_decoder(decoder: ShapeDecoder, path: Path, extra: dict | None = None) -> None:
+    """Write the decoder (weights + hyper-parameters) atomically to ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().to(torch.float32).clone() for k, v in decoder.state_dict().items()}
+    blob = {"state_dict": state, "hyper_parameters": decoder.hyper_parameters(),
+            "extra": dict(extra or {})}
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(blob, tmp)
+    tmp.replace(path)
+
+
+def load_decoder(path: Path = DEFAULT_WEIGHTS) -> ShapeDecoder:
+    """Load a decoder written by ``save_decoder``; the module is in eval mode, weights frozen."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"decoder weights {path} not found (train them with "
+                         f"`python -m gom_graph.shape.training`)")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        decoder = ShapeDecoder.from_hyper_parameters(blob["hyper_parameters"])
+        decoder.load_state_dict(blob["state_dict"])
+    except (KeyError, TypeError, RuntimeError) as err:
+        raise InputError(f"decoder weights {path} are not a saved ShapeDecoder: {err}") from None
+    decoder.eval()
+    for p in decoder.parameters():
+        p.requires_grad_(False)
+    return decoder

@@ -9,6 +9,8 @@ Opacity follows NeuS's discrete, unbiased formula: with ``Phi = sigmoid(sharpnes
 ray's chord through the padded box ``[-pad, pad]^3``; a ray that misses the box is sampled on a
 short segment around its closest approach to the box centre, so ``min_sdf`` (the smallest sdf
 along the ray) stays finite and smooth: a loss on it pulls a missing ray back onto the object.
+Each interval's weight is placed at the sdf zero crossing inside it when there is one
+(``interval_points``), so depth is not biased by the sample spacing.
 """
 
 from __future__ import annotations
@@ -68,6 +70,24 @@ def ray_box_interval(rays_o: torch.Tensor, rays_d: torch.Tensor, pad: float,
     return torch.where(hit, t_near, miss_near), torch.where(hit, t_far, miss_far), hit
 
 
+def interval_points(t: torch.Tensor, sdf: torch.Tensor,
+                    rgb: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Representative ray parameter and colour of each sample interval.
+
+    An interval whose sdf changes sign from + to - stands for the surface crossing, found by
+    linear interpolation of the sdf (exact for a locally planar surface); any other interval
+    stands for its midpoint. This removes the half-interval depth bias that plain midpoints
+    have when the samples are sparser than the opacity ramp is wide.
+    """
+    s0, s1 = sdf[:, :-1], sdf[:, 1:]
+    crossing = (s0 > 0) & (s1 <= 0)
+    gap = torch.where(crossing, s0 - s1, torch.ones_like(s0))
+    frac = torch.where(crossing, (s0 / gap).clamp(0.0, 1.0), torch.full_like(s0, 0.5))
+    t_rep = t[:, :-1] + frac * (t[:, 1:] - t[:, :-1])
+    rgb_rep = rgb[:, :-1] + frac[..., None] * (rgb[:, 1:] - rgb[:, :-1])
+    return t_rep, rgb_rep
+
+
 def render_rays(field: FieldFn, rays_o: torch.Tensor, rays_d: torch.Tensor,
                 config: RenderConfig = RenderConfig()) -> RenderOutput:
     """Render N rays (``rays_o``, ``rays_d``: (N, 3), canonical frame) through ``field``."""
@@ -82,8 +102,7 @@ def render_rays(field: FieldFn, rays_o: torch.Tensor, rays_d: torch.Tensor,
     transmittance = torch.cumprod(
         torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-7], -1), -1)[:, :-1]
     weights = transmittance * alpha
-    t_mid = 0.5 * (t[:, :-1] + t[:, 1:])
-    rgb_mid = 0.5 * (rgb[:, :-1] + rgb[:, 1:])
+    t_mid, rgb_mid = interval_points(t, sdf, rgb)
     opacity = weights.sum(-1)
     depth = (weights * t_mid).sum(-1) / opacity.clamp_min(1e-4)
     colour = (weights[..., None] * rgb_mid).sum(-2)

@@ -1,0 +1,327 @@
+"""The ``gom-graph`` command line (see docs/cli.md).
+
+Every command catches ``GomGraphError`` (bad input, missing weights) and prints one line,
+``error: ...``, with exit code 1; anything else is a bug and prints one line with exit code 2
+(``--verbose`` shows its traceback).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from gom_graph.errors import GomGraphError, InputError
+
+app = typer.Typer(
+    name="gom-graph", add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+    help="Object-level mapping from sparse RGB-D views with a 3D diffusion shape prior.",
+)
+console = Console(highlight=False)
+err_console = Console(stderr=True, highlight=False)
+log = logging.getLogger("gom_graph")
+
+DEMO_OUTPUT = Path("outputs/demo")
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+class _State:
+    verbose: int = 0
+
+
+STATE = _State()
+
+
+# ----------------------------------------------------------------------------- plumbing
+def setup_logging(verbose: int) -> None:
+    """Warnings only by default; -v info, -vv debug. Replaces any earlier handler of ours."""
+    from rich.logging import RichHandler
+
+    level = {0: logging.WARNING, 1: logging.INFO}.get(verbose, logging.DEBUG)
+    for handler in list(log.handlers):
+        if getattr(handler, "_gom_graph", False):
+            log.removeHandler(handler)
+    handler = RichHandler(console=err_console, show_path=False, show_time=verbose > 0,
+                          rich_tracebacks=False)
+    handler._gom_graph = True  # type: ignore[attr-defined]
+    handler.setLevel(level)
+    log.addHandler(handler)
+    # Only raise the package logger's verbosity when asked; NOTSET defers to the root logger.
+    log.setLevel(level if verbose else logging.NOTSET)
+
+
+def fail(message: str, code: int = 1) -> None:
+    err_console.print(f"error: {message}", markup=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
+def handles_errors(command: Callable) -> Callable:
+    """Turn expected errors into one ``error: ...`` line and a non-zero exit code."""
+
+    @functools.wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return command(*args, **kwargs)
+        except (typer.Exit, typer.Abort):
+            raise
+        except GomGraphError as err:
+            if STATE.verbose > 1:
+                log.exception("details")
+            fail(str(err))
+        except KeyboardInterrupt:
+            fail("interrupted; nothing was written", code=130)
+        except Exception as err:  # a bug: one line, traceback with --verbose
+            if STATE.verbose:
+                raise
+            fail(f"internal error ({type(err).__name__}: {err}); run with -v for the traceback", 2)
+
+    return wrapper
+
+
+@app.callback()
+def main_options(
+    verbose: int = typer.Option(0, "--verbose", "-v", count=True,
+                                help="More logging: -v info, -vv debug (and tracebacks)."),
+) -> None:
+    """gom-graph: turn a few one-sided RGB-D views into complete, posed, textured objects."""
+    STATE.verbose = verbose
+    setup_logging(verbose)
+
+
+ConfigOption = typer.Option(None, "--config", "-c", help="YAML config file (see gom_graph/configs/default.yaml).")
+SetOption = typer.Option(None, "--set", help="Override a config value: section.key=value (repeatable).")
+OverwriteOption = typer.Option(False, "--overwrite", help="Replace an existing output folder.")
+
+
+def _progress() -> bool:
+    return STATE.verbose < 2
+
+
+# ----------------------------------------------------------------------------- summary
+def _fmt(value: Optional[float], scale: float = 1.0, digits: int = 3) -> str:
+    return "-" if value is None else f"{value * scale:.{digits}f}"
+
+
+def summary_table(summary: Any) -> Table:
+    """One row per mapped object: pose, size and (when ground truth exists) metrics."""
+    table = Table(title=f"{summary.sequence}: {len(summary.result.objects)} objects from "
+                        f"{summary.num_frames} frames ({summary.seconds:.1f} s)")
+    for column in ("id", "category", "centre (m)", "size (m)", "views", "CD (cm)", "F@5cm", "IoU"):
+        table.add_column(column, justify="left" if column == "category" else "right")
+    for obj in summary.result.objects:
+        m = summary.object_metrics.get(obj.object_id, {})
+        centre = ", ".join(f"{v:.2f}" for v in obj.pose.t_world_obj)
+        size = " x ".join(f"{2 * v:.2f}" for v in obj.pose.scale)
+        table.add_row(str(obj.object_id), obj.category, centre, size, str(len(obj.observed_frames)),
+                      _fmt(m.get("chamfer"), 100, 2), _fmt(m.get("fscore")), _fmt(m.get("iou_aabb")))
+    return table
+
+
+def print_summary(summary: Any) -> None:
+    console.print(summary_table(summary))
+    for key, value in summary.map_metrics.items():
+        console.print(f"  {key}: {value:.4f}")
+    if summary.skipped:
+        console.print(f"  skipped: {len(summary.skipped)} (run with -v to see each)")
+    console.print(f"outputs: {summary.output_dir}")
+
+
+# ----------------------------------------------------------------------------- map / demo
+@app.command("map")
+@handles_errors
+def map_command(
+    sequence: Path = typer.Argument(..., help="Sequence folder."),
+    format: str = typer.Option("synthetic", "--format", "-f", help="Dataset format: synthetic, tum, scannet."),
+    output: Path = typer.Option(..., "--output", "-o", help="Output folder (created atomically)."),
+    config: Optional[Path] = ConfigOption,
+    set_: Optional[list[str]] = SetOption,
+    overwrite: bool = OverwriteOption,
+) -> None:
+    """Map a sequence: odometry, object mapping with the shape prior, outputs and recording."""
+    from gom_graph import pipeline
+    from gom_graph.config import load_config
+
+    cfg = load_config(config, [f"dataset.format={format}", *(set_ or [])])
+    pipeline.load_plugins()
+    summary = pipeline.run_map(sequence, output, cfg, overwrite, show_progress=_progress())
+    print_summary(summary)
+
+
+@app.command("demo")
+@handles_errors
+def demo_command(
+    output: Path = typer.Option(DEMO_OUTPUT, "--output", "-o", help="Output folder."),
+    frames: int = typer.Option(12, help="Frames of the generated test scene."),
+    width: int = typer.Option(160, help="Image width of the generated scene."),
+    height: int = typer.Option(120, help="Image height of the generated scene."),
+    config: Optional[Path] = ConfigOption,
+    set_: Optional[list[str]] = SetOption,
+    overwrite: bool = OverwriteOption,
+) -> None:
+    """Generate one small synthetic test scene and map it end to end (CPU, no downloads)."""
+    from gom_graph import pipeline
+    from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
+    from gom_graph.io.atomic import atomic_output_dir
+
+    cfg = load_config(config, set_ or [], layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+    generate_dataset = _generator()
+    with atomic_output_dir(output, overwrite) as staging:
+        with console.status("generating a synthetic test scene"):
+            scenes = generate_dataset(staging / "scene", n_scenes=1, split="test", seed=cfg.seed,
+                                      n_frames=frames, width=width, height=height)
+        summary = pipeline.map_into(staging, scenes[0], cfg, show_progress=_progress())
+    summary.output_dir = output
+    print_summary(summary)
+    console.print(f"view the recording: gom-graph view {output / 'recording.rrd'}")
+
+
+def _generator() -> Callable[..., list[Path]]:
+    try:
+        from gom_graph.data.generate import generate_dataset
+    except ImportError as err:
+        raise InputError(f"the synthetic scene generator is not available: {err}") from None
+    return generate_dataset
+
+
+# ----------------------------------------------------------------------------- generate
+@app.command("generate")
+@handles_errors
+def generate_command(
+    output: Path = typer.Option(..., "--output", "-o", help="Output folder for the scenes."),
+    scenes: int = typer.Option(1, "--scenes", "-n", min=1, help="Number of scenes."),
+    split: str = typer.Option("test", help="Shape split: train or test."),
+    seed: int = typer.Option(0, help="Random seed."),
+    trajectory: str = typer.Option("one-sided", help="Camera trajectory kind."),
+    frames: int = typer.Option(30, min=1, help="Frames per scene."),
+    width: int = typer.Option(320, min=8, help="Image width."),
+    height: int = typer.Option(240, min=8, help="Image height."),
+    overwrite: bool = OverwriteOption,
+) -> None:
+    """Generate synthetic RGB-D scenes with ground-truth objects (atomically)."""
+    from gom_graph.io.atomic import atomic_output_dir
+
+    generate_dataset = _generator()
+    with atomic_output_dir(output, overwrite) as staging:
+        with console.status(f"generating {scenes} scene(s)"):
+            paths = generate_dataset(staging, n_scenes=scenes, split=split, seed=seed,
+                                     trajectory=trajectory, n_frames=frames, width=width,
+                                     height=height)
+        names = [Path(p).relative_to(staging) for p in paths]
+    for name in names:
+        console.print(str(output / name))
+
+
+# ----------------------------------------------------------------------------- train-prior
+@app.command("train-prior")
+@handles_errors
+def train_prior_command(
+    config: Optional[Path] = ConfigOption,
+    set_: Optional[list[str]] = SetOption,
+) -> None:
+    """Train the bundled shape decoder and diffusion prior on procedural shapes (CPU)."""
+    from gom_graph.config import load_section
+
+    try:
+        from gom_graph.prior import training
+    except ImportError as err:
+        raise InputError(f"prior training is not available: {err}") from None
+    config_cls = getattr(training, "BundledTrainConfig", None) or getattr(training, "TrainConfig")
+    train_config = load_section(config_cls, config, set_ or [])
+    result = training.train_bundled(train_config)
+    console.print(f"trained: {result}")
+
+
+# ----------------------------------------------------------------------------- bench
+BENCH_SUITES: dict[str, str] = {
+    "views": "bench_views.py",
+    "prior": "bench_prior.py",
+    "graph": "bench_graph.py",
+    "speed": "bench_speed.py",
+}
+"""Benchmark suite name -> script in benchmarks/ (each prints what it measured)."""
+
+
+@app.command("bench", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+@handles_errors
+def bench_command(
+    ctx: typer.Context,
+    suite: str = typer.Argument(..., help=f"Suite: {', '.join(BENCH_SUITES)}."),
+) -> None:
+    """Run a benchmark suite from benchmarks/ (extra arguments are passed through)."""
+    if suite not in BENCH_SUITES:
+        raise InputError(f"unknown benchmark suite '{suite}'; known: {', '.join(BENCH_SUITES)}")
+    script = REPO_ROOT / "benchmarks" / BENCH_SUITES[suite]
+    if not script.is_file():
+        raise InputError(f"benchmark script {script} is missing (benchmarks run from a source checkout)")
+    code = subprocess.call([sys.executable, str(script), *ctx.args])
+    if code:
+        fail(f"benchmark '{suite}' exited with code {code}", code)
+
+
+# ----------------------------------------------------------------------------- view
+def has_display() -> bool:
+    """Whether a native viewer window can open here."""
+    if sys.platform in ("darwin", "win32"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def rerun_executable() -> str | None:
+    local = Path(sys.executable).parent / "rerun"
+    return str(local) if local.is_file() else shutil.which("rerun")
+
+
+@app.command("view")
+@handles_errors
+def view_command(
+    recording: Path = typer.Argument(..., help="A recording.rrd (or an output folder)."),
+    web: bool = typer.Option(False, "--web", help="Serve the web viewer instead of a window."),
+) -> None:
+    """Open a recording in the rerun viewer."""
+    path = recording / "recording.rrd" if recording.is_dir() else recording
+    if not path.is_file():
+        raise InputError(f"recording {path} does not exist")
+    executable = rerun_executable()
+    if executable is None:
+        raise InputError("the rerun viewer is not installed (pip install rerun-sdk)")
+    if not web and not has_display():
+        raise InputError(f"no display found (DISPLAY is not set); copy {path} to a machine with "
+                         f"a display and run `rerun {path.name}`, or use `gom-graph view --web {path}`")
+    command = [executable, *(["--web-viewer"] if web else []), str(path)]
+    raise typer.Exit(subprocess.call(command))
+
+
+# ----------------------------------------------------------------------------- report
+@app.command("report")
+@handles_errors
+def report_command(
+    run: Path = typer.Argument(..., help="Output folder of a run with the shape prior (GOM)."),
+    output: Path = typer.Option(..., "--output", "-o", help="Folder for the PNG figures."),
+    baseline: Optional[Path] = typer.Option(None, "--baseline", help="Output folder of a run without the prior."),
+    bench: Optional[Path] = typer.Option(None, "--bench", help="Benchmark CSV (method, n_views, chamfer)."),
+    overwrite: bool = OverwriteOption,
+) -> None:
+    """Figures: per object input views | no prior | GOM | ground truth, and CD vs views."""
+    from gom_graph.viz.report import make_report
+
+    figures = make_report(run, output, baseline=baseline, bench_csv=bench, overwrite=overwrite)
+    for figure in figures:
+        console.print(str(figure))
+
+
+def main() -> None:
+    """Console-script entry point ``gom-graph``."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

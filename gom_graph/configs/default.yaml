@@ -1,0 +1,28 @@
+# gom-graph default configuration. Every key is optional; unknown keys are errors.
+# Override any value on the command line: --set section.key=value (value parsed as YAML).
+seed: 0
+dataset:
+  format: synthetic        # registry.DATASETS: synthetic, tum, scannet
+  stride: 1                # use every stride-th frame
+  max_frames: null         # null = all frames
+  options: {}              # extra loader keyword arguments
+odometry:
+  source: ground-truth     # registry.POSE_SOURCES: kiss-icp, open3d-rgbd, ground-truth
+  options: {}
+prior:
+  name: bundled            # registry.PRIORS: bundled, shap-e
+  prompts: {}              # category -> text prompt (default: the category name)
+  options: {}
+output:
+  recording: true          # write recording.rrd (rerun)
+  view_crops: 3            # input-view crops per object, for `gom-graph report`
+  ground_truth_meshes: true
+evaluation:
+  enabled: true
+  num_samples: 5000
+  fscore_tau: 0.05         # metres
+input:
+  min_mask_pixels: 50      # smaller instance masks are dropped (logged)
+  min_views: 2             # objects seen in fewer frames are skipped (logged)
+  min_valid_depth_fraction: 0.05
+  max_bad_frame_fraction: 0.5

@@ -1,0 +1,443 @@
+"""The mapping back-end: alternate shape-latent refinement and factor-graph solves.
+
+Each round: (a) every object's latent is refined with poses fixed (an injected ``LatentRefiner``,
+by default ``gom_graph.mapping.object_mapper.ObjectMapper``), then (b) one graph solve over
+cameras X(k), object poses O(i) and log-scales S(i) with latents fixed: Levenberg-Marquardt for a
+batch (``map_sequence``), iSAM2 with Dogleg steps for frames arriving one at a time
+(``IncrementalMapper``, built on ``graph.plugin.ObjectLayer``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import gtsam
+import numpy as np
+import torch
+
+from gom_graph.errors import InputError
+from gom_graph.factors.priors import (as_pose_noise, log_scale_prior, odometry_factor, pose_prior,
+                                      up_axis_factor)
+from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, float64_field, sample_pixels
+from gom_graph.geometry import make_T, so3_exp, so3_log
+from gom_graph.graph import keys
+from gom_graph.graph.association import AssociationConfig, ObjectTrack, associate
+from gom_graph.mapping.result import MappedObject, MapResult
+from gom_graph.types import ObjectPose, RGBDFrame
+from gom_graph.viz.sink import NullSink, Sink
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- interfaces
+class LatentRefiner(Protocol):
+    """What the back-end needs from an object mapper (``ObjectMapper`` satisfies it)."""
+
+    def initialise(self, observations: list, prompt: str) -> Any:
+        """ObjectState (z, t, rotvec, log_scale tensors) from the first observations."""
+
+    def refine(self, state: Any, observations: list, prompt: str, iterations: int,
+               optimise_pose: bool = False) -> tuple[Any, list[float]]:
+        """Refined ObjectState and the loss history."""
+
+
+def make_observation(frame: RGBDFrame, mask: np.ndarray) -> Any:
+    """An ``ObjectObservation(frame, mask)`` of the object mapper (a plain stand-in with the same
+    fields when that module is not importable)."""
+    try:
+        from gom_graph.mapping.object_mapper import ObjectObservation
+    except ImportError:
+        return _Observation(frame, mask)
+    return ObjectObservation(frame=frame, mask=mask)
+
+
+@dataclass
+class _Observation:
+    frame: RGBDFrame
+    mask: np.ndarray
+
+
+def default_refiner(prior: Any, sink: Sink, mapper_config: Any = None) -> LatentRefiner:
+    """The package's ObjectMapper (imported lazily: the graph does not need it to load)."""
+    from gom_graph.mapping import object_mapper
+
+    if mapper_config is None:
+        config_cls = getattr(object_mapper, "ObjectMapperConfig", None)
+        mapper_config = config_cls() if config_cls is not None else None
+    return object_mapper.ObjectMapper(prior, mapper_config, sink)
+
+
+# ----------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class ObjectPriorConfig:
+    """Weak priors that keep every object determinate (an object seen once included)."""
+
+    sigma_rot: float = 0.5
+    """Object pose prior around its initialisation, radians."""
+    sigma_trans: float = 0.5
+    """Metres."""
+    sigma_log_scale: float = 0.5
+    """Log-scale prior around its initialisation."""
+    up_axis_sigma: float | None = 0.05
+    """Up-axis prior (object z along world z); None disables it."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Alternation and graph-solve settings."""
+
+    rounds: int = 3
+    """Maximum alternation rounds (latent refinement + graph solve)."""
+    refine_iterations: int = 50
+    """Latent-refinement iterations per object per round (0 skips refinement)."""
+    lm_max_iterations: int = 30
+    """Levenberg-Marquardt iterations per graph solve."""
+    lm_relative_tol: float = 1e-4
+    """LM relative error decrease at which one solve stops."""
+    round_relative_tol: float = 1e-3
+    """Stop the rounds when the graph error after a solve drops by less than this fraction."""
+    round_pose_tol: float = 1e-3
+    """... or when no object and no camera moved more than this (metres / radians)."""
+    factor: RenderFactorConfig = RenderFactorConfig()
+    """How rendering factors are built."""
+    association: AssociationConfig = AssociationConfig()
+    """Data association."""
+    object_priors: ObjectPriorConfig = ObjectPriorConfig()
+    """Weak object priors."""
+    gauge_sigma: float = 1e-4
+    """Prior on the first camera (fixes the gauge), radians and metres."""
+    compute_covariances: bool = True
+    """Attach 9x9 marginal covariances to the mapped objects."""
+    mapper_config: Any = None
+    """Config handed to the default ObjectMapper (None: its defaults)."""
+    isam_relinearize_threshold: float = 0.01
+    """iSAM2 relinearisation threshold (incremental mode)."""
+    isam_extra_updates: int = 2
+    """Extra iSAM2 update() calls after each frame (more nonlinear iterations)."""
+    refine_every: int = 0
+    """Incremental mode: refine latents of the objects seen every this many frames (0: never)."""
+
+
+# ----------------------------------------------------------------------------- objects
+@dataclass
+class ObjectRecord:
+    """Everything the back-end keeps about one object."""
+
+    object_id: int
+    label: str
+    state: Any
+    """ObjectState of the mapper (z, t, rotvec, log_scale)."""
+    observations: list[tuple[int, np.ndarray]] = field(default_factory=list)
+    """(frame index, boolean mask)."""
+    losses: list[float] = field(default_factory=list)
+
+    @property
+    def pose_key(self) -> int:
+        return keys.object_pose_key(self.object_id)
+
+    @property
+    def scale_key(self) -> int:
+        return keys.object_scale_key(self.object_id)
+
+
+def state_pose(state: Any) -> tuple[gtsam.Pose3, np.ndarray]:
+    """(rigid Pose3, log-scale (3,)) of an ObjectState."""
+    as_np = lambda x: np.asarray(torch.as_tensor(x).detach().double().cpu().numpy())  # noqa: E731
+    T = make_T(so3_exp(as_np(state.rotvec).reshape(3)), as_np(state.t).reshape(3))
+    return gtsam.Pose3(T), as_np(state.log_scale).reshape(3)
+
+
+def with_pose(state: Any, pose: gtsam.Pose3, log_scale: np.ndarray) -> Any:
+    """Copy of an ObjectState with a new pose (tensors keep their dtype)."""
+    like = torch.as_tensor(state.t)
+    t = lambda x: torch.as_tensor(np.asarray(x), dtype=like.dtype)  # noqa: E731
+    fields = dict(t=t(pose.translation()), rotvec=t(so3_log(pose.rotation().matrix())),
+                  log_scale=t(log_scale))
+    if dataclasses.is_dataclass(state):
+        return dataclasses.replace(state, **fields)
+    import copy
+
+    new = copy.copy(state)
+    for name, value in fields.items():
+        setattr(new, name, value)
+    return new
+
+
+def object_latent(prior: Any, state: Any) -> torch.Tensor:
+    """Raw latent of the decoder for a state's normalised latent, detached (held fixed)."""
+    return prior.denormalise(torch.as_tensor(state.z).detach()).detach().double()
+
+
+def object_values(record: ObjectRecord) -> gtsam.Values:
+    values = gtsam.Values()
+    pose, log_scale = state_pose(record.state)
+    values.insert(record.pose_key, pose)
+    values.insert(record.scale_key, log_scale)
+    return values
+
+
+def object_prior_factors(record: ObjectRecord, config: ObjectPriorConfig,
+                         pose_key: int | None = None, scale_key: int | None = None) -> gtsam.NonlinearFactorGraph:
+    """Weak pose and log-scale priors at the object's initialisation (+ the up-axis prior)."""
+    pose_key = record.pose_key if pose_key is None else pose_key
+    scale_key = record.scale_key if scale_key is None else scale_key
+    pose, log_scale = state_pose(record.state)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(pose_prior(pose_key, pose, config.sigma_rot, config.sigma_trans))
+    graph.add(log_scale_prior(scale_key, log_scale, config.sigma_log_scale))
+    if config.up_axis_sigma is not None:
+        graph.add(up_axis_factor(pose_key, config.up_axis_sigma))
+    return graph
+
+
+def mapped_object(record: ObjectRecord, prior: Any, pose: gtsam.Pose3, log_scale: np.ndarray,
+                  covariance: np.ndarray | None) -> MappedObject:
+    return MappedObject(
+        object_id=record.object_id, category=record.label, prompt=record.label,
+        pose=ObjectPose(pose.rotation().matrix(), pose.translation(), np.exp(log_scale)),
+        latent=prior.denormalise(torch.as_tensor(record.state.z).detach()),
+        loss_history=list(record.losses),
+        observed_frames=sorted({f for f, _ in record.observations}),
+        pose_covariance=covariance)
+
+
+def joint_covariance(source: gtsam.Marginals | gtsam.ISAM2, pose_key: int, scale_key: int) -> np.ndarray:
+    """9x9 marginal covariance of [rot, trans, log-scale] of one object."""
+    cov = np.asarray(source.jointMarginalCovariance(gtsam.KeyVector([pose_key, scale_key])).fullMatrix())
+    assert cov.shape == (9, 9), cov.shape
+    return cov
+
+
+def with_camera(frame: RGBDFrame, T_world_cam: np.ndarray) -> RGBDFrame:
+    """The frame with its pose replaced by the current estimate."""
+    return dataclasses.replace(frame, T_world_cam=np.asarray(T_world_cam, dtype=np.float64))
+
+
+# ----------------------------------------------------------------------------- batch problem
+class BatchProblem:
+    """Cameras + objects of a whole sequence, solved with Levenberg-Marquardt."""
+
+    def __init__(self, frames: list[RGBDFrame], odometry_poses: list[np.ndarray],
+                 odometry_noise: Any, prior: Any, config: BackendConfig) -> None:
+        self.frames = {f.index: f for f in frames}
+        self.order = [f.index for f in frames]
+        self.odometry = {f.index: np.asarray(T, dtype=np.float64) for f, T in zip(frames, odometry_poses)}
+        self.odometry_noise = as_pose_noise(odometry_noise)
+        self.prior = prior
+        self.config = config
+        self.field_model = float64_field(prior.decoder)
+        self.cameras: dict[int, np.ndarray] = dict(self.odometry)
+        self.objects: dict[int, ObjectRecord] = {}
+        self.last_graph: gtsam.NonlinearFactorGraph | None = None
+        self.last_values: gtsam.Values | None = None
+
+    def observations_of(self, record: ObjectRecord) -> list:
+        return [make_observation(with_camera(self.frames[f], self.cameras[f]), mask)
+                for f, mask in record.observations]
+
+    def build(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorBatch]:
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        first = self.order[0]
+        for k in self.order:
+            values.insert(keys.camera_key(k), gtsam.Pose3(self.cameras[k]))
+        graph.add(pose_prior(keys.camera_key(first), self.odometry[first], self.config.gauge_sigma,
+                             self.config.gauge_sigma))
+        for a, b in zip(self.order[:-1], self.order[1:]):
+            graph.add(odometry_factor(keys.camera_key(a), keys.camera_key(b), self.odometry[a],
+                                      self.odometry[b], self.odometry_noise))
+        batch = FactorBatch(self.field_model, self.config.factor)
+        for record in self.objects.values():
+            values.insert(object_values(record))
+            graph.push_back(object_prior_factors(record, self.config.object_priors))
+            latent = object_latent(self.prior, record.state)
+            for f, mask in record.observations:
+                sample = sample_pixels(with_camera(self.frames[f], self.cameras[f]), mask, self.config.factor)
+                if sample is not None:
+                    graph.add(batch.add(record.pose_key, record.scale_key, keys.camera_key(f),
+                                        sample, latent))
+        return graph, values, batch
+
+    def solve(self) -> tuple[float, float, float]:
+        """One LM solve; updates cameras and object poses. Returns (error before, after, max move)."""
+        graph, values, _ = self.build()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.config.lm_max_iterations)
+        params.setRelativeErrorTol(self.config.lm_relative_tol)
+        result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        moved = max((values.atPose3(k).localCoordinates(result.atPose3(k)).__abs__().max()
+                     for k in [keys.camera_key(i) for i in self.order]
+                     + [r.pose_key for r in self.objects.values()]), default=0.0)
+        for k in self.order:
+            self.cameras[k] = result.atPose3(keys.camera_key(k)).matrix()
+        for record in self.objects.values():
+            record.state = with_pose(record.state, result.atPose3(record.pose_key),
+                                     result.atVector(record.scale_key))
+        self.last_graph, self.last_values = graph, result
+        return graph.error(values), graph.error(result), float(moved)
+
+
+def _records_from_tracks(tracks: list[ObjectTrack], frames: dict[int, RGBDFrame]) -> list[ObjectRecord]:
+    records = []
+    for track in tracks:
+        obs = []
+        for f in track.frames:
+            mask = track.mask_in(frames[f])
+            if mask is not None:
+                obs.append((f, mask))
+        records.append(ObjectRecord(track.track_id, track.label, state=None, observations=obs))
+    return records
+
+
+def map_sequence(frames: list[RGBDFrame], odometry_poses: list[np.ndarray], odometry_noise: Any,
+                 prior: Any, config: BackendConfig = BackendConfig(), sink: Sink = NullSink(),
+                 mapper: LatentRefiner | None = None) -> MapResult:
+    """Map a whole sequence of keyframes.
+
+    ``odometry_poses[k]`` is the front-end's T_world_cam of ``frames[k]`` (initial values and
+    relative-pose measurements); ``odometry_noise`` is a gtsam noise model, 6 sigmas
+    [rot x3 (rad), trans x3 (m)] or (sigma_rot, sigma_trans) of one odometry step.
+    """
+    if not frames:
+        raise InputError("map_sequence needs at least one frame")
+    if len(odometry_poses) != len(frames):
+        raise InputError(f"{len(frames)} frames but {len(odometry_poses)} odometry poses")
+    started = time.perf_counter()
+    mapper = mapper if mapper is not None else default_refiner(prior, sink, config.mapper_config)
+    problem = BatchProblem(frames, odometry_poses, odometry_noise, prior, config)
+    tracks = associate(frames, [problem.cameras[f.index] for f in frames], config.association)
+    for record in _records_from_tracks(tracks, problem.frames):
+        record.state = mapper.initialise(problem.observations_of(record), record.label)
+        problem.objects[record.object_id] = record
+    stats: dict[str, float] = {"n_objects": float(len(problem.objects))}
+    previous = None
+    for round_index in range(config.rounds):
+        _refine_all(problem, mapper, config.refine_iterations)
+        before, after, moved = problem.solve()
+        sink.log_scalar("graph/error", after, round_index)
+        log.info("round %d: graph error %.4g -> %.4g, largest move %.2e", round_index, before, after, moved)
+        stats.update({"graph_error_initial": stats.get("graph_error_initial", before),
+                      "graph_error": after, "rounds": float(round_index + 1)})
+        converged = previous is not None and (previous - after) <= config.round_relative_tol * max(previous, 1e-12)
+        previous = after
+        if converged or moved < config.round_pose_tol:
+            break
+    result = _batch_result(problem, frames, config)
+    stats["seconds"] = time.perf_counter() - started
+    result.stats.update(stats)
+    for obj in result.objects:
+        sink.log_object(obj)
+    sink.log_trajectory(np.array([result.T_world_cam[f.index][:3, 3] for f in frames]))
+    return result
+
+
+def _refine_all(problem: BatchProblem, mapper: LatentRefiner, iterations: int) -> None:
+    if iterations <= 0:
+        return
+    for record in problem.objects.values():
+        record.state, losses = mapper.refine(record.state, problem.observations_of(record),
+                                             record.label, iterations, optimise_pose=False)
+        record.losses.extend(float(x) for x in losses)
+
+
+def _batch_result(problem: BatchProblem, frames: list[RGBDFrame], config: BackendConfig) -> MapResult:
+    marginals = None
+    if config.compute_covariances and problem.last_graph is not None:
+        try:
+            marginals = gtsam.Marginals(problem.last_graph, problem.last_values)
+        except RuntimeError as err:
+            log.warning("marginal covariances unavailable: %s", err)
+    objects = []
+    for record in problem.objects.values():
+        pose, log_scale = state_pose(record.state)
+        cov = joint_covariance(marginals, record.pose_key, record.scale_key) if marginals else None
+        objects.append(mapped_object(record, problem.prior, pose, log_scale, cov))
+    return MapResult(objects=objects, T_world_cam=dict(problem.cameras),
+                     timestamps={f.index: f.timestamp for f in frames})
+
+
+# ----------------------------------------------------------------------------- incremental
+class IncrementalMapper:
+    """Frames arrive one at a time; iSAM2 (Dogleg) keeps the estimate up to date.
+
+    A thin host around ``graph.plugin.ObjectLayer``: it owns the odometry chain and the iSAM2
+    instance, the layer owns the objects.
+    """
+
+    def __init__(self, prior: Any, config: BackendConfig = BackendConfig(), sink: Sink = NullSink(),
+                 mapper: LatentRefiner | None = None, odometry_noise: Any = (0.01, 0.02)) -> None:
+        from gom_graph.graph.plugin import ObjectLayer, ObjectLayerConfig
+
+        self.config = config
+        self.sink = sink
+        self.odometry_noise = as_pose_noise(odometry_noise)
+        self.layer = ObjectLayer(prior, ObjectLayerConfig(
+            factor=config.factor, association=config.association,
+            object_priors=config.object_priors), mapper=mapper, sink=sink,
+            mapper_config=config.mapper_config)
+        self.isam = gtsam.ISAM2(isam2_params(config.isam_relinearize_threshold))
+        self._last: tuple[int, np.ndarray] | None = None
+        """(frame index, odometry T_world_cam) of the previous frame."""
+        self.n_frames = 0
+
+    def add_frame(self, frame: RGBDFrame, T_world_cam_odometry: np.ndarray,
+                  odometry_noise: Any = None) -> gtsam.ISAM2Result:
+        """Add a keyframe with its odometry pose; returns the last iSAM2 result."""
+        key = keys.camera_key(frame.index)
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        T_odom = np.asarray(T_world_cam_odometry, dtype=np.float64)
+        if self._last is None:
+            T_init = T_odom
+            graph.add(pose_prior(key, T_odom, self.config.gauge_sigma, self.config.gauge_sigma))
+        else:
+            prev_index, prev_odom = self._last
+            prev_est = self.isam.calculateEstimatePose3(keys.camera_key(prev_index))
+            step = gtsam.Pose3(prev_odom).between(gtsam.Pose3(T_odom))
+            T_init = prev_est.compose(step).matrix()
+            noise = self.odometry_noise if odometry_noise is None else as_pose_noise(odometry_noise)
+            graph.add(odometry_factor(keys.camera_key(prev_index), key, prev_odom, T_odom, noise))
+        values.insert(key, gtsam.Pose3(T_init))
+        n_host = graph.size()
+        update = self.layer.add_keyframe(key, frame, T_init)
+        graph.push_back(update.factors)
+        values.insert(update.values)
+        result = self.isam.update(graph, values)
+        self.layer.commit(update, list(result.getNewFactorsIndices())[n_host:])
+        self._last = (frame.index, T_odom)
+        self.n_frames += 1
+        if self.config.refine_every and self.n_frames % self.config.refine_every == 0:
+            result = self._refine_latents()
+        for _ in range(self.config.isam_extra_updates):
+            result = self.isam.update()
+        self.sink.log_frame(frame, self.isam.calculateEstimatePose3(key).matrix())
+        return result
+
+    def _refine_latents(self) -> gtsam.ISAM2Result:
+        update = self.layer.refine(self.isam.calculateEstimate(), self.config.refine_iterations)
+        result = self.isam.update(update.factors, gtsam.Values(), update.remove_indices)
+        self.layer.commit(update, list(result.getNewFactorsIndices()))
+        return result
+
+    def estimate(self) -> MapResult:
+        """Current map (covariances from iSAM2 when configured)."""
+        values = self.isam.calculateEstimate()
+        cameras = {int(gtsam.Symbol(k).index()): values.atPose3(k).matrix()
+                   for k in values.keys() if gtsam.Symbol(k).chr() == ord("x")}
+        cov_source = self.isam if self.config.compute_covariances else None
+        return MapResult(objects=self.layer.mapped_objects(values, cov_source), T_world_cam=cameras)
+
+    def covariance(self, object_id: int) -> np.ndarray:
+        """9x9 marginal covariance [rot, trans, log-scale] of an object."""
+        return self.layer.covariance(self.isam, object_id)
+
+
+def isam2_params(relinearize_threshold: float = 0.01) -> gtsam.ISAM2Params:
+    """iSAM2 with Dogleg steps (Gauss-Newton steps diverged with weak priors)."""
+    params = gtsam.ISAM2Params()
+    params.setOptimizationParams(gtsam.ISAM2DoglegParams())
+    params.setRelinearizeThreshold(relinearize_threshold)
+    params.relinearizeSkip = 1
+    return params

@@ -1,0 +1,207 @@
+"""Plug-in API for a host SLAM pipeline that owns its own GTSAM graph and iSAM2.
+
+The host keeps its keyframe keys (any Pose3 keys) and its optimiser. Per keyframe it hands the
+layer the key, the frame (with instance masks) and its current camera estimate, and gets back an
+``ObjectUpdate``: new object Values and factors (rendering factors, weak priors) to pass to its
+own ``isam.update``. After the update the host reports the iSAM2 indices of those factors with
+``commit``, so that the layer can later ask for them to be removed when it refines shape latents
+(``refine`` returns replacement factors plus ``remove_indices``)::
+
+    update = layer.add_keyframe(key, frame, T_world_cam_estimate)
+    graph.push_back(update.factors); values.insert(update.values)       # after the host's own
+    result = isam.update(graph, values)
+    layer.commit(update, list(result.getNewFactorsIndices())[n_host_factors:])
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import gtsam
+import numpy as np
+
+from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, float64_field, sample_pixels
+from gom_graph.graph import keys
+from gom_graph.graph.association import AssociationConfig, Associator
+from gom_graph.graph.backend import (LatentRefiner, ObjectPriorConfig, ObjectRecord,
+                                     default_refiner, joint_covariance, make_observation,
+                                     mapped_object, object_latent, object_prior_factors,
+                                     object_values, with_camera, with_pose)
+from gom_graph.mapping.result import MappedObject
+from gom_graph.types import RGBDFrame
+from gom_graph.viz.sink import NullSink, Sink
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ObjectLayerConfig:
+    """Settings of the object layer."""
+
+    factor: RenderFactorConfig = RenderFactorConfig()
+    """How rendering factors are built."""
+    association: AssociationConfig = AssociationConfig()
+    """Data association (``min_frames`` is not applied: objects enter the graph when first seen,
+    held by weak priors)."""
+    object_priors: ObjectPriorConfig = ObjectPriorConfig()
+    """Weak priors added with each new object."""
+    pose_key: Callable[[int], int] = keys.object_pose_key
+    """Object id -> Pose3 key (change it if the host already uses the symbol 'o')."""
+    scale_key: Callable[[int], int] = keys.object_scale_key
+    """Object id -> Vector3 log-scale key (symbol 's' by default)."""
+
+
+@dataclass
+class ObjectUpdate:
+    """What the host adds to (and removes from) its graph."""
+
+    factors: gtsam.NonlinearFactorGraph
+    values: gtsam.Values
+    """Initial values of the new object keys only (never keys the host already has)."""
+    remove_indices: list[int] = field(default_factory=list)
+    """iSAM2 factor indices the host should remove in the same update."""
+    owners: list[tuple[int, int | None]] = field(default_factory=list)
+    """Per factor: (object id, batch entry id or None for priors)."""
+
+
+@dataclass
+class _LayerObject:
+    record: ObjectRecord
+    cameras: list[int] = field(default_factory=list)
+    """Host camera key of each observation (aligned with record.observations)."""
+    factor_indices: list[int] = field(default_factory=list)
+    """Host iSAM2 indices of this object's rendering factors."""
+    entry_ids: list[int] = field(default_factory=list)
+
+
+class ObjectLayer:
+    """Objects for a host pose graph: association, factors, latent refinement, covariances."""
+
+    def __init__(self, prior: Any, config: ObjectLayerConfig = ObjectLayerConfig(),
+                 mapper: LatentRefiner | None = None, sink: Sink = NullSink(),
+                 mapper_config: Any = None) -> None:
+        self.prior = prior
+        self.config = config
+        self.sink = sink
+        self._mapper = mapper
+        self._mapper_config = mapper_config
+        self.batch = FactorBatch(float64_field(prior.decoder), config.factor)
+        self.associator = Associator(config.association)
+        self.objects: dict[int, _LayerObject] = {}
+        self.frames: dict[int, RGBDFrame] = {}
+        """Host camera key -> frame."""
+
+    @property
+    def mapper(self) -> LatentRefiner:
+        if self._mapper is None:
+            self._mapper = default_refiner(self.prior, self.sink, self._mapper_config)
+        return self._mapper
+
+    def keys_of(self, object_id: int) -> tuple[int, int]:
+        return self.config.pose_key(object_id), self.config.scale_key(object_id)
+
+    # -------------------------------------------------------------- per keyframe
+    def add_keyframe(self, camera_key: int, frame: RGBDFrame, T_world_cam: np.ndarray) -> ObjectUpdate:
+        """Associate the frame's detections and return the new values and factors."""
+        T_world_cam = np.asarray(T_world_cam, dtype=np.float64)
+        frame = with_camera(frame, T_world_cam)
+        self.frames[camera_key] = frame
+        assignment = self.associator.update(frame, T_world_cam)
+        update = ObjectUpdate(gtsam.NonlinearFactorGraph(), gtsam.Values())
+        by_track: dict[int, list[int]] = {}
+        for instance_id, track_id in assignment.items():
+            by_track.setdefault(track_id, []).append(instance_id)
+        for track_id, instance_ids in sorted(by_track.items()):
+            mask = np.isin(frame.instance_mask, instance_ids)
+            obj = self.objects.get(track_id)
+            if obj is None:
+                obj = self._new_object(track_id, frame, mask, update)
+            obj.record.observations.append((frame.index, mask))
+            obj.cameras.append(camera_key)
+            self._add_render_factor(obj, camera_key, frame, mask, update)
+        return update
+
+    def commit(self, update: ObjectUpdate, indices: list[int]) -> None:
+        """Record the host's iSAM2 indices of ``update.factors`` (same order)."""
+        if len(indices) != len(update.owners):
+            raise ValueError(f"commit got {len(indices)} indices for {len(update.owners)} factors")
+        for index, (object_id, entry_id) in zip(indices, update.owners):
+            if entry_id is not None:
+                self.objects[object_id].factor_indices.append(int(index))
+                self.objects[object_id].entry_ids.append(entry_id)
+
+    def _new_object(self, track_id: int, frame: RGBDFrame, mask: np.ndarray,
+                    update: ObjectUpdate) -> _LayerObject:
+        label = self.associator.tracks[track_id].label
+        state = self.mapper.initialise([make_observation(frame, mask)], label)
+        record = ObjectRecord(track_id, label, state)
+        obj = _LayerObject(record)
+        self.objects[track_id] = obj
+        pose_key, scale_key = self.keys_of(track_id)
+        values = object_values(record)
+        update.values.insert(pose_key, values.atPose3(record.pose_key))
+        update.values.insert(scale_key, values.atVector(record.scale_key))
+        priors = object_prior_factors(record, self.config.object_priors, pose_key, scale_key)
+        update.factors.push_back(priors)
+        update.owners.extend([(track_id, None)] * priors.size())
+        log.info("new object %d (%s) from frame %d", track_id, label, frame.index)
+        return obj
+
+    def _add_render_factor(self, obj: _LayerObject, camera_key: int, frame: RGBDFrame,
+                           mask: np.ndarray, update: ObjectUpdate) -> None:
+        sample = sample_pixels(frame, mask, self.config.factor)
+        if sample is None:
+            return
+        pose_key, scale_key = self.keys_of(obj.record.object_id)
+        entry_id = len(self.batch)
+        factor = self.batch.add(pose_key, scale_key, camera_key, sample,
+                                object_latent(self.prior, obj.record.state))
+        update.factors.add(factor)
+        update.owners.append((obj.record.object_id, entry_id))
+
+    # -------------------------------------------------------------- latents
+    def refine(self, estimate: gtsam.Values, iterations: int,
+               object_ids: list[int] | None = None) -> ObjectUpdate:
+        """Refine latents with the host's poses fixed; returns the replacement rendering
+        factors and the indices of the old ones to remove (pass both to one iSAM2 update)."""
+        update = ObjectUpdate(gtsam.NonlinearFactorGraph(), gtsam.Values())
+        for object_id in object_ids if object_ids is not None else list(self.objects):
+            obj = self.objects[object_id]
+            self._sync_pose(obj, estimate)
+            observations = [make_observation(with_camera(self.frames[c], estimate.atPose3(c).matrix()), m)
+                            for c, (_, m) in zip(obj.cameras, obj.record.observations)]
+            obj.record.state, losses = self.mapper.refine(obj.record.state, observations,
+                                                          obj.record.label, iterations,
+                                                          optimise_pose=False)
+            obj.record.losses.extend(float(x) for x in losses)
+            update.remove_indices.extend(obj.factor_indices)
+            for entry_id in obj.entry_ids:
+                self.batch.deactivate(entry_id)
+            obj.factor_indices, obj.entry_ids = [], []
+            for camera_key, (_, mask) in zip(obj.cameras, obj.record.observations):
+                frame = with_camera(self.frames[camera_key], estimate.atPose3(camera_key).matrix())
+                self._add_render_factor(obj, camera_key, frame, mask, update)
+        return update
+
+    def _sync_pose(self, obj: _LayerObject, estimate: gtsam.Values) -> None:
+        pose_key, scale_key = self.keys_of(obj.record.object_id)
+        obj.record.state = with_pose(obj.record.state, estimate.atPose3(pose_key),
+                                     estimate.atVector(scale_key))
+
+    # -------------------------------------------------------------- results
+    def covariance(self, source: gtsam.ISAM2 | gtsam.Marginals, object_id: int) -> np.ndarray:
+        """9x9 marginal covariance [rot, trans, log-scale] from the host's iSAM2 or Marginals."""
+        return joint_covariance(source, *self.keys_of(object_id))
+
+    def mapped_objects(self, estimate: gtsam.Values,
+                       covariance_source: gtsam.ISAM2 | gtsam.Marginals | None = None) -> list[MappedObject]:
+        out = []
+        for object_id, obj in self.objects.items():
+            self._sync_pose(obj, estimate)
+            pose_key, scale_key = self.keys_of(object_id)
+            cov = self.covariance(covariance_source, object_id) if covariance_source is not None else None
+            out.append(mapped_object(obj.record, self.prior, estimate.atPose3(pose_key),
+                                     estimate.atVector(scale_key), cov))
+        return out

@@ -1,0 +1,290 @@
+"""Initial 9-DoF pose and latent of an object, before any rendering.
+
+Pose (see docs/mapping.md for the reasoning):
+
+1. A template: surface points (and normals) of a shape latent, by marching cubes on the decoded
+   sdf, in the canonical frame. Normally the prompt's mean latent (the category's mean shape);
+   the prior-icp baseline uses a sampled latent instead.
+2. Yaw hypotheses: objects stand upright in a z-up world, so only yaw is unknown. The
+   hypotheses are ``yaw_0 + k 2 pi / n``, with ``yaw_0`` the principal horizontal axis of the
+   observed points, so that with n = 4 every hypothesis has its box axes along the point
+   cloud's axes.
+3. A box per hypothesis from the observed extents in that yaw frame. One-sided views
+   underestimate the extent along an axis that no camera saw from both sides; such an axis is
+   completed from the category's typical aspect ratio (``typical_half_extents`` on the prior when
+   it has one, else ``default_aspect``) scaled to the axes that were fully seen, and the box
+   grows *away* from the cameras (the visible points are its near face).
+4. Point-to-plane ICP (open3d) from the observed points to the posed template, coarse to fine,
+   each stage projected back to a yaw-only rotation about the object centre.
+5. Each hypothesis is scored by ``(1 - fitness) + rmse_weight * rmse / threshold +
+   free_space_weight * violation``: ``violation`` is the fraction of template points that
+   project in front of an observed depth (the cameras saw through them). ICP alone picks by
+   fitness and falls into mirrored / rotated local minima; the free-space term separates them
+   because a wrong yaw puts template surface where the cameras saw background.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from gom_graph.errors import InputError
+from gom_graph.geometry import rot_z
+from gom_graph.mapping.observations import ObservationBatch
+from gom_graph.prior.base import ShapePrior
+from gom_graph.shape.field import ShapeDecoder
+from gom_graph.types import ObjectPose
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PoseInitConfig:
+    """Settings of the ICP pose initialisation."""
+
+    n_yaw_hypotheses: int = 4
+    """Yaw hypotheses, evenly spaced from the principal horizontal axis of the points."""
+    template_points: int = 2000
+    """Surface points sampled from the template shape."""
+    template_resolution: int = 32
+    """Marching-cubes grid resolution over the canonical box."""
+    icp_thresholds: tuple[float, ...] = (0.4, 0.2, 0.1)
+    """ICP correspondence distances, coarse to fine, as fractions of the box's mean half-extent."""
+    icp_min_threshold: float = 0.01
+    """Floor on the ICP correspondence distance (metres; depth noise)."""
+    icp_iterations: int = 20
+    """ICP iterations per stage."""
+    free_space_margin: float = 0.03
+    """A template point violates free space when it is this far (metres) in front of the
+    observed depth it projects onto."""
+    free_space_weight: float = 2.0
+    """Weight of the free-space violation fraction in the hypothesis cost."""
+    rmse_weight: float = 0.5
+    """Weight of the inlier RMSE (in units of the final ICP threshold) in the hypothesis cost."""
+    two_sided_ratio: float = 0.25
+    """An axis counts as seen from both sides when cameras lie on both sides of the object
+    with a direction cosine of at least this much along the axis."""
+    default_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Typical half-extent ratios used when the prior has no ``typical_half_extents``."""
+    extent_percentile: float = 2.0
+    """Robust extents: the [p, 100 - p] percentiles of the points along each axis."""
+
+
+@dataclass
+class PoseHypothesis:
+    """One scored yaw hypothesis."""
+
+    yaw: float
+    pose: ObjectPose
+    fitness: float
+    rmse: float
+    violation: float
+    cost: float = field(init=False)
+
+    def score(self, config: PoseInitConfig, threshold: float) -> "PoseHypothesis":
+        self.cost = ((1.0 - self.fitness) + config.rmse_weight * self.rmse / threshold
+                     + config.free_space_weight * self.violation)
+        return self
+
+
+# ----------------------------------------------------------------------------- templates
+def box_surface_points(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Points and normals on the surface of the canonical box [-1, 1]^3."""
+    axis = rng.integers(0, 3, n)
+    sign = rng.choice([-1.0, 1.0], n)
+    points = rng.uniform(-1.0, 1.0, (n, 3))
+    points[np.arange(n), axis] = sign
+    normals = np.zeros((n, 3))
+    normals[np.arange(n), axis] = sign
+    return points, normals
+
+
+@torch.no_grad()
+def latent_surface_points(decoder: ShapeDecoder, latent: torch.Tensor, n: int,
+                          resolution: int = 32, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Surface points and normals (canonical frame) of a raw latent (C, R, R, R).
+
+    Marching cubes on the decoded sdf over [-1.1, 1.1]^3; a latent whose sdf has no zero
+    crossing there falls back to the box surface (logged)."""
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    rng = np.random.default_rng(seed)
+    lin = torch.linspace(-1.1, 1.1, resolution)
+    grid = torch.stack(torch.meshgrid(lin, lin, lin, indexing="ij"), -1)
+    sdf, _ = decoder(latent, grid.reshape(-1, 3))
+    volume = sdf.reshape(resolution, resolution, resolution).numpy()
+    if not (volume.min() < 0 < volume.max()):
+        log.warning("template latent has no surface in the box; using the box surface")
+        return box_surface_points(n, rng)
+    step = 2.2 / (resolution - 1)
+    verts, faces, _, _ = marching_cubes(volume, 0.0, spacing=(step, step, step))
+    mesh = trimesh.Trimesh(verts - 1.1, faces, process=False)
+    if mesh.area <= 0:
+        return box_surface_points(n, rng)
+    points, face_idx = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(1 << 31)))
+    # marching_cubes orients faces so that normals point toward increasing values (outward)
+    return np.asarray(points), np.asarray(mesh.face_normals[face_idx])
+
+
+# ----------------------------------------------------------------------------- boxes
+def principal_yaw(points: np.ndarray) -> float:
+    """Angle of the principal axis of the points' horizontal spread."""
+    xy = points[:, :2] - points[:, :2].mean(0)
+    _, vecs = np.linalg.eigh(xy.T @ xy)
+    major = vecs[:, -1]
+    return float(np.arctan2(major[1], major[0]))
+
+
+def typical_aspect(prior: ShapePrior, prompt: str, config: PoseInitConfig) -> np.ndarray:
+    """The prompt's typical half-extent ratios: the prior's optional ``typical_half_extents``
+    hook, else ``config.default_aspect``."""
+    hook = getattr(prior, "typical_half_extents", None)
+    if callable(hook):
+        value = hook(prompt)
+        if value is not None:
+            value = np.asarray(value, dtype=np.float64).reshape(3)
+            if np.all(np.isfinite(value)) and np.all(value > 0):
+                return value
+    return np.asarray(config.default_aspect, dtype=np.float64)
+
+
+def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
+                    aspect: np.ndarray, config: PoseInitConfig) -> ObjectPose:
+    """Upright box (pose with yaw ``yaw``) around the points, completed along one-sided axes."""
+    R = rot_z(yaw)
+    q = points @ R
+    lo = np.percentile(q, config.extent_percentile, axis=0)
+    hi = np.percentile(q, 100.0 - config.extent_percentile, axis=0)
+    half = np.maximum((hi - lo) / 2.0, 1e-3)
+    cams = camera_centres @ R - (hi + lo) / 2.0
+    cosines = cams / np.linalg.norm(cams, axis=1, keepdims=True).clip(1e-9)
+    two_sided = [(cosines[:, i].max() > config.two_sided_ratio
+                  and cosines[:, i].min() < -config.two_sided_ratio) for i in range(2)]
+    reference = [i for i in range(2) if two_sided[i]] or [0, 1]
+    k = max(half[i] / aspect[i] for i in reference)
+    centre = (hi + lo) / 2.0
+    for i in range(2):
+        if two_sided[i]:
+            continue
+        completed = max(half[i], k * aspect[i])
+        toward_cameras = np.mean(cams[:, i]) > 0
+        centre[i] = hi[i] - completed if toward_cameras else lo[i] + completed
+        half[i] = completed
+    return ObjectPose(R, R @ centre, half)
+
+
+# ----------------------------------------------------------------------------- ICP
+def _posed_template(pose: ObjectPose, points_obj: np.ndarray,
+                    normals_obj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    points = pose.to_world(points_obj)
+    normals = (normals_obj / pose.scale) @ pose.R_world_obj.T
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True).clip(1e-12)
+    return points, normals
+
+
+def _yaw_only(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = rot_z(float(np.arctan2(T[1, 0], T[0, 0])))
+    out[:3, 3] = T[:3, 3]
+    return out
+
+
+def icp_align(points_world: np.ndarray, pose: ObjectPose, points_obj: np.ndarray,
+              normals_obj: np.ndarray, config: PoseInitConfig) -> tuple[ObjectPose, float, float, float]:
+    """Yaw-only point-to-plane ICP of the observed points onto the posed template.
+
+    Returns (aligned pose, fitness, inlier rmse, final threshold). Coordinates are centred on
+    the object so that dropping the roll / pitch of each ICP result barely moves it."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    centre = pose.t_world_obj.copy()
+    target_pts, target_nrm = _posed_template(pose, points_obj, normals_obj)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_world - centre))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target_pts - centre))
+    target.normals = o3d.utility.Vector3dVector(target_nrm)
+    size = float(np.mean(pose.scale))
+    T = np.eye(4)
+    threshold = config.icp_min_threshold
+    criteria = reg.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
+    for fraction in config.icp_thresholds:
+        threshold = max(fraction * size, config.icp_min_threshold)
+        result = reg.registration_icp(source, target, threshold, T,
+                                      reg.TransformationEstimationPointToPlane(), criteria)
+        T = _yaw_only(result.transformation)
+    final = reg.evaluate_registration(source, target, threshold, T)
+    # T maps observed points onto the template: the object moves by T^-1
+    T_inv = np.linalg.inv(T)
+    R = T_inv[:3, :3] @ pose.R_world_obj
+    t = T_inv[:3, :3] @ (pose.t_world_obj - centre) + T_inv[:3, 3] + centre
+    return ObjectPose(R, t, pose.scale), float(final.fitness), float(final.inlier_rmse), threshold
+
+
+def free_space_violation(points_world: np.ndarray, batch: ObservationBatch,
+                         margin: float) -> float:
+    """Fraction of the points (that land on a valid depth pixel of some view) lying more than
+    ``margin`` in front of the observed depth there."""
+    seen = violated = 0
+    for T_world_cam, depth, intr in zip(batch.T_world_cam, batch.depth_images, batch.intrinsics):
+        p = (points_world - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+        z = p[:, 2]
+        front = z > 1e-6
+        u = np.floor(intr.fx * p[front, 0] / z[front] + intr.cx).astype(int)
+        v = np.floor(intr.fy * p[front, 1] / z[front] + intr.cy).astype(int)
+        inside = (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+        d = depth[v[inside], u[inside]]
+        valid = d > 0
+        seen += int(valid.sum())
+        violated += int((z[front][inside][valid] < d[valid] - margin).sum())
+    return violated / seen if seen else 0.0
+
+
+def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj: np.ndarray,
+                    aspect: np.ndarray, config: PoseInitConfig) -> tuple[ObjectPose, list[PoseHypothesis]]:
+    """Best-scoring upright pose over the yaw hypotheses, and all hypotheses (best first)."""
+    points = batch.points_world
+    if len(points) < 3:
+        raise InputError("pose initialisation needs at least 3 observed points")
+    if config.n_yaw_hypotheses < 1:
+        raise InputError("n_yaw_hypotheses must be at least 1")
+    yaw0 = principal_yaw(points)
+    hypotheses = []
+    for k in range(config.n_yaw_hypotheses):
+        yaw = yaw0 + 2.0 * np.pi * k / config.n_yaw_hypotheses
+        box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
+        pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config)
+        template_world, _ = _posed_template(pose, points_obj, normals_obj)
+        violation = free_space_violation(template_world, batch, config.free_space_margin)
+        hypotheses.append(PoseHypothesis(yaw, pose, fitness, rmse, violation)
+                          .score(config, threshold))
+    hypotheses.sort(key=lambda h: h.cost)
+    return hypotheses[0].pose, hypotheses
+
+
+# ----------------------------------------------------------------------------- latents
+def mean_latent_init(prior: ShapePrior, prompt: str, generator: torch.Generator) -> torch.Tensor:
+    """The prompt's mean latent: an in-distribution, deterministic start whose shape is the
+    one the ICP template came from."""
+    return prior.mean_latent(prompt).detach().clone().to(torch.float32)
+
+
+def gaussian_latent_init(prior: ShapePrior, prompt: str, generator: torch.Generator) -> torch.Tensor:
+    """z ~ N(0, I) in the normalised latent space (a random, usually meaningless shape)."""
+    return torch.randn(prior.latent_spec.size, generator=generator)
+
+
+def sampled_latent_init(prior: ShapePrior, prompt: str, generator: torch.Generator) -> torch.Tensor:
+    """One DDIM sample of the prior for the prompt (the prior-icp baseline)."""
+    return prior.sample(prompt, n=1, generator=generator)[0].detach().clone()
+
+
+LATENT_INITS = {
+    "mean": mean_latent_init,
+    "gaussian": gaussian_latent_init,
+    "sample": sampled_latent_init,
+}
+"""Latent initialisations by name (``MapperConfig.init_latent``)."""

@@ -1,0 +1,351 @@
+"""Per-object mapping: one object, a few RGB-D views with known cameras -> 9-DoF pose + shape.
+
+The GOM refinement (paper Sec. 3.3): starting from an ICP pose and the prompt's mean latent,
+alternate observation steps (Adam on the latent and the pose, through differentiable volume
+rendering and a point-to-surface term) with diffusion-prior steps on the latent. Baselines and
+ablations are modes of the same loop (``gom_graph.mapping.modes``). See docs/mapping.md.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field, replace
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch.func import functional_call
+
+from gom_graph.errors import InputError
+from gom_graph.geometry import so3_exp_t, so3_log, world_to_object_rays_t
+from gom_graph.mapping import losses
+from gom_graph.mapping.initialisation import (LATENT_INITS, PoseInitConfig, initialise_pose,
+                                              latent_surface_points, typical_aspect)
+from gom_graph.mapping.modes import Mode, get_mode
+from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
+                                            ObservationConfig, prepare_observations, sample_rays)
+from gom_graph.mapping.result import MappedObject
+from gom_graph.prior.base import Condition, ShapePrior
+from gom_graph.shape.renderer import RenderConfig, RenderOutput, render_rays
+from gom_graph.types import ObjectPose
+from gom_graph.viz.sink import NullSink, Sink
+
+log = logging.getLogger(__name__)
+
+Observations = Sequence[ObjectObservation] | ObservationBatch
+
+
+@dataclass
+class MapperConfig:
+    """Settings of the per-object mapper (defaults: see docs/mapping.md)."""
+
+    iterations: int = 200
+    """Observation iterations J of a refinement (the paper's 200)."""
+    lr: float = 0.05
+    """Adam step size of the normalised latent (unit variance per value)."""
+    translation_lr: float = 0.005
+    """Adam step size of the translation, metres."""
+    rotation_lr: float = 0.01
+    """Adam step size of the rotation vector, radians."""
+    scale_lr: float = 0.01
+    """Adam step size of the log half-extents."""
+    upright: bool = True
+    """Optimise yaw only (z-up world, upright objects): roll and pitch stay as initialised."""
+    prior_every: int = 2
+    """A prior step after every ``prior_every``-th observation step."""
+    prior_lr: float = 0.1
+    """Prior step size lambda in ``z <- z - lambda * Delta``."""
+    prior_t_range: tuple[int, int] = (200, 800)
+    """Diffusion steps t of the prior gradient are drawn from U[lo, hi)."""
+    prior_k: int = 1
+    """Noise draws averaged per prior step."""
+    rays_per_iteration: int = 256
+    """Rays per observation step, in total over all views (so the cost does not grow with
+    the number of views)."""
+    mask_fraction: float = 0.75
+    """Share of the rays drawn from mask pixels; the rest come from the free-space band."""
+    points_per_iteration: int = 256
+    """Observed surface points per observation step for the point-to-surface term."""
+    band_pixels: int = 4
+    """Width (pixels) of the band around each mask whose rays should miss the object."""
+    render: RenderConfig = field(default_factory=lambda: RenderConfig(n_samples=32))
+    """Volume rendering (samples per ray, opacity sharpness)."""
+    depth_weight: float = 1.0
+    """Weight of the depth term."""
+    colour_weight: float = 0.5
+    """Weight of the colour term."""
+    silhouette_weight: float = 1.0
+    """Weight of the silhouette term (opacity vs mask / band)."""
+    miss_weight: float = 1.0
+    """Weight of the term pulling mask rays that miss the surface onto it."""
+    points_weight: float = 1.0
+    """Weight of the point-to-surface term."""
+    depth_sigma: float = 0.02
+    """Expected depth error (metres): depth residuals are divided by it."""
+    colour_sigma: float = 0.1
+    """Expected colour error (0..1): colour residuals are divided by it."""
+    point_sigma: float = 0.01
+    """Expected point-to-surface distance (metres)."""
+    huber_delta: float = 1.0
+    """Huber threshold, in sigmas, of the depth, colour and point terms."""
+    n_yaw_hypotheses: int = 4
+    """Yaw hypotheses of the ICP initialisation."""
+    init_latent: str = "mean"
+    """Starting latent: "mean" (the prompt's mean latent) or "gaussian" (z ~ N(0, I))."""
+    seed: int = 0
+    """Seed of ray / point / noise sampling: a refinement is deterministic."""
+    mesh_resolution: int = 64
+    """Marching-cubes resolution of the output mesh."""
+    icp: PoseInitConfig = field(default_factory=PoseInitConfig)
+    """The ICP initialisation (``n_yaw_hypotheses`` above overrides its own)."""
+    observations: ObservationConfig = field(default_factory=ObservationConfig)
+    """Ray / point pools (``band_pixels`` above overrides its own)."""
+
+    def __post_init__(self) -> None:
+        if self.init_latent not in LATENT_INITS:
+            raise InputError(f"init_latent must be one of {sorted(LATENT_INITS)}, "
+                             f"got '{self.init_latent}'")
+        lo, hi = self.prior_t_range
+        if not 0 <= lo < hi:
+            raise InputError(f"prior_t_range must satisfy 0 <= lo < hi, got {self.prior_t_range}")
+        if self.rays_per_iteration < 1 or self.iterations < 0:
+            raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
+
+
+@dataclass
+class ObjectState:
+    """What the mapper optimises: the normalised latent and the parameters of T_world_obj."""
+
+    z: torch.Tensor
+    """(D,) normalised latent."""
+    t: torch.Tensor
+    """(3,) translation, metres."""
+    rotvec: torch.Tensor
+    """(3,) rotation vector of R_world_obj."""
+    log_scale: torch.Tensor
+    """(3,) log half-extents."""
+
+    @staticmethod
+    def from_pose(pose: ObjectPose, z: torch.Tensor) -> "ObjectState":
+        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32).clone()  # noqa: E731
+        return ObjectState(z.detach().to(torch.float32).clone(), f32(pose.t_world_obj),
+                           f32(so3_log(pose.R_world_obj)), f32(np.log(pose.scale)))
+
+    def pose(self) -> ObjectPose:
+        with torch.no_grad():
+            R = so3_exp_t(self.rotvec.to(torch.float64)).numpy()
+            return ObjectPose(R, self.t.detach().double().numpy(),
+                              np.exp(self.log_scale.detach().double().numpy()))
+
+    def detached(self) -> "ObjectState":
+        return ObjectState(*(v.detach().clone() for v in
+                             (self.z, self.t, self.rotvec, self.log_scale)))
+
+    def is_finite(self) -> bool:
+        return all(bool(torch.isfinite(v).all()) for v in
+                   (self.z, self.t, self.rotvec, self.log_scale))
+
+
+class ObjectMapper:
+    """Maps one object at a time; holds no per-object state between calls."""
+
+    def __init__(self, prior: ShapePrior, config: MapperConfig = MapperConfig(),
+                 sink: Sink = NullSink()) -> None:
+        self.prior = prior
+        self.config = config
+        self.sink = sink
+        self._icp_config = replace(config.icp, n_yaw_hypotheses=config.n_yaw_hypotheses)
+        self._obs_config = replace(config.observations, band_pixels=config.band_pixels)
+        # The decoder is shared and frozen: call it on detached weights so no gradient is
+        # accumulated into it.
+        decoder = prior.decoder
+        self._decoder_weights = {**{k: v.detach() for k, v in decoder.named_parameters()},
+                                 **dict(decoder.named_buffers())}
+
+    # ------------------------------------------------------------------ public API
+    def prepare(self, observations: Observations) -> ObservationBatch:
+        """Ray / point pools of the observations (pass the result to ``refine`` repeatedly to
+        skip the preparation)."""
+        if isinstance(observations, ObservationBatch):
+            return observations
+        return prepare_observations(observations, self._obs_config)
+
+    def initialise(self, observations: Observations, prompt: str,
+                   latent_init: str | None = None, template: str = "mean") -> ObjectState:
+        """ICP pose against a template shape, and the starting latent.
+
+        ``latent_init`` defaults to ``config.init_latent``; ``template`` is "mean" (align the
+        prompt's mean shape, the default) or "initial" (align the starting latent's shape)."""
+        batch = self.prepare(observations)
+        z0 = self._initial_latent(prompt, latent_init or self.config.init_latent)
+        template_z = z0 if template == "initial" else self.prior.mean_latent(prompt)
+        pose = self.initial_pose(batch, prompt, template_z)
+        return ObjectState.from_pose(pose, z0)
+
+    def initial_pose(self, observations: Observations, prompt: str,
+                     template_z: torch.Tensor) -> ObjectPose:
+        """The best ICP pose of the shape of ``template_z`` (normalised latent)."""
+        batch = self.prepare(observations)
+        latent = self.prior.denormalise(template_z.to(torch.float32))
+        points_obj, normals_obj = latent_surface_points(
+            self.prior.decoder, latent, self._icp_config.template_points,
+            self._icp_config.template_resolution, seed=self.config.seed)
+        aspect = typical_aspect(self.prior, prompt, self._icp_config)
+        pose, hypotheses = initialise_pose(batch, points_obj, normals_obj, aspect, self._icp_config)
+        best = hypotheses[0]
+        log.debug("ICP init: yaw %.2f fitness %.2f rmse %.3f violation %.2f (of %d)",
+                  best.yaw, best.fitness, best.rmse, best.violation, len(hypotheses))
+        return pose
+
+    def refine(self, state: ObjectState, observations: Observations, prompt: str,
+               iterations: int | None = None, optimise_pose: bool = True, mode: str = "joint",
+               object_id: int = 0, start_iteration: int = 0) -> tuple[ObjectState, list[float]]:
+        """Run a mode's schedule from ``state``; returns the new state and the total
+        observation loss of each observation step (before the step).
+
+        ``optimise_pose=False`` keeps the pose fixed (between factor-graph solves)."""
+        mode_spec = get_mode(mode)
+        batch = self.prepare(observations)
+        iterations = self.config.iterations if iterations is None else int(iterations)
+        cond = self.prior.encode_prompt(prompt)
+        generator = torch.Generator().manual_seed(self.config.seed + start_iteration)
+        state = state.detached()
+        optimiser = self._optimiser(state, mode_spec, optimise_pose)
+        points = torch.as_tensor(batch.points_world, dtype=torch.float32)
+        history: list[float] = []
+        for i, step in enumerate(mode_spec.schedule.plan(iterations, self.config.prior_every)):
+            iteration = start_iteration + i
+            if step.observe and optimiser is not None:
+                history.append(self._observation_step(state, batch, points, optimiser,
+                                                      generator, object_id, iteration))
+            if step.prior and mode_spec.prior_step is not None:
+                self._prior_step(state, mode_spec, cond, generator, object_id, iteration)
+        return state.detached(), history
+
+    def map_object(self, observations: Observations, prompt: str, mode: str = "joint",
+                   object_id: int = 0, category: str | None = None,
+                   init_pose: ObjectPose | None = None) -> MappedObject:
+        """Initialise (unless ``init_pose`` is given), refine with the mode's schedule and
+        extract the world-frame mesh."""
+        mode_spec = get_mode(mode)
+        batch = self.prepare(observations)
+        latent_init = mode_spec.latent_init or self.config.init_latent
+        if init_pose is None:
+            state = self.initialise(batch, prompt, latent_init, mode_spec.icp_template)
+        else:
+            state = ObjectState.from_pose(init_pose, self._initial_latent(prompt, latent_init))
+        state, history = self.refine(state, batch, prompt, self.config.iterations, True, mode,
+                                     object_id=object_id)
+        if not state.is_finite():
+            raise InputError(f"object {object_id}: refinement diverged (non-finite state)")
+        cond = self.prior.encode_prompt(prompt)
+        latent = self.prior.denormalise(state.z).detach()
+        pose = state.pose()
+        mapped = MappedObject(
+            object_id=object_id, category=category or cond.category or "object", prompt=prompt,
+            pose=pose, latent=latent, mesh_world=self._world_mesh(latent, pose),
+            loss_history=history, observed_frames=list(batch.frame_indices))
+        self.sink.log_object(mapped)
+        return mapped
+
+    # ------------------------------------------------------------------ steps
+    def field(self, z: torch.Tensor):
+        """The neural field of normalised latent ``z``: canonical points -> (sdf, rgb)."""
+        latent = self.prior.denormalise(z)
+        decoder, weights = self.prior.decoder, self._decoder_weights
+        return lambda points: functional_call(decoder, weights, (latent, points))
+
+    def observation_losses(self, state: ObjectState, batch: ObservationBatch,
+                           points_world: torch.Tensor,
+                           generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """Unweighted loss terms of one random batch of rays and points."""
+        cfg = self.config
+        idx = sample_rays(batch, cfg.rays_per_iteration, cfg.mask_fraction, generator)
+        targets = losses.RayTargets(batch.depth[idx], batch.depth_valid[idx], batch.colour[idx],
+                                    batch.in_mask[idx], batch.silhouette_valid[idx])
+        R = so3_exp_t(state.rotvec)
+        scale = torch.exp(state.log_scale)
+        rays_o, rays_d = world_to_object_rays_t(batch.rays_o[idx], batch.rays_d[idx], R,
+                                                state.t, scale)
+        field = self.field(state.z)
+        render: RenderOutput = render_rays(field, rays_o, rays_d, cfg.render)
+        pick = torch.randint(len(points_world), (cfg.points_per_iteration,), generator=generator)
+        points_obj = ((points_world[pick] - state.t) @ R) / scale
+        sdf_points, _ = field(points_obj)
+        metric = torch.exp(state.log_scale.mean()).detach()
+        return {
+            "depth": losses.depth_loss(render, targets, cfg.depth_sigma, cfg.huber_delta),
+            "colour": losses.colour_loss(render, targets, cfg.colour_sigma, cfg.huber_delta),
+            "silhouette": losses.silhouette_loss(render, targets),
+            "miss": losses.miss_loss(render, targets, cfg.render.sharpness),
+            "points": losses.point_loss(sdf_points, metric, cfg.point_sigma, cfg.huber_delta),
+        }
+
+    def total_loss(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        cfg = self.config
+        weights = {"depth": cfg.depth_weight, "colour": cfg.colour_weight,
+                   "silhouette": cfg.silhouette_weight, "miss": cfg.miss_weight,
+                   "points": cfg.points_weight}
+        return sum(weights[name] * value for name, value in terms.items())
+
+    def _optimiser(self, state: ObjectState, mode: Mode,
+                   optimise_pose: bool) -> torch.optim.Optimizer | None:
+        cfg = self.config
+        groups = []
+        if mode.shape_from_observations:
+            groups.append({"params": [state.z], "lr": cfg.lr})
+        if optimise_pose:
+            groups += [{"params": [state.t], "lr": cfg.translation_lr},
+                       {"params": [state.rotvec], "lr": cfg.rotation_lr},
+                       {"params": [state.log_scale], "lr": cfg.scale_lr}]
+        if not groups:
+            return None
+        for group in groups:
+            group["params"][0].requires_grad_(True)
+        return torch.optim.Adam(groups)
+
+    def _observation_step(self, state: ObjectState, batch: ObservationBatch,
+                          points_world: torch.Tensor, optimiser: torch.optim.Optimizer,
+                          generator: torch.Generator, object_id: int, iteration: int) -> float:
+        terms = self.observation_losses(state, batch, points_world, generator)
+        total = self.total_loss(terms)
+        optimiser.zero_grad(set_to_none=True)
+        total.backward()
+        if self.config.upright and state.rotvec.grad is not None:
+            state.rotvec.grad[:2] = 0.0
+        optimiser.step()
+        prefix = f"objects/{object_id}/loss"
+        for name, value in terms.items():
+            self.sink.log_scalar(f"{prefix}/{name}", float(value.detach()), iteration)
+        self.sink.log_scalar(f"{prefix}/total", float(total.detach()), iteration)
+        return float(total.detach())
+
+    def _prior_step(self, state: ObjectState, mode: Mode, cond: Condition,
+                    generator: torch.Generator, object_id: int, iteration: int) -> None:
+        cfg = self.config
+        delta = mode.prior_step.delta(self.prior, state.z.detach(), cond, cfg.prior_k,
+                                      cfg.prior_t_range, generator)
+        with torch.no_grad():
+            state.z -= cfg.prior_lr * delta.to(state.z.dtype)
+        self.sink.log_scalar(f"objects/{object_id}/prior/delta_norm", float(delta.norm()),
+                             iteration)
+
+    # ------------------------------------------------------------------ helpers
+    def _initial_latent(self, prompt: str, how: str) -> torch.Tensor:
+        if how not in LATENT_INITS:
+            raise InputError(f"unknown latent initialisation '{how}'; known: {sorted(LATENT_INITS)}")
+        generator = torch.Generator().manual_seed(self.config.seed)
+        z = LATENT_INITS[how](self.prior, prompt, generator)
+        if z.shape != (self.prior.latent_spec.size,):
+            raise InputError(f"latent initialisation '{how}' gave shape {tuple(z.shape)}, "
+                             f"expected ({self.prior.latent_spec.size},)")
+        return z
+
+    def _world_mesh(self, latent: torch.Tensor, pose: ObjectPose):
+        try:
+            from gom_graph.shape.mesh import extract_mesh, mesh_to_world
+        except ImportError:
+            log.warning("gom_graph.shape.mesh is unavailable; the object gets no mesh")
+            return None
+        mesh = extract_mesh(self.prior.decoder, latent, self.config.mesh_resolution)
+        return None if mesh is None else mesh_to_world(mesh, pose)

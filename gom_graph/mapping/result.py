@@ -1,0 +1,43 @@
+"""What mapping produces: objects with 9-DoF poses and shapes, and the camera trajectory."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from gom_graph.types import ObjectPose
+
+
+@dataclass
+class MappedObject:
+    """One mapped object."""
+
+    object_id: int
+    category: str
+    """Category label from the detections ("object" when unknown)."""
+    prompt: str
+    """Text prompt the shape prior was conditioned on."""
+    pose: ObjectPose
+    latent: torch.Tensor
+    """Raw shape latent (C, R, R, R) of the shared decoder."""
+    mesh_world: object | None = None
+    """trimesh.Trimesh in world coordinates with vertex colours (None if extraction failed)."""
+    loss_history: list[float] = field(default_factory=list)
+    observed_frames: list[int] = field(default_factory=list)
+    """Indices of the frames (keyframes) that observe the object."""
+    pose_covariance: np.ndarray | None = None
+    """9 x 9 marginal covariance [rot, trans, log-scale] when a graph solve provided it."""
+
+
+@dataclass
+class MapResult:
+    """A whole map."""
+
+    objects: list[MappedObject]
+    T_world_cam: dict[int, np.ndarray]
+    """Estimated camera-to-world pose of each keyframe, by frame index."""
+    timestamps: dict[int, float] = field(default_factory=dict)
+    stats: dict[str, float] = field(default_factory=dict)
+    """Timings and losses worth reporting (seconds, graph error, ...)."""

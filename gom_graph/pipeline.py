@@ -1,0 +1,418 @@
+"""End-to-end glue: sequence -> odometry -> object mapping -> outputs and metrics.
+
+Each stage is a plain function; ``Components`` bundles them so that tests (and other front
+ends) can swap any stage for a fake. Nothing here knows which algorithm runs: loaders, pose
+sources and priors come from ``gom_graph.registry`` by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, TypeVar
+
+import numpy as np
+
+from gom_graph.config import GomConfig, config_to_yaml
+from gom_graph.errors import GomGraphError, InputError
+from gom_graph.io import outputs
+from gom_graph.io.atomic import atomic_output_dir
+from gom_graph.mapping.result import MappedObject, MapResult
+from gom_graph.registry import DATASETS, POSE_SOURCES, PRIORS
+from gom_graph.types import GroundTruthObject, RGBDFrame
+from gom_graph.viz.sink import NullSink, Sink
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+PLUGIN_MODULES = (
+    "gom_graph.data.synthetic", "gom_graph.data.tum", "gom_graph.data.scannet",
+    "gom_graph.graph.frontend", "gom_graph.prior.bundled", "gom_graph.prior.shap_e",
+)
+"""Modules whose import registers datasets, pose sources and priors."""
+
+
+def load_plugins() -> None:
+    """Import the plug-in modules so the registries are filled (``gom_graph.plugins`` if present)."""
+    try:
+        importlib.import_module("gom_graph.plugins")
+        return
+    except ModuleNotFoundError as err:
+        if err.name != "gom_graph.plugins":
+            raise
+    for module in PLUGIN_MODULES:
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as err:
+            if err.name != module:
+                raise
+            log.debug("plug-in module %s is not available", module)
+
+
+# ----------------------------------------------------------------------------- progress
+def track(items: Iterable[T], description: str, total: int | None = None,
+          enabled: bool = True) -> Iterator[T]:
+    """A rich progress bar over ``items`` (transient; silent when ``enabled`` is False)."""
+    if not enabled:
+        yield from items
+        return
+    from rich.progress import track as rich_track
+
+    yield from rich_track(items, description=description, total=total, transient=True)
+
+
+# ----------------------------------------------------------------------------- loading
+@dataclass
+class LoadedSequence:
+    """Frames read into memory, with whatever ground truth the sequence has."""
+
+    name: str
+    frames: list[RGBDFrame]
+    ground_truth: list[GroundTruthObject] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    """Human-readable reasons for every frame or object dropped on the way."""
+
+    @property
+    def T_world_cam_true(self) -> dict[int, np.ndarray]:
+        return {f.index: f.T_world_cam for f in self.frames if f.T_world_cam is not None}
+
+
+def open_sequence(path: Path, config: GomConfig) -> Any:
+    """The dataset object of ``path`` from the loader named ``config.dataset.format``."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"sequence {path} does not exist")
+    factory = DATASETS.get(config.dataset.format)
+    try:
+        return factory(path, **config.dataset.options)
+    except TypeError as err:
+        raise InputError(f"bad dataset.options for '{config.dataset.format}': {err}") from None
+
+
+def _ground_truth_of(dataset: Any) -> list[GroundTruthObject]:
+    objects = getattr(dataset, "ground_truth_objects", None)
+    if callable(objects):
+        objects = objects()
+    return list(objects or [])
+
+
+def read_frames(dataset: Any, config: GomConfig, show_progress: bool = True
+                ) -> tuple[list[RGBDFrame], list[str]]:
+    """The selected frames; unreadable ones are skipped (logged) up to a limit."""
+    indices = list(range(0, len(dataset), config.dataset.stride))[:config.dataset.max_frames]
+    frames, skipped = [], []
+    for i in track(indices, "reading frames", total=len(indices), enabled=show_progress):
+        try:
+            frames.append(dataset[i])
+        except InputError as err:
+            log.warning("skipping frame %d: %s", i, err)
+            skipped.append(f"frame {i}: {err}")
+    bad_fraction = len(skipped) / max(len(indices), 1)
+    if not frames or bad_fraction > config.input.max_bad_frame_fraction:
+        first = skipped[0] if skipped else "the sequence has no frames"
+        raise InputError(f"{len(skipped)} of {len(indices)} frames are unreadable; first: {first}")
+    return frames, skipped
+
+
+def sequence_from_dataset(dataset: Any, name: str, config: GomConfig,
+                          show_progress: bool = True) -> LoadedSequence:
+    """Read and sanity-filter the frames of an opened dataset."""
+    frames, skipped = read_frames(dataset, config, show_progress)
+    frames, dropped = filter_frames(frames, config)
+    return LoadedSequence(name, frames, _ground_truth_of(dataset), skipped + dropped)
+
+
+def load_sequence(path: Path, config: GomConfig, show_progress: bool = True) -> LoadedSequence:
+    """Open ``path`` with the configured loader, read and sanity-filter its frames."""
+    return sequence_from_dataset(open_sequence(path, config), Path(path).name, config, show_progress)
+
+
+# ----------------------------------------------------------------------------- input filters
+def _drop_small_masks(frame: RGBDFrame, min_pixels: int) -> list[str]:
+    if frame.instance_mask is None:
+        return []
+    ids, counts = np.unique(frame.instance_mask, return_counts=True)
+    dropped = []
+    for instance, count in zip(ids, counts):
+        if instance != 0 and count < min_pixels:
+            frame.instance_mask[frame.instance_mask == instance] = 0
+            dropped.append(f"frame {frame.index}: mask of object {instance} has {count} pixels "
+                           f"(< input.min_mask_pixels = {min_pixels}); dropped")
+    present = set(np.unique(frame.instance_mask).tolist())
+    frame.instance_labels = {k: v for k, v in frame.instance_labels.items() if k in present}
+    return dropped
+
+
+def _clean_depth(frame: RGBDFrame) -> None:
+    """Infinite or negative depth becomes NaN (= missing)."""
+    bad = ~np.isfinite(frame.depth) | (frame.depth < 0)
+    if bad.any():
+        frame.depth = np.where(bad, np.float32(np.nan), frame.depth).astype(np.float32)
+
+
+def _views_per_object(frames: list[RGBDFrame]) -> dict[int, int]:
+    views: dict[int, int] = {}
+    for frame in frames:
+        for instance in frame.instance_labels:
+            views[instance] = views.get(instance, 0) + 1
+    return views
+
+
+def _drop_objects(frames: list[RGBDFrame], object_ids: set[int]) -> None:
+    for frame in frames:
+        if frame.instance_mask is not None and object_ids & set(frame.instance_labels):
+            frame.instance_mask[np.isin(frame.instance_mask, list(object_ids))] = 0
+        frame.instance_labels = {k: v for k, v in frame.instance_labels.items() if k not in object_ids}
+
+
+def filter_frames(frames: list[RGBDFrame], config: GomConfig) -> tuple[list[RGBDFrame], list[str]]:
+    """Drop frames without enough depth, tiny masks and objects seen too rarely (all logged)."""
+    kept, dropped = [], []
+    for frame in frames:
+        _clean_depth(frame)
+        valid = float(frame.valid_depth.mean())
+        if valid < config.input.min_valid_depth_fraction:
+            dropped.append(f"frame {frame.index}: only {valid:.1%} of the depth is valid; skipped")
+            continue
+        dropped += _drop_small_masks(frame, config.input.min_mask_pixels)
+        kept.append(frame)
+    if not kept:
+        raise InputError("no frame has usable depth (all depth missing, NaN or non-positive)")
+    rare = {k for k, n in _views_per_object(kept).items() if n < config.input.min_views}
+    _drop_objects(kept, rare)
+    dropped += [f"object {k}: seen in fewer than input.min_views = {config.input.min_views} "
+                f"frames; skipped" for k in sorted(rare)]
+    for message in dropped:
+        log.info(message)
+    if dropped:
+        log.warning("input filters dropped %d item(s) (frames, masks, objects); -v lists them",
+                    len(dropped))
+    return kept, dropped
+
+
+# ----------------------------------------------------------------------------- odometry, prior
+@dataclass
+class Odometry:
+    """Initial camera poses for mapping."""
+
+    T_world_cam: list[np.ndarray]
+    """One 4 x 4 camera-to-world pose per frame, in frame order."""
+    noise: Any = None
+    """Per-step odometry uncertainty as the pose source reports it (None = backend default)."""
+
+
+def estimate_odometry(frames: list[RGBDFrame], config: GomConfig) -> Odometry:
+    """Run the pose source named ``config.odometry.source`` over the frames."""
+    source = POSE_SOURCES.create(config.odometry.source, **config.odometry.options)
+    estimate = source(frames) if callable(source) else source.estimate(frames)
+    if isinstance(estimate, tuple):
+        poses, noise = estimate
+    else:
+        poses, noise = getattr(estimate, "T_world_cam", estimate), getattr(estimate, "noise", None)
+    poses = list(poses)
+    if len(poses) != len(frames):
+        raise InputError(f"pose source '{config.odometry.source}' gave {len(poses)} poses for "
+                         f"{len(frames)} frames")
+    return Odometry(poses, noise)
+
+
+def load_prior(config: GomConfig) -> Any:
+    """The shape prior named ``config.prior.name`` (PriorUnavailableError without weights)."""
+    return PRIORS.create(config.prior.name, **config.prior.options)
+
+
+def check_prompts(frames: list[RGBDFrame], prior: Any, config: GomConfig) -> list[str]:
+    """Log every category whose prompt the prior does not know (it maps them unconditionally)."""
+    categories = sorted({c for f in frames for c in f.instance_labels.values()})
+    notes = []
+    for category in categories:
+        prompt = config.prior.prompts.get(category, category)
+        condition = prior.encode_prompt(prompt)
+        if getattr(condition, "category", prompt) is None:
+            notes.append(f"prompt '{prompt}' matches no category of prior '{config.prior.name}'; "
+                         "its objects are mapped with the unconditional prior")
+            log.warning(notes[-1])
+    return notes
+
+
+def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config, sink):
+    from gom_graph.graph.backend import map_sequence
+
+    return map_sequence(frames, odometry_poses, odometry_noise, prior, config, sink)
+
+
+# ----------------------------------------------------------------------------- evaluation
+def evaluate(result: MapResult, sequence: LoadedSequence, config: GomConfig
+             ) -> tuple[dict[int, dict[str, float]], dict[str, float]]:
+    """Per-object and whole-map metrics against the ground truth the sequence has."""
+    from gom_graph import metrics
+
+    ev = config.evaluation
+    truth = {gt.object_id: gt for gt in sequence.ground_truth}
+    per_object: dict[int, dict[str, float]] = {}
+    for obj in result.objects:
+        gt = truth.get(obj.object_id)
+        if gt is None:
+            continue
+        row = {"iou_aabb": metrics.box_iou_aabb(obj.pose, gt.pose),
+               "iou_oriented": metrics.box_iou_oriented(obj.pose, gt.pose)}
+        if obj.mesh_world is not None and gt.mesh_world is not None:
+            row["chamfer"] = metrics.chamfer_distance(obj.mesh_world, gt.mesh_world, ev.num_samples)
+            row["fscore"] = metrics.fscore(obj.mesh_world, gt.mesh_world, ev.fscore_tau,
+                                           ev.num_samples).fscore
+        per_object[obj.object_id] = row
+    return per_object, _map_metrics(per_object, result, sequence)
+
+
+def _map_metrics(per_object: dict[int, dict[str, float]], result: MapResult,
+                 sequence: LoadedSequence) -> dict[str, float]:
+    from gom_graph import metrics
+
+    summary: dict[str, float] = {}
+    for key in ("chamfer", "fscore", "iou_aabb", "iou_oriented"):
+        values = [row[key] for row in per_object.values() if key in row]
+        if values:
+            summary[f"mean_{key}"] = float(np.mean(values))
+    truth = sequence.T_world_cam_true
+    common = sorted(set(truth) & set(result.T_world_cam))
+    if len(common) >= 3:
+        estimate = np.array([result.T_world_cam[i] for i in common])
+        reference = np.array([truth[i] for i in common])
+        summary["ate_rmse"] = float(metrics.ate(estimate, reference).rmse)
+    return summary
+
+
+# ----------------------------------------------------------------------------- outputs
+def crop_views(frames: list[RGBDFrame], obj: MappedObject, n: int, pad: float = 0.15
+               ) -> list[np.ndarray]:
+    """Up to ``n`` colour crops around the object's mask in the frames that observe it."""
+    crops = []
+    for frame in frames:
+        if len(crops) >= n or frame.instance_mask is None:
+            continue
+        vs, us = np.nonzero(frame.instance_mask == obj.object_id)
+        if len(us) == 0:
+            continue
+        h, w = frame.instance_mask.shape
+        du, dv = pad * (us.max() - us.min() + 1), pad * (vs.max() - vs.min() + 1)
+        u0, u1 = int(max(us.min() - du, 0)), int(min(us.max() + du + 1, w))
+        v0, v1 = int(max(vs.min() - dv, 0)), int(min(vs.max() + dv + 1, h))
+        crops.append(frame.colour[v0:v1, u0:u1].copy())
+    return crops
+
+
+def build_extras(result: MapResult, sequence: LoadedSequence, config: GomConfig,
+                 metrics_per_object: dict, metrics_map: dict, recording: str | None
+                 ) -> outputs.OutputExtras:
+    truth = {gt.object_id: gt for gt in sequence.ground_truth}
+    gt_meshes = ({o.object_id: truth[o.object_id].mesh_world for o in result.objects
+                  if o.object_id in truth and truth[o.object_id].mesh_world is not None}
+                 if config.output.ground_truth_meshes else {})
+    views = {o.object_id: crop_views(sequence.frames, o, config.output.view_crops)
+             for o in result.objects} if config.output.view_crops > 0 else {}
+    return outputs.OutputExtras(metrics_per_object, metrics_map, views, gt_meshes,
+                                config_to_yaml(config), recording)
+
+
+# ----------------------------------------------------------------------------- the run
+@dataclass
+class Components:
+    """The stages of a run; swap any for a fake in tests."""
+
+    load_sequence: Callable[..., LoadedSequence] = load_sequence
+    estimate_odometry: Callable[[list[RGBDFrame], GomConfig], Odometry] = estimate_odometry
+    load_prior: Callable[[GomConfig], Any] = load_prior
+    map_sequence: Callable[..., MapResult] = default_map_sequence
+    make_sink: Callable[[Path], Sink] | None = None
+    """Sink factory given the recording path; None = RerunSink (or NullSink when off)."""
+
+
+def default_components() -> Components:
+    """The real stages (tests replace this function to run the CLI on fakes)."""
+    return Components()
+
+
+@dataclass
+class RunSummary:
+    """What a run did, for the summary table."""
+
+    output_dir: Path
+    sequence: str
+    num_frames: int
+    result: MapResult
+    object_metrics: dict[int, dict[str, float]]
+    map_metrics: dict[str, float]
+    skipped: list[str]
+    seconds: float
+
+
+def _make_sink(staging: Path, config: GomConfig, components: Components) -> tuple[Sink, str | None]:
+    if not config.output.recording:
+        return NullSink(), None
+    path = staging / outputs.RECORDING
+    if components.make_sink is not None:
+        return components.make_sink(path), outputs.RECORDING
+    from gom_graph.viz.rerun_sink import RerunSink
+
+    return RerunSink(path), outputs.RECORDING
+
+
+def _with_poses(frames: list[RGBDFrame], poses: list[np.ndarray]) -> list[RGBDFrame]:
+    """Copies of the frames carrying the odometry poses (ground truth never leaks into mapping)."""
+    return [dataclasses.replace(f, T_world_cam=T) for f, T in zip(frames, poses)]
+
+
+def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Components
+         ) -> MapResult:
+    log.info("odometry: %s over %d frames", config.odometry.source, len(sequence.frames))
+    odometry = components.estimate_odometry(sequence.frames, config)
+    prior = components.load_prior(config)
+    sequence.skipped += check_prompts(sequence.frames, prior, config)
+    frames = _with_poses(sequence.frames, odometry.T_world_cam)
+    log.info("mapping %d frames", len(frames))
+    result = components.map_sequence(frames, odometry.T_world_cam, odometry.noise, prior, config, sink)
+    for obj in result.objects:
+        sink.log_object(obj)
+    if result.T_world_cam:
+        sink.log_trajectory(np.array([result.T_world_cam[i][:3, 3] for i in sorted(result.T_world_cam)]))
+    return result
+
+
+def map_into(staging: Path, sequence_path: Path, config: GomConfig,
+             components: Components | None = None, show_progress: bool = True) -> RunSummary:
+    """Map ``sequence_path`` and write every output into the (staging) folder ``staging``."""
+    components = components or default_components()
+    load_plugins()
+    start = time.perf_counter()
+    np.random.seed(config.seed)
+    sequence = components.load_sequence(sequence_path, config, show_progress)
+    sink, recording = _make_sink(staging, config, components)
+    try:
+        result = _map(sequence, config, sink, components)
+    finally:
+        sink.close()
+    per_object, per_map = (evaluate(result, sequence, config)
+                           if config.evaluation.enabled else ({}, {}))
+    extras = build_extras(result, sequence, config, per_object, per_map, recording)
+    outputs.write_outputs(staging, result, extras)
+    return RunSummary(staging, sequence.name, len(sequence.frames), result, per_object, per_map,
+                      sequence.skipped, time.perf_counter() - start)
+
+
+def run_map(sequence_path: Path, output_dir: Path, config: GomConfig, overwrite: bool = False,
+            components: Components | None = None, show_progress: bool = True) -> RunSummary:
+    """Map a sequence into ``output_dir`` atomically (nothing is left behind on failure)."""
+    final = Path(output_dir)
+    with atomic_output_dir(final, overwrite) as staging:
+        summary = map_into(staging, sequence_path, config, components, show_progress)
+    summary.output_dir = final
+    return summary
+
+
+__all__ = ["Components", "GomGraphError", "LoadedSequence", "Odometry", "RunSummary",
+           "default_components", "filter_frames", "load_plugins", "load_sequence", "map_into",
+           "run_map", "sequence_from_dataset"]

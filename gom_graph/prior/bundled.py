@@ -1,0 +1,291 @@
+"""The bundled shape prior: a small DDPM over normalised shape latents, trained on CPU.
+
+- Latents: the decoder's feature grids, flattened to ``D = latent_spec.size`` values and
+  normalised per dimension with the training set's mean and std (the std floored at a fraction of
+  its median, so nearly constant cells, e.g. empty corners, do not blow up).
+- Network (``Denoiser``): a residual MLP on the flat latent. Time enters as a sinusoidal
+  embedding through a small MLP; the condition as the 384-d sentence embedding of the category
+  prompt through a linear layer, with a learned null embedding for the unconditional case.
+  The output is ``eps_hat = sigma_t z_t + MLP(z_t, t, c)``: ``sigma_t z_t`` is the exact
+  noise prediction for standardised Gaussian data, so the network only learns the correction and
+  can pass the input through (a bottleneck without this skip could not).
+- Diffusion: eps prediction, cosine schedule with T = 1000.
+- Guidance: classifier-free, ``eps = eps_u + w (eps_c - eps_u)`` (``w = 1``: no guidance); the
+  network is trained with the condition dropped 15% of the time.
+- Weights: EMA of the training weights, stored in float16.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from gom_graph.errors import InputError, PriorUnavailableError
+from gom_graph.prior.base import Condition, NoiseSchedule, ShapePrior
+from gom_graph.prior.schedule import CosineSchedule
+from gom_graph.prior.text import EMBEDDING_DIM, PromptEncoder, TextEncoderFn
+from gom_graph.registry import PRIORS
+from gom_graph.shape.field import LatentSpec, ShapeDecoder, load_decoder, save_decoder
+
+log = logging.getLogger(__name__)
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+PRIOR_FILE = "prior.pt"
+DECODER_FILE = "decoder.pt"
+FORMAT = "gom-graph-bundled-prior"
+FORMAT_VERSION = 1
+TRAIN_COMMAND = "gom-graph train-prior"
+"""The command that (re)creates the bundled weights."""
+
+
+@dataclass(frozen=True)
+class DenoiserConfig:
+    """Architecture of the noise-prediction network."""
+
+    width: int = 512
+    """Hidden width of the residual MLP."""
+    n_blocks: int = 4
+    """Residual blocks."""
+    time_dim: int = 128
+    """Size of the sinusoidal timestep features."""
+    cond_dim: int = EMBEDDING_DIM
+    """Size of the condition (sentence) embedding."""
+    num_train_steps: int = 1000
+    """Timesteps of the diffusion (scales the sinusoidal features)."""
+
+
+def timestep_features(t: torch.Tensor, dim: int, max_period: float = 10_000.0) -> torch.Tensor:
+    """Sinusoidal features (B, dim) of integer or real timesteps ``t`` (B,)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32) / half)
+    args = t.to(torch.float32)[:, None] * freqs[None]
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+class ResidualBlock(nn.Module):
+    """``h + W2 silu(W1 LN(h) + e)``: pre-norm residual block with an additive embedding."""
+
+    def __init__(self, width: int) -> None:
+        super().__init__()
+        self.norm = nn.LayerNorm(width)
+        self.fc1 = nn.Linear(width, width)
+        self.fc2 = nn.Linear(width, width)
+
+    def forward(self, h: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
+        return h + self.fc2(nn.functional.silu(self.fc1(self.norm(h)) + emb))
+
+
+class Denoiser(nn.Module):
+    """eps_hat(z_t, t, c) for flat normalised latents (B, D)."""
+
+    def __init__(self, dim: int, config: DenoiserConfig = DenoiserConfig()) -> None:
+        super().__init__()
+        self.dim = dim
+        self.config = config
+        w = config.width
+        self.time_mlp = nn.Sequential(nn.Linear(config.time_dim, w), nn.SiLU(), nn.Linear(w, w))
+        self.cond_proj = nn.Linear(config.cond_dim, w)
+        self.null_cond = nn.Parameter(torch.zeros(w))
+        self.proj_in = nn.Linear(dim, w)
+        self.blocks = nn.ModuleList(ResidualBlock(w) for _ in range(config.n_blocks))
+        self.norm_out = nn.LayerNorm(w)
+        self.proj_out = nn.Linear(w, dim)
+        nn.init.zeros_(self.proj_out.weight)
+        nn.init.zeros_(self.proj_out.bias)
+
+    def forward(self, z_t: torch.Tensor, t: torch.Tensor, sigma: torch.Tensor,
+                cond: torch.Tensor | None, use_cond: torch.Tensor | None = None) -> torch.Tensor:
+        """``z_t`` (B, D), ``t`` (B,), ``sigma`` (B,) the noise level of ``t``, ``cond`` (B, E)
+        or None; ``use_cond`` (B,) bool picks the null embedding where False."""
+        B = z_t.shape[0]
+        scaled_t = t.to(torch.float32) * (1000.0 / self.config.num_train_steps)
+        emb = self.time_mlp(timestep_features(scaled_t, self.config.time_dim))
+        null = self.null_cond.expand(B, -1)
+        if cond is None:
+            c = null
+        else:
+            c = self.cond_proj(cond)
+            if use_cond is not None:
+                c = torch.where(use_cond[:, None], c, null)
+        emb = emb + c
+        h = self.proj_in(z_t)
+        for block in self.blocks:
+            h = block(h, emb)
+        return sigma[:, None] * z_t + self.proj_out(self.norm_out(h))
+
+
+@dataclass
+class LatentNormaliser:
+    """Per-dimension affine normalisation of flat latents."""
+
+    mean: torch.Tensor
+    """(D,)"""
+    std: torch.Tensor
+    """(D,), already floored."""
+
+    @staticmethod
+    def fit(flat: torch.Tensor, floor_ratio: float = 0.1) -> "LatentNormaliser":
+        """Mean/std over the rows of ``flat`` (N, D); std floored at ``floor_ratio`` x median."""
+        mean = flat.mean(0)
+        std = flat.std(0) if len(flat) > 1 else torch.ones_like(mean)
+        floor = floor_ratio * std.median().clamp_min(1e-12)
+        return LatentNormaliser(mean.to(torch.float32), std.clamp_min(floor).to(torch.float32))
+
+
+class BundledPrior(ShapePrior):
+    """The CPU-trained category-conditioned prior shipped with gom-graph."""
+
+    def __init__(self, denoiser: Denoiser, decoder: ShapeDecoder, prompt_encoder: PromptEncoder,
+                 normaliser: LatentNormaliser, category_means: dict[str, torch.Tensor],
+                 schedule: NoiseSchedule | None = None, guidance_scale: float = 1.5,
+                 metadata: dict | None = None) -> None:
+        """``category_means``: normalised mean latent (D,) per category."""
+        self.latent_spec: LatentSpec = decoder.spec
+        if denoiser.dim != self.latent_spec.size:
+            raise InputError(f"denoiser works on {denoiser.dim} values but the decoder's latent "
+                             f"has {self.latent_spec.size}")
+        self.denoiser = denoiser.eval()
+        for p in self.denoiser.parameters():
+            p.requires_grad_(False)
+        self.decoder = decoder
+        self.prompt_encoder = prompt_encoder
+        self.normaliser = normaliser
+        self.category_means = {k: v.to(torch.float32) for k, v in category_means.items()}
+        self.schedule = schedule if schedule is not None else CosineSchedule(
+            denoiser.config.num_train_steps)
+        self.guidance_scale = float(guidance_scale)
+        self.metadata = dict(metadata or {})
+
+    @property
+    def categories(self) -> list[str]:
+        return list(self.prompt_encoder.categories)
+
+    # ------------------------------------------------------------------ ShapePrior
+    def encode_prompt(self, prompt: str) -> Condition:
+        return self.prompt_encoder.encode(prompt)
+
+    def predict_noise(self, z_t: torch.Tensor, cond: Condition, t: torch.Tensor) -> torch.Tensor:
+        z_t = z_t.to(torch.float32)
+        t = t.expand(z_t.shape[0]) if t.dim() == 0 or t.shape[0] == 1 else t
+        _, sigma = self.schedule.alpha_sigma(t)
+        if cond.embedding is None:
+            return self.denoiser(z_t, t, sigma, None)
+        emb = cond.embedding.to(torch.float32).reshape(1, -1).expand(z_t.shape[0], -1)
+        if self.guidance_scale == 1.0:
+            return self.denoiser(z_t, t, sigma, emb)
+        B = z_t.shape[0]
+        use = torch.cat([torch.zeros(B, dtype=torch.bool), torch.ones(B, dtype=torch.bool)])
+        both = self.denoiser(torch.cat([z_t, z_t]), torch.cat([t, t]), torch.cat([sigma, sigma]),
+                             torch.cat([emb, emb]), use)
+        eps_u, eps_c = both[:B], both[B:]
+        return eps_u + self.guidance_scale * (eps_c - eps_u)
+
+    def mean_latent(self, prompt: str) -> torch.Tensor:
+        cond = self.encode_prompt(prompt)
+        if cond.category is not None and cond.category in self.category_means:
+            return self.category_means[cond.category].clone()
+        return torch.stack(list(self.category_means.values())).mean(0)
+
+    def normalise(self, latent: torch.Tensor) -> torch.Tensor:
+        flat = latent.reshape(*latent.shape[:-4], -1)
+        return (flat - self.normaliser.mean) / self.normaliser.std
+
+    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
+        flat = z * self.normaliser.std + self.normaliser.mean
+        return flat.reshape(*z.shape[:-1], *self.latent_spec.shape)
+
+    # ------------------------------------------------------------------ persistence
+    def state(self) -> dict:
+        """Everything ``from_state`` needs, with the network weights in float16."""
+        return {
+            "format": FORMAT, "version": FORMAT_VERSION,
+            "denoiser_config": asdict(self.denoiser.config), "dim": self.denoiser.dim,
+            "state_dict": {k: v.detach().to(torch.float16).clone()
+                           for k, v in self.denoiser.state_dict().items()},
+            "latent_mean": self.normaliser.mean.clone(), "latent_std": self.normaliser.std.clone(),
+            "categories": self.categories,
+            "category_embeddings": self.prompt_encoder.category_embeddings.clone(),
+            "category_means": {k: v.clone() for k, v in self.category_means.items()},
+            "guidance_scale": self.guidance_scale,
+            "prompt_threshold": self.prompt_encoder.threshold,
+            "prompt_margin": self.prompt_encoder.margin,
+            "metadata": self.metadata,
+        }
+
+    @staticmethod
+    def from_state(state: dict, decoder: ShapeDecoder, encoder: TextEncoderFn | None = None
+                   ) -> "BundledPrior":
+        if state.get("format") != FORMAT:
+            raise InputError(f"not a bundled-prior weight file (format {state.get('format')!r})")
+        config = DenoiserConfig(**state["denoiser_config"])
+        denoiser = Denoiser(int(state["dim"]), config)
+        denoiser.load_state_dict({k: v.to(torch.float32) for k, v in state["state_dict"].items()})
+        prompts = PromptEncoder(state["categories"], state["category_embeddings"], encoder,
+                                threshold=float(state["prompt_threshold"]),
+                                margin=float(state["prompt_margin"]))
+        normaliser = LatentNormaliser(state["latent_mean"].to(torch.float32),
+                                      state["latent_std"].to(torch.float32))
+        return BundledPrior(denoiser, decoder, prompts, normaliser, state["category_means"],
+                            guidance_scale=float(state["guidance_scale"]),
+                            metadata=state.get("metadata", {}))
+
+    def save(self, path: Path) -> Path:
+        """Write the prior (not the decoder) atomically to ``path``."""
+        return save_state(self.state(), path)
+
+    @staticmethod
+    def load(path: Path | str | None = None, decoder_path: Path | str | None = None,
+             encoder: TextEncoderFn | None = None, guidance_scale: float | None = None
+             ) -> "BundledPrior":
+        """Load ``prior.pt`` (default: the shipped weights) and the decoder next to it."""
+        prior_path = Path(path) if path is not None else WEIGHTS_DIR / PRIOR_FILE
+        if prior_path.is_dir():
+            prior_path = prior_path / PRIOR_FILE
+        dec_path = Path(decoder_path) if decoder_path is not None else prior_path.parent / DECODER_FILE
+        for needed in (prior_path, dec_path):
+            if not needed.is_file():
+                raise PriorUnavailableError(
+                    f"the bundled prior needs {needed}, which does not exist; create the weights "
+                    f"with `{TRAIN_COMMAND}` (trains the decoder and the prior on CPU)")
+        try:
+            decoder = load_decoder(dec_path)
+            state = torch.load(prior_path, map_location="cpu", weights_only=True)
+            prior = BundledPrior.from_state(state, decoder, encoder)
+        except (InputError, KeyError, RuntimeError, EOFError, OSError) as err:
+            raise PriorUnavailableError(
+                f"cannot load the bundled prior from {prior_path} / {dec_path}: {err}; recreate "
+                f"the weights with `{TRAIN_COMMAND}`") from err
+        if prior.latent_spec.size != prior.denoiser.dim:
+            raise PriorUnavailableError(f"{prior_path} and {dec_path} do not belong together")
+        if guidance_scale is not None:
+            prior.guidance_scale = float(guidance_scale)
+        return prior
+
+
+def save_state(state: dict, path: Path) -> Path:
+    """``torch.save`` to a temporary file next to ``path``, then an atomic rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+    return path
+
+
+def save_bundled(prior: BundledPrior, directory: Path = WEIGHTS_DIR) -> tuple[Path, Path]:
+    """Write ``decoder.pt`` and ``prior.pt`` into ``directory`` (each atomically)."""
+    directory = Path(directory)
+    dec = directory / DECODER_FILE
+    save_decoder(prior.decoder, dec, {"written_with_prior": True})
+    return dec, prior.save(directory / PRIOR_FILE)
+
+
+@PRIORS.register("bundled")
+def create_bundled_prior(path: Path | str | None = None, **kwargs) -> BundledPrior:
+    """Registry factory: ``PRIORS.create("bundled", path=None, guidance_scale=None)``."""
+    return BundledPrior.load(path, **kwargs)

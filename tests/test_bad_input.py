@@ -1,0 +1,390 @@
+"""Malformed input: every case ends in one clear ``error: ...`` line (exit code != 0) or in a
+logged skip, never in a traceback from deep inside and never in a partial output folder."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from fakes_io import (INTR, fake_components, make_frame, missing_prior, write_tum_sequence)
+from gom_graph import cli, pipeline
+from gom_graph.config import load_config
+from gom_graph.errors import InputError
+from gom_graph.io import outputs
+from gom_graph.io.atomic import STAGING_PREFIX
+from gom_graph.types import CameraIntrinsics, RGBDFrame
+
+runner = CliRunner()
+
+
+def invoke(*args):
+    return runner.invoke(cli.app, [str(a) for a in args])
+
+
+def assert_clean_failure(result, tmp_path, *fragments: str, out_name: str = "out") -> str:
+    """Exit code != 0, one ``error:`` line, no traceback, no output or staging folder left."""
+    assert result.exit_code != 0, result.output
+    assert "Traceback" not in result.output
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+    assert not (tmp_path / out_name).exists()
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
+    return lines[0]
+
+
+@pytest.fixture
+def use_frames(monkeypatch):
+    """Run the CLI on the given fake frames (items may be callables that raise on reading)."""
+
+    def use(frames, **overrides):
+        monkeypatch.setattr(pipeline, "default_components",
+                            lambda: fake_components(frames, **overrides))
+
+    return use
+
+
+def _map(tmp_path, *extra):
+    return invoke("map", tmp_path, "-o", tmp_path / "out", *extra)
+
+
+def _objects(tmp_path) -> dict[int, dict]:
+    doc = json.loads((tmp_path / "out" / "map.json").read_text())
+    return {o["id"]: o for o in doc["objects"]}
+
+
+def _raise(message):
+    def read():
+        raise InputError(message)
+    return read
+
+
+# ----------------------------------------------------------------------------- files on disk
+def test_missing_depth_image(tmp_path):
+    seq = write_tum_sequence(tmp_path / "seq")
+    (seq / "depth" / "0001.png").unlink()
+    assert_clean_failure(_map(tmp_path, "--format", "tum"), tmp_path, "missing depth image", "0001")
+
+
+def test_one_corrupt_image_is_a_logged_skip(tmp_path, caplog, monkeypatch):
+    seq = write_tum_sequence(tmp_path / "seq", n=4)
+    (seq / "rgb" / "0002.png").write_bytes(b"not a png at all")
+    frames = []
+
+    def fake_load(path, config, show_progress=True):
+        dataset = pipeline.open_sequence(path, config)
+        with caplog.at_level(logging.WARNING, logger="gom_graph"):
+            frames_, skipped = pipeline.read_frames(dataset, config, False)
+        frames.extend(frames_)
+        return pipeline.LoadedSequence("seq", frames_, [], skipped)
+
+    monkeypatch.setattr(pipeline, "default_components",
+                        lambda: fake_components(load_sequence=fake_load))
+    result = invoke("map", seq, "--format", "tum", "-o", tmp_path / "out")
+    assert result.exit_code == 0, result.output
+    assert [f.index for f in frames] == [0, 1, 3]
+    assert "skipping frame 2" in caplog.text and "corrupt or unreadable image" in caplog.text
+
+
+def test_all_images_corrupt(tmp_path):
+    seq = write_tum_sequence(tmp_path / "seq", n=2)
+    for path in (seq / "rgb").iterdir():
+        path.write_bytes(b"\x89PNG garbage")
+    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
+                         "2 of 2 frames are unreadable", "corrupt")
+
+
+def test_depth_in_the_wrong_unit_is_detected(tmp_path):
+    write_tum_sequence(tmp_path / "seq", depth_raw=2)  # metres stored as integers, scale 5000
+    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
+                         "depth scale is probably wrong")
+
+
+def test_mismatched_image_sizes(tmp_path):
+    seq = write_tum_sequence(tmp_path / "seq", n=2)
+    from PIL import Image
+
+    for path in (seq / "depth").iterdir():
+        Image.fromarray(np.full((12, 16), 10000, np.uint16)).save(path)
+    assert_clean_failure(_map(seq, "--format", "tum"), seq, "the intrinsics say 32x24")
+
+
+def test_missing_intrinsics_field(tmp_path):
+    write_tum_sequence(tmp_path / "seq", camera={"fy": 40.0, "cx": 16, "cy": 12,
+                                                  "width": 32, "height": 24})
+    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq", "'fx'")
+
+
+def test_invalid_intrinsics_values(tmp_path):
+    write_tum_sequence(tmp_path / "seq", camera={"fx": -1, "fy": 40.0, "cx": 16, "cy": 12,
+                                                  "width": 32, "height": 24})
+    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
+                         "invalid camera intrinsics")
+
+
+def test_invalid_pose_in_groundtruth(tmp_path):
+    seq = write_tum_sequence(tmp_path / "seq")
+    (seq / "groundtruth.txt").write_text("0 0 0 0 0 0 0 0\n0.1 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n")
+    assert_clean_failure(_map(seq, "--format", "tum"), seq, "invalid TUM pose")
+
+
+def test_sequence_folder_missing(tmp_path):
+    assert_clean_failure(invoke("map", tmp_path / "nope", "-o", tmp_path / "out"), tmp_path,
+                         "does not exist")
+
+
+def test_not_a_tum_folder(tmp_path):
+    (tmp_path / "seq").mkdir()
+    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
+                         "not a TUM sequence")
+
+
+# ----------------------------------------------------------------------------- frame contents
+def test_nan_depth_everywhere(tmp_path, use_frames):
+    frames = [make_frame(i, depth_value=np.nan) for i in range(3)]
+    use_frames(frames)
+    assert_clean_failure(_map(tmp_path), tmp_path, "no frame has usable depth")
+
+
+def test_partly_nan_and_negative_depth_become_missing(tmp_path, use_frames):
+    frames = [make_frame(i) for i in range(3)]
+    frames[0].depth[:5] = np.nan
+    frames[1].depth[:5] = -1.0
+    frames[2].depth[:5] = np.inf
+    use_frames(frames)
+    assert _map(tmp_path).exit_code == 0
+    for frame in frames:
+        assert np.isnan(frame.depth[:5]).all() and (frame.depth[5:] == 2.0).all()
+
+
+def test_frame_without_valid_depth_is_skipped(tmp_path, use_frames, caplog):
+    frames = [make_frame(i) for i in range(4)]
+    frames[1].depth[:] = 0.0
+    use_frames(frames)
+    with caplog.at_level(logging.INFO, logger="gom_graph"):
+        assert _map(tmp_path).exit_code == 0
+    assert "frame 1: only 0.0% of the depth is valid; skipped" in caplog.text
+    assert _objects(tmp_path)[1]["observed_frames"] == [0, 2, 3]
+
+
+def test_non_orthonormal_pose_is_rejected():
+    frame = make_frame(0)
+    T = frame.T_world_cam.copy()
+    T[:3, :3] *= 1.2
+    with pytest.raises(InputError, match="not orthonormal"):
+        RGBDFrame(0, 0.0, frame.colour, frame.depth, INTR, T)
+
+
+def test_non_orthonormal_pose_frames_are_skipped_then_fail(tmp_path, use_frames):
+    message = "frame 1 pose: rotation is not orthonormal (|R^T R - I| = 4.40e-01)"
+    use_frames([make_frame(0), _raise(message), _raise(message)])
+    assert_clean_failure(_map(tmp_path), tmp_path, "2 of 3 frames are unreadable", "orthonormal")
+
+
+def test_mismatched_colour_and_depth_arrays():
+    with pytest.raises(InputError, match="depth is"):
+        RGBDFrame(0, 0.0, np.zeros((24, 32, 3), np.uint8), np.ones((12, 16), np.float32), INTR)
+
+
+def test_empty_and_one_pixel_masks_are_dropped(tmp_path, use_frames, caplog):
+    frames = [make_frame(i, {1: "chair", 2: "table"}) for i in range(3)]
+    for frame in frames:
+        frame.instance_mask[frame.instance_mask == 2] = 0
+        frame.instance_mask[0, 0] = 2  # a one-pixel mask
+    frames[0].instance_labels[3] = "sofa"  # a label whose mask is empty
+    use_frames(frames)
+    with caplog.at_level(logging.INFO, logger="gom_graph"):
+        assert _map(tmp_path).exit_code == 0
+    assert sorted(_objects(tmp_path)) == [1]
+    assert "mask of object 2 has 1 pixels" in caplog.text
+    assert all(2 not in f.instance_labels and 3 not in f.instance_labels for f in frames)
+    assert not (frames[0].instance_mask == 2).any()
+
+
+def test_object_seen_in_one_frame_is_skipped(tmp_path, use_frames, caplog):
+    frames = [make_frame(i, {1: "chair", 2: "table"} if i == 1 else {1: "chair"}) for i in range(3)]
+    use_frames(frames)
+    with caplog.at_level(logging.INFO, logger="gom_graph"):
+        result = _map(tmp_path)
+    assert result.exit_code == 0
+    assert "object 2: seen in fewer than input.min_views = 2 frames; skipped" in caplog.text
+    assert sorted(_objects(tmp_path)) == [1]
+    assert "skipped: 1" in result.stdout
+
+
+def test_object_seen_in_one_frame_kept_when_allowed(tmp_path, use_frames):
+    frames = [make_frame(i, {1: "chair", 2: "table"} if i == 1 else {1: "chair"}) for i in range(3)]
+    use_frames(frames)
+    assert _map(tmp_path, "--set", "input.min_views=1").exit_code == 0
+    assert sorted(_objects(tmp_path)) == [1, 2]
+
+
+def test_unknown_prompt_is_logged(tmp_path, use_frames, caplog):
+    use_frames([make_frame(i, {1: "spaceship"}) for i in range(3)])
+    with caplog.at_level(logging.WARNING, logger="gom_graph"):
+        assert _map(tmp_path).exit_code == 0
+    assert "prompt 'spaceship' matches no category" in caplog.text
+    assert _objects(tmp_path)[1]["prompt"] == "spaceship"
+
+
+def test_pose_source_with_wrong_length(monkeypatch):
+    from gom_graph.registry import Registry
+
+    class OnePose:
+        def estimate(self, frames):
+            return [np.eye(4)]
+
+    registry = Registry("pose source")
+    registry.register("one")(OnePose)
+    monkeypatch.setattr(pipeline, "POSE_SOURCES", registry)
+    with pytest.raises(InputError, match="gave 1 poses for 3 frames"):
+        pipeline.estimate_odometry([make_frame(i) for i in range(3)],
+                                   load_config(overrides=["odometry.source=one"]))
+
+
+def test_odometry_with_non_rigid_pose(tmp_path, use_frames):
+    bad = np.eye(4)
+    bad[:3, :3] *= 2.0
+    use_frames([make_frame(i) for i in range(3)],
+               estimate_odometry=lambda frames, config: pipeline.Odometry([bad] * len(frames)))
+    assert_clean_failure(_map(tmp_path), tmp_path, "not orthonormal")
+
+
+# ----------------------------------------------------------------------------- outputs
+def test_unwritable_output_folder(tmp_path, use_frames):
+    use_frames(None)
+    result = invoke("map", tmp_path, "-o", "/proc/gom-graph-out/run")
+    assert_clean_failure(result, tmp_path, "/proc/gom-graph-out")
+
+
+def test_output_parent_is_a_file(tmp_path, use_frames):
+    use_frames(None)
+    (tmp_path / "file").write_text("x")
+    line = assert_clean_failure(invoke("map", tmp_path, "-o", tmp_path / "file" / "out"),
+                                tmp_path, "cannot create")
+    assert "file" in line
+
+
+def test_output_folder_exists_without_overwrite(tmp_path, use_frames):
+    use_frames(None)
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "keep.txt").write_text("mine")
+    result = _map(tmp_path)
+    assert result.exit_code != 0 and "--overwrite" in result.stderr
+    assert (tmp_path / "out" / "keep.txt").read_text() == "mine"
+    assert sorted(os.listdir(tmp_path / "out")) == ["keep.txt"]
+
+
+def test_interrupted_write_leaves_nothing(tmp_path, use_frames, monkeypatch):
+    use_frames(None)
+    real = outputs.write_object_files
+
+    def write_then_crash(out_dir, obj, views=None):
+        real(out_dir, obj, views)
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(outputs, "write_object_files", write_then_crash)
+    result = _map(tmp_path)
+    assert result.exit_code == 2 and "No space left on device" in result.stderr
+    assert "Traceback" not in result.output
+    assert not (tmp_path / "out").exists()
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
+
+
+def test_interrupted_overwrite_keeps_the_old_output(tmp_path, use_frames):
+    use_frames(None)
+    assert _map(tmp_path).exit_code == 0
+    before = (tmp_path / "out" / "map.json").read_text()
+
+    def crash(*args):
+        raise KeyboardInterrupt
+
+    use_frames(None, map_sequence=crash)
+    result = _map(tmp_path, "--overwrite")
+    assert result.exit_code == 130 and "interrupted" in result.stderr
+    assert (tmp_path / "out" / "map.json").read_text() == before
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
+
+
+# ----------------------------------------------------------------------------- names, config
+def test_unknown_dataset_format(tmp_path):
+    assert_clean_failure(_map(tmp_path, "--format", "kitti"), tmp_path, "unknown dataset 'kitti'",
+                         "tum")
+
+
+def test_unknown_prior_name(tmp_path, monkeypatch):
+    monkeypatch.setattr(pipeline, "default_components",
+                        lambda: fake_components(load_prior=pipeline.load_prior))
+    assert_clean_failure(_map(tmp_path, "--set", "prior.name=dreamfusion"), tmp_path,
+                         "unknown shape prior 'dreamfusion'")
+
+
+def test_missing_prior_weights(tmp_path, use_frames):
+    use_frames(None, load_prior=missing_prior)
+    assert_clean_failure(_map(tmp_path), tmp_path, "gom-graph train-prior")
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("dataset.stride", "expected section.key=value"),
+    ("=3", "expected section.key=value"),
+    ("dataset..stride=2", "expected section.key=value"),
+    ("dataset.strid=2", "unknown config key 'dataset.strid'"),
+    ("nosuch.key=1", "unknown config key 'nosuch'"),
+    ("dataset.stride=fast", "must be int"),
+    ("dataset.stride=0", "dataset.stride must be >= 1"),
+    ("output.recording=maybe", "must be bool"),
+    ("dataset.options=[1, 2", "not valid YAML"),
+    ("dataset=3", "must be a mapping"),
+])
+def test_bad_set_override(tmp_path, override, fragment):
+    assert_clean_failure(_map(tmp_path, "--set", override), tmp_path, fragment)
+
+
+def test_bad_dataset_option(tmp_path):
+    write_tum_sequence(tmp_path / "seq")
+    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum", "--set",
+                              "dataset.options={no_such_option: 1}"), tmp_path / "seq",
+                         "bad dataset.options", "no_such_option")
+
+
+def test_config_file_missing(tmp_path):
+    assert_clean_failure(_map(tmp_path, "-c", tmp_path / "none.yaml"), tmp_path, "does not exist")
+
+
+def test_config_file_invalid_yaml(tmp_path):
+    (tmp_path / "bad.yaml").write_text("dataset: [unclosed\n")
+    assert_clean_failure(_map(tmp_path, "-c", tmp_path / "bad.yaml"), tmp_path, "not valid YAML")
+
+
+def test_config_file_not_a_mapping(tmp_path):
+    (tmp_path / "list.yaml").write_text("- 1\n- 2\n")
+    assert_clean_failure(_map(tmp_path, "-c", tmp_path / "list.yaml"), tmp_path, "must hold a mapping")
+
+
+def test_view_missing_recording(tmp_path):
+    assert_clean_failure(invoke("view", tmp_path / "none.rrd"), tmp_path, "does not exist")
+
+
+def test_report_on_a_folder_that_is_not_an_output(tmp_path):
+    (tmp_path / "run").mkdir()
+    assert_clean_failure(invoke("report", tmp_path / "run", "-o", tmp_path / "out"), tmp_path,
+                         "not a gom-graph output folder")
+
+
+def test_report_bench_csv_without_columns(tmp_path, use_frames):
+    use_frames(None)
+    assert invoke("map", tmp_path, "-o", tmp_path / "run").exit_code == 0
+    (tmp_path / "b.csv").write_text("method,views\ngom,1\n")
+    assert_clean_failure(invoke("report", tmp_path / "run", "--bench", tmp_path / "b.csv",
+                                "-o", tmp_path / "out"), tmp_path, "lacks the column", "chamfer")
+
+
+def test_zero_size_intrinsics():
+    with pytest.raises(InputError, match="invalid image size"):
+        CameraIntrinsics(40.0, 40.0, 16.0, 12.0, 0, 24)

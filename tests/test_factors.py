@@ -1,0 +1,212 @@
+"""Rendering factor and priors: Jacobians against central differences through Values.retract,
+batched evaluation equal to per-factor evaluation, pixel sampling."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+import torch
+from gtsam.symbol_shorthand import O, S, X
+
+from gom_graph.factors import (FactorBatch, RenderFactorConfig, ResidualWeights, ellipsoid_field,
+                               log_scale_prior, odometry_factor, pose_prior, robust_unit_noise,
+                               sample_pixels,
+                               up_axis_factor, yaw_prior_factor)
+from gom_graph.factors.rendering import box_field
+from gom_graph.factors.synthetic import default_scene
+from gom_graph.geometry import rot_z
+
+
+def _dims(key: int) -> int:
+    return 3 if gtsam.Symbol(key).chr() == ord("s") else 6
+
+
+def _retract(values: gtsam.Values, key: int, delta: np.ndarray) -> gtsam.Values:
+    vv = gtsam.VectorValues()
+    for k in values.keys():
+        vv.insert(k, delta if k == key else np.zeros(_dims(k)))
+    return values.retract(vv)
+
+
+def numerical_blocks(error_fn, values: gtsam.Values, keys: list[int], h: float = 1e-6) -> list[np.ndarray]:
+    """Central differences of ``error_fn(values)`` on each key's tangent space."""
+    blocks = []
+    for key in keys:
+        cols = []
+        for j in range(_dims(key)):
+            e = np.zeros(_dims(key))
+            e[j] = h
+            cols.append((error_fn(_retract(values, key, e)) - error_fn(_retract(values, key, -e))) / (2 * h))
+        blocks.append(np.stack(cols, 1))
+    return blocks
+
+
+@pytest.fixture(scope="module")
+def scene():
+    frames, objects = default_scene(n_cameras=2, n_objects=2)
+    return frames, objects
+
+
+def _perturbed_values(frames, objects, seed: int = 3) -> gtsam.Values:
+    rng = np.random.default_rng(seed)
+    values = gtsam.Values()
+    for o in objects:
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.03, 3)])
+        values.insert(O(o.instance_id), gtsam.Pose3(o.pose.rigid()).compose(noise))
+        values.insert(S(o.instance_id), o.pose.log_scale + rng.normal(0, 0.05, 3))
+    for f in frames:
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.02, 3)])
+        values.insert(X(f.index), gtsam.Pose3(f.T_world_cam).compose(noise))
+    return values
+
+
+def _batch(frames, objects, config: RenderFactorConfig, field=ellipsoid_field, latent=None):
+    batch = FactorBatch(field, config)
+    graph = gtsam.NonlinearFactorGraph()
+    latent = torch.ones(3, dtype=torch.float64) if latent is None else latent
+    for f in frames:
+        for o in objects:
+            sample = sample_pixels(f, f.instance_mask == o.instance_id, config)
+            graph.add(batch.add(O(o.instance_id), S(o.instance_id), X(f.index), sample, latent))
+    return batch, graph
+
+
+@pytest.mark.parametrize("use_colour", [False, True])
+def test_rendering_jacobians_match_central_differences(scene, use_colour):
+    frames, objects = scene
+    config = RenderFactorConfig(weights=ResidualWeights(use_colour=use_colour), max_mask_pixels=40,
+                                max_band_pixels=24)
+    batch, _ = _batch(frames, objects[:1], config)
+    values = _perturbed_values(frames, objects)
+    for entry in range(len(batch)):
+        keys = list(batch._entries[entry].keys)
+        r, blocks = batch.linearize_entry(entry, values)
+        assert np.abs(r).max() > 0.1, "the perturbed state should leave residuals"
+        numeric = numerical_blocks(lambda v: batch.error_entry(entry, v), values, keys)
+        for analytic, num, width in zip(blocks, numeric, (6, 3, 6)):
+            assert analytic.shape == (r.shape[0], width)
+            scale = max(1.0, np.abs(num).max())
+            assert np.abs(analytic - num).max() < 2e-3 * scale, np.abs(analytic - num).max()
+            assert np.abs(num).max() > 1e-2, "each key must influence the residual"
+
+
+def test_gtsam_linearisation_uses_the_blocks_in_key_order(scene):
+    """Through GTSAM's own linearize (unit noise, so no whitening) the A blocks are ours."""
+    frames, objects = scene
+    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20)
+    batch = FactorBatch(ellipsoid_field, config)
+    sample = sample_pixels(frames[0], frames[0].instance_mask == 1, config)
+    dim = sample.n_pixels * config.weights.n_terms
+    factor = batch.add(O(1), S(1), X(0), sample, torch.ones(3), gtsam.noiseModel.Unit.Create(dim))
+    values = _perturbed_values(frames, objects)
+    jf = factor.linearize(values)
+    A, b = jf.jacobian()
+    r, blocks = batch.linearize_entry(0, values)
+    np.testing.assert_allclose(A, np.hstack(blocks), atol=1e-9)
+    np.testing.assert_allclose(b, -r, atol=1e-9)
+
+
+def test_box_field_jacobians(scene):
+    frames, objects = scene
+    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20)
+    latent = torch.tensor([1.0, 1.0, 1.0, 0.2], dtype=torch.float64)
+    batch, _ = _batch(frames[:1], objects[:1], config, field=box_field, latent=latent)
+    values = _perturbed_values(frames, objects)
+    r, blocks = batch.linearize_entry(0, values)
+    numeric = numerical_blocks(lambda v: batch.error_entry(0, v), values, list(batch._entries[0].keys))
+    for analytic, num in zip(blocks, numeric):
+        assert np.abs(analytic - num).max() < 2e-3 * max(1.0, np.abs(num).max())
+
+
+def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
+    frames, objects = scene
+    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20)
+    batch, graph = _batch(frames, objects, config)
+    values = _perturbed_values(frames, objects)
+    linear_batched = graph.linearize(values)
+    assert batch.n_batched_calls == 1, "one vmap evaluation for all factors of one linearisation"
+    reference, graph_ref = _batch(frames, objects, config)
+    reference.batched = False
+    linear_single = graph_ref.linearize(values)
+    for i in range(graph.size()):
+        A1, b1 = linear_batched.at(i).jacobian()
+        A2, b2 = linear_single.at(i).jacobian()
+        np.testing.assert_allclose(A1, A2, atol=1e-8)
+        np.testing.assert_allclose(b1, b2, atol=1e-8)
+    moved = _retract(values, X(1), np.full(6, 1e-3))
+    graph.linearize(moved)
+    assert batch.n_batched_calls == 2, "new values must trigger a new evaluation"
+    assert np.isclose(graph.error(values), graph_ref.error(values))
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy"])
+def test_robust_kernel_reweights_per_element(kernel):
+    """One wild residual element must not down-weight the rest of the factor (Scalar scheme:
+    with Block, every row would be scaled by the weight of the whole vector's norm)."""
+    residual = np.array([100.0, 0.5, 0.2])
+
+    def error(this, values, H):
+        if H is not None:
+            H[0] = np.eye(3)
+        return residual
+
+    factor = gtsam.CustomFactor(robust_unit_noise(3, kernel, 1.5), [S(1)], error)
+    values = gtsam.Values()
+    values.insert(S(1), np.zeros(3))
+    A, _ = factor.linearize(values).jacobian()
+    row_scale = np.abs(np.diag(A))
+    assert row_scale[0] < 0.3, "the outlier element is down-weighted"
+    assert row_scale[1] > 0.85 and row_scale[2] > 0.9, "inlier elements keep (almost) full weight"
+
+
+def test_sample_pixels_caps_and_band(scene):
+    frames, _ = scene
+    frame = frames[0]
+    mask = frame.instance_mask == 1
+    config = RenderFactorConfig(max_mask_pixels=25, max_band_pixels=15, band_px=3)
+    sample = sample_pixels(frame, mask, config)
+    assert sample.n_pixels == 40
+    assert int(sample.mask.sum()) == 25
+    assert torch.all(sample.depth_valid <= sample.mask), "depth only on mask pixels"
+    tiny = np.zeros_like(mask)
+    tiny[0, :3] = True
+    assert sample_pixels(frame, tiny, config) is None
+
+
+def test_prior_factor_jacobians():
+    values = gtsam.Values()
+    R = gtsam.Rot3.Rodrigues(np.array([0.3, -0.2, 0.8]))
+    values.insert(O(1), gtsam.Pose3(R, np.array([1.0, 2.0, 0.5])))
+    for factor in (up_axis_factor(O(1), 0.1), yaw_prior_factor(O(1), 0.3, 0.2)):
+        jf = factor.linearize(values)
+        A, b = jf.jacobian()
+        sigma = np.sqrt(factor.noiseModel().covariance()[0, 0])
+        numeric = numerical_blocks(lambda v: factor.unwhitenedError(v), values, [O(1)])[0]
+        np.testing.assert_allclose(A * sigma, numeric, atol=1e-6)
+        assert np.abs(b).max() > 1e-3
+
+
+def test_up_axis_prior_is_zero_when_upright_and_leaves_yaw_free():
+    values = gtsam.Values()
+    values.insert(O(1), gtsam.Pose3(gtsam.Rot3(rot_z(1.1)), np.zeros(3)))
+    factor = up_axis_factor(O(1), 0.1)
+    assert np.abs(factor.unwhitenedError(values)).max() < 1e-12
+    A, _ = factor.linearize(values).jacobian()
+    assert np.abs(A[:, 2]).max() < 1e-12, "yaw (rotation about z) is not constrained"
+
+
+def test_odometry_and_simple_priors():
+    T_a = gtsam.Pose3(gtsam.Rot3.Rz(0.2), np.array([1.0, 0.0, 0.0]))
+    T_b = gtsam.Pose3(gtsam.Rot3.Rz(0.5), np.array([2.0, 1.0, 0.0]))
+    values = gtsam.Values()
+    values.insert(X(0), T_a)
+    values.insert(X(1), T_b)
+    values.insert(S(1), np.log([0.3, 0.2, 0.1]))
+    assert odometry_factor(X(0), X(1), T_a.matrix(), T_b.matrix(), (0.01, 0.02)).error(values) < 1e-12
+    assert pose_prior(X(0), T_a, 0.1, 0.1).error(values) < 1e-12
+    assert log_scale_prior(S(1), np.log([0.3, 0.2, 0.1]), 0.5).error(values) < 1e-12
+    with pytest.raises(ValueError):
+        odometry_factor(X(0), X(1), T_a.matrix(), T_b.matrix(), (0.01, -1.0))

@@ -1,0 +1,154 @@
+"""The per-object mapper end to end, every mode, on the tiny synthetic scene.
+
+The scene and the test prior live in tests/test_initialisation.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from gom_graph.errors import InputError
+from gom_graph.mapping.modes import MODES, Interleaved, Sequential
+from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper, ObjectState
+from gom_graph.mapping.result import MappedObject
+from gom_graph.shape.renderer import RenderConfig
+from gom_graph.types import ObjectPose
+from test_initialisation import TRUE_POSE, scene, tiny_prior
+
+FAST = dict(iterations=24, rays_per_iteration=96, points_per_iteration=64, mesh_resolution=20,
+            render=RenderConfig(n_samples=16), lr=0.05, translation_lr=0.01, scale_lr=0.02)
+# a start 6 cm / 0.15 rad / 20% off the truth, so every mode has something to fix
+START = ObjectPose(TRUE_POSE.R_world_obj @ np.array([[math.cos(0.15), -math.sin(0.15), 0],
+                                                     [math.sin(0.15), math.cos(0.15), 0],
+                                                     [0, 0, 1]]),
+                   TRUE_POSE.t_world_obj + np.array([0.05, -0.03, 0.0]), TRUE_POSE.scale * 1.2)
+
+
+class RecordingSink:
+    def __init__(self) -> None:
+        self.scalars: dict[str, list[tuple[int, float]]] = {}
+        self.objects: list[MappedObject] = []
+
+    def log_scalar(self, name: str, value: float, iteration: int) -> None:
+        self.scalars.setdefault(name, []).append((iteration, value))
+
+    def log_object(self, obj: MappedObject) -> None:
+        self.objects.append(obj)
+
+    def log_frame(self, frame, T_world_cam) -> None:
+        pass
+
+    def log_trajectory(self, positions_world) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def fixed_loss(mapper: ObjectMapper, state: ObjectState, batch) -> float:
+    """Total loss of one fixed (seeded) batch of rays, to compare states fairly."""
+    points = torch.as_tensor(batch.points_world, dtype=torch.float32)
+    with torch.no_grad():
+        terms = mapper.observation_losses(state, batch, points, torch.Generator().manual_seed(7))
+        return float(mapper.total_loss(terms))
+
+
+@pytest.mark.parametrize("mode", sorted(MODES))
+def test_every_mode_runs_and_reduces_the_loss(mode: str) -> None:
+    prior = tiny_prior()
+    sink = RecordingSink()
+    mapper = ObjectMapper(prior, MapperConfig(**FAST), sink)
+    batch = mapper.prepare(list(scene()))
+    mapped = mapper.map_object(batch, "a chair", mode=mode, object_id=3, init_pose=START)
+
+    assert isinstance(mapped, MappedObject) and mapped.object_id == 3
+    assert mapped.category == "chair" and mapped.prompt == "a chair"
+    assert mapped.latent.shape == prior.latent_spec.shape
+    assert torch.isfinite(mapped.latent).all()
+    assert np.all(np.isfinite(mapped.pose.t_world_obj)) and np.all(mapped.pose.scale > 0)
+    assert np.allclose(mapped.pose.R_world_obj.T @ mapped.pose.R_world_obj, np.eye(3), atol=1e-6)
+    assert mapped.observed_frames == [0, 1, 2]
+    assert len(mapped.loss_history) == FAST["iterations"]
+    assert all(np.isfinite(mapped.loss_history))
+    assert sink.objects == [mapped]
+    assert len(sink.scalars["objects/3/loss/total"]) == FAST["iterations"]
+    if MODES[mode].prior_step is not None:
+        assert len(sink.scalars["objects/3/prior/delta_norm"]) == FAST["iterations"] // 2
+
+    start = ObjectState.from_pose(START, torch.as_tensor(mapped.latent).reshape(-1))
+    end = ObjectState.from_pose(mapped.pose, mapped.latent.reshape(-1))
+    start.z = mapper._initial_latent("a chair", MODES[mode].latent_init or "mean")
+    assert fixed_loss(mapper, end, batch) < 0.9 * fixed_loss(mapper, start, batch)
+    # the pose moved toward the truth
+    assert (np.linalg.norm(mapped.pose.t_world_obj - TRUE_POSE.t_world_obj)
+            < np.linalg.norm(START.t_world_obj - TRUE_POSE.t_world_obj))
+
+
+def test_mesh_is_in_world_coordinates() -> None:
+    mapper = ObjectMapper(tiny_prior(), MapperConfig(**{**FAST, "iterations": 2}))
+    mapped = mapper.map_object(list(scene()), "a chair", mode="no-prior", init_pose=TRUE_POSE)
+    assert mapped.mesh_world is not None
+    lo, hi = mapped.mesh_world.bounds
+    box = TRUE_POSE.box_corners()
+    assert np.all(lo > box.min(0) - 0.1) and np.all(hi < box.max(0) + 0.1)
+
+
+def test_refine_without_pose_keeps_the_pose_and_moves_the_shape() -> None:
+    prior = tiny_prior()
+    mapper = ObjectMapper(prior, MapperConfig(**FAST))
+    state = ObjectState.from_pose(START, prior.mean_latent("table"))
+    new, history = mapper.refine(state, list(scene()), "a chair", iterations=6,
+                                 optimise_pose=False, mode="joint")
+    assert len(history) == 6
+    assert torch.equal(new.t, state.t) and torch.equal(new.log_scale, state.log_scale)
+    assert not torch.equal(new.z, state.z)
+    assert new.z.requires_grad is False
+
+
+def test_prior_steps_pull_toward_the_prompt_mean() -> None:
+    prior = tiny_prior()
+    mapper = ObjectMapper(prior, MapperConfig(**FAST, prior_lr=0.2))
+    state = ObjectState.from_pose(TRUE_POSE, prior.mean_latent("table"))
+    new, _ = mapper.refine(state, list(scene()), "a chair", iterations=20, mode="diffuse-then-optimize",
+                           optimise_pose=False)
+    chair = prior.mean_latent("chair")
+    # 10 prior steps then observation steps: the latent ends much closer to the chair mean
+    assert (new.z - chair).norm() < 0.7 * (state.z - chair).norm()
+
+
+def test_schedules_order_the_steps() -> None:
+    assert [s.prior for s in Interleaved().plan(4, 2)] == [False, True, False, True]
+    plan = Sequential(prior_first=False).plan(4, 2)
+    assert [(s.observe, s.prior) for s in plan] == [(True, False)] * 4 + [(False, True)] * 2
+    plan = Sequential(prior_first=True).plan(4, 2)
+    assert [(s.observe, s.prior) for s in plan] == [(False, True)] * 2 + [(True, False)] * 4
+
+
+def test_refinement_is_deterministic() -> None:
+    mapper = ObjectMapper(tiny_prior(), MapperConfig(**{**FAST, "iterations": 4}))
+    a = mapper.map_object(list(scene()), "a chair", init_pose=START)
+    b = mapper.map_object(list(scene()), "a chair", init_pose=START)
+    assert a.loss_history == b.loss_history
+    assert torch.equal(a.latent, b.latent)
+
+
+def test_bad_names_raise_input_errors() -> None:
+    mapper = ObjectMapper(tiny_prior(), MapperConfig(**FAST))
+    with pytest.raises(InputError, match="unknown mapping mode"):
+        mapper.map_object(list(scene()), "a chair", mode="nope", init_pose=START)
+    with pytest.raises(InputError, match="init_latent"):
+        MapperConfig(init_latent="zeros")
+    with pytest.raises(InputError):
+        mapper.map_object([], "a chair")
+
+
+def test_gaussian_latent_init_has_the_latent_shape() -> None:
+    prior = tiny_prior()
+    mapper = ObjectMapper(prior, MapperConfig(**{**FAST, "iterations": 2}, init_latent="gaussian"))
+    state = mapper.initialise(list(scene()), "a chair")
+    assert state.z.shape == (prior.latent_spec.size,)
+    assert not torch.allclose(state.z, prior.mean_latent("chair"))
