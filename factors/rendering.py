@@ -99,7 +99,10 @@ class RenderFactorConfig:
     seed: int = 0
     """Seed of the pixel sampling."""
     chunk_size: int = 16
-    """Factors per vmap call (bounds memory: jacfwd carries 15 tangents of every activation)."""
+    """Factors per vmap call (bounds memory: jacfwd carries 6 tangents of every activation)."""
+    residual_model: str = "volume"
+    """One of RESIDUAL_MODELS: "volume" (NeuS volume rendering, all samples differentiated) or
+    "surface" (detached search, two differentiated points per ray: much cheaper)."""
 
 
 def robust_unit_noise(dim: int, kernel: str = "huber", k: float = 1.5) -> gtsam.noiseModel.Base:
@@ -165,6 +168,12 @@ def sample_pixels(frame: RGBDFrame, mask: np.ndarray, config: RenderFactorConfig
     band = ndimage.binary_dilation(mask, iterations=config.band_px) & ~mask
     if frame.instance_mask is not None:
         band &= frame.instance_mask == 0
+    # a band pixel is free-space evidence only where its depth lies behind the object's nearest
+    # observed depth (or is missing); anything in front may occlude the object
+    valid = frame.valid_depth
+    if (mask & valid).any():
+        nearest = float(frame.depth[mask & valid].min())
+        band &= ~valid | (np.nan_to_num(frame.depth, nan=0.0) > nearest)
     picks = []
     for region, cap in ((mask, config.max_mask_pixels), (band, config.max_band_pixels)):
         idx = np.flatnonzero(region)
@@ -231,15 +240,100 @@ def residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torc
     return torch.stack(columns, -1)
 
 
+def _ray_samples(rays: torch.Tensor, config: RenderConfig) -> torch.Tensor:
+    """(P, n) sample parameters over each ray's chord through the padded box (detached)."""
+    from gom_graph.shape.renderer import ray_box_interval
+
+    o, d = rays[:, :3].detach(), rays[:, 3:].detach()
+    t_near, t_far, _ = ray_box_interval(o, d, config.box_pad, config.min_t)
+    steps = torch.linspace(0.0, 1.0, config.n_samples, dtype=rays.dtype)
+    return t_near[:, None] + (t_far - t_near)[:, None] * steps[None, :]
+
+
+def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Tensor,
+                   config: RenderConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Detached search along each ray: (t_surface (P,), d sdf / dt there (P,), t_min (P,)).
+
+    ``t_surface`` is the first +/- crossing of the sdf (linear interpolation; the ray's closest
+    approach where there is none), ``t_min`` the refined (parabola) location of the smallest sdf.
+    """
+    with torch.no_grad():
+        o, d = rays[:, :3].detach(), rays[:, 3:].detach()
+        t = _ray_samples(rays, config)
+        sdf = field_model(latent, o[:, None] + t[..., None] * d[:, None])[0]
+        n = t.shape[1]
+        crossing = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
+        has_hit = crossing.any(-1)
+        first = torch.argmax(crossing.to(torch.int64), -1)
+        i_min = sdf.argmin(-1).clamp(1, n - 2)
+        gather = lambda x, i: torch.gather(x, 1, i[:, None])[:, 0]  # noqa: E731
+        s0, s1 = gather(sdf, first), gather(sdf, first + 1)
+        t0, t1 = gather(t, first), gather(t, first + 1)
+        t_cross = t0 + (t1 - t0) * s0 / (s0 - s1).clamp_min(1e-12)
+        # parabola through the three samples around the smallest sdf
+        sa, sb, sc = gather(sdf, i_min - 1), gather(sdf, i_min), gather(sdf, i_min + 1)
+        h = gather(t, i_min + 1) - gather(t, i_min)
+        curvature = (sa - 2 * sb + sc).clamp_min(1e-12)
+        t_min = gather(t, i_min) + 0.5 * h * ((sa - sc) / curvature).clamp(-1.0, 1.0)
+        t_surface = torch.where(has_hit, t_cross, t_min)
+        eps = 1e-4
+        pair = torch.stack([t_surface - eps, t_surface + eps], -1)
+        s_pair = field_model(latent, o[:, None] + pair[..., None] * d[:, None])[0]
+        slope = (s_pair[:, 1] - s_pair[:, 0]) / (2 * eps)
+        slope = torch.where(slope.abs() < 1e-6, torch.full_like(slope, -1e-6), slope)
+    return t_surface, slope, t_min
+
+
+def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torch.Tensor,
+                               depth_valid: torch.Tensor, mask: torch.Tensor,
+                               colour_obs: torch.Tensor, active: torch.Tensor, *,
+                               field_model: FieldModel, render_config: RenderConfig,
+                               weights: ResidualWeights) -> torch.Tensor:
+    """Surface-rendering variant of ``residual_from_rays`` (same columns), ~n_samples/2 times
+    cheaper to differentiate: the search along each ray runs without derivatives, then the
+    field is evaluated with derivatives at two points per ray only.
+
+    - depth: one Newton step ``t = t_s - sdf(p(t_s)) / (d sdf/dt)`` from the detached crossing
+      ``t_s`` gives the implicit-function derivative of the surface depth;
+    - opacity: ``sigmoid(-sharpness * sdf(p(t_min)))`` at the detached minimiser of the sdf
+      along the ray (envelope theorem: the minimum's derivative is the partial derivative there).
+    """
+    t_surface, slope, t_min = surface_points(field_model, latent, rays, render_config)
+    o, d = rays[:, :3], rays[:, 3:]
+    points = o[:, None] + torch.stack([t_surface, t_min], -1)[..., None] * d[:, None]
+    sdf, rgb = field_model(latent, points)
+    depth_hat = t_surface - sdf[:, 0] / slope
+    min_sdf = sdf[:, 1]
+    opacity = torch.sigmoid(-render_config.sharpness * min_sdf)
+    inside = mask * active
+    depth = opacity * (depth_hat - depth_obs) * depth_valid * active / weights.sigma_depth
+    silhouette = (opacity - mask) * active / weights.sigma_silhouette
+    miss = torch.relu(min_sdf) * inside * weights.miss_weight
+    columns = [depth, silhouette, miss]
+    if weights.use_colour:
+        colour = opacity[:, None] * (rgb[:, 0] - colour_obs) * inside[:, None]
+        columns += list((colour / weights.sigma_colour).unbind(-1))
+    return torch.stack(columns, -1)
+
+
+RESIDUAL_MODELS: dict[str, Callable[..., torch.Tensor]] = {
+    "volume": residual_from_rays,
+    "surface": surface_residual_from_rays,
+}
+"""Ray -> residual models by name (``RenderFactorConfig.residual_model``)."""
+
+
 def rendering_residual(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: torch.Tensor,
                        T_world_cam: torch.Tensor, latent: torch.Tensor, rays_cam: torch.Tensor,
                        depth_obs: torch.Tensor, depth_valid: torch.Tensor, mask: torch.Tensor,
                        colour_obs: torch.Tensor, active: torch.Tensor, *, field_model: FieldModel,
-                       render_config: RenderConfig, weights: ResidualWeights) -> torch.Tensor:
+                       render_config: RenderConfig, weights: ResidualWeights,
+                       residual_model: str = "volume") -> torch.Tensor:
     """Whitened residuals (P, n_terms) at the perturbation ``delta`` (15,)."""
     rays = canonical_rays(delta, T_world_obj, log_scale, T_world_cam, rays_cam)
-    return residual_from_rays(rays, latent, depth_obs, depth_valid, mask, colour_obs, active,
-                              field_model=field_model, render_config=render_config, weights=weights)
+    return RESIDUAL_MODELS[residual_model](rays, latent, depth_obs, depth_valid, mask, colour_obs,
+                                           active, field_model=field_model,
+                                           render_config=render_config, weights=weights)
 
 
 def residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
@@ -347,9 +441,12 @@ class FactorBatch:
         self.n_batched_calls = 0
         """How many batched evaluations ran (for tests and benchmarks)."""
         bound = dict(field_model=field_model, render_config=config.render, weights=config.weights)
-        self.residual_fn = partial(rendering_residual, **bound)
+        if config.residual_model not in RESIDUAL_MODELS:
+            raise InputError(f"unknown residual model '{config.residual_model}'; known: "
+                             f"{', '.join(RESIDUAL_MODELS)}")
+        self.residual_fn = partial(rendering_residual, residual_model=config.residual_model, **bound)
         """The pure error function ``(delta, *inputs) -> (P, K)`` of this batch's factors."""
-        rays_fn = partial(residual_from_rays, **bound)
+        rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound)
         self._jac_fn = vmap(partial(residual_and_jacobian, residual_fn=rays_fn))
         self._res_fn = vmap(partial(residual_only, residual_fn=rays_fn))
 

@@ -16,7 +16,6 @@ written into the output folder as ``config.yaml`` so a run can be repeated with 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -26,21 +25,12 @@ from typing import Any
 import yaml
 
 from gom_graph.errors import InputError
+from gom_graph.graph.backend import BackendConfig
+from gom_graph.graph.frontend import KeyframeConfig, KissICPConfig, Open3DRGBDConfig, StepNoiseConfig
+from gom_graph.mapping.object_mapper import MapperConfig
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "default.yaml"
 DEMO_CONFIG = Path(__file__).parent / "configs" / "demo.yaml"
-
-
-def _section_type(module: str, name: str) -> type:
-    """The config dataclass ``name`` of ``module``; a free-form dict section until it exists."""
-    try:
-        return getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError):
-        return dict
-
-
-MapperConfig = _section_type("gom_graph.mapping.object_mapper", "MapperConfig")
-BackendConfig = _section_type("gom_graph.graph.backend", "BackendConfig")
 
 
 @dataclass
@@ -80,12 +70,18 @@ class InputConfig:
 
 @dataclass
 class OdometryConfig:
-    """Where the initial camera poses come from."""
+    """Where the initial camera poses come from, and which frames become keyframes."""
 
     source: str = "ground-truth"
     """Pose source name in ``registry.POSE_SOURCES`` (kiss-icp, open3d-rgbd, ground-truth)."""
-    options: dict[str, Any] = field(default_factory=dict)
-    """Extra keyword arguments of the pose source."""
+    kiss_icp: KissICPConfig = field(default_factory=KissICPConfig)
+    """Settings of the kiss-icp source."""
+    open3d_rgbd: Open3DRGBDConfig = field(default_factory=Open3DRGBDConfig)
+    """Settings of the open3d RGB-D odometry source."""
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    """Keyframe selection: only keyframes are mapped."""
+    step_noise: StepNoiseConfig = field(default_factory=StepNoiseConfig)
+    """How the uncertainty of each odometry step is estimated."""
 
 
 @dataclass
@@ -122,6 +118,8 @@ class EvaluationConfig:
     """Surface samples per mesh for Chamfer distance and F-score."""
     fscore_tau: float = 0.05
     """F-score distance threshold, metres."""
+    max_match_distance: float = 0.5
+    """Mapped and ground-truth objects farther apart (box centres, metres) are not matched."""
 
 
 @dataclass
@@ -132,10 +130,13 @@ class GomConfig:
     input: InputConfig = field(default_factory=InputConfig)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
-    mapper: MapperConfig = field(default_factory=MapperConfig)  # type: ignore[valid-type]
-    """Object mapper settings (gom_graph.mapping.object_mapper.MapperConfig)."""
-    backend: BackendConfig = field(default_factory=BackendConfig)  # type: ignore[valid-type]
-    """Factor-graph settings (gom_graph.graph.backend.BackendConfig)."""
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    """Per-object shape and pose refinement (gom_graph.mapping.object_mapper.MapperConfig)."""
+    mode: str = "joint"
+    """Refinement mode of gom_graph.mapping.modes.MODES: joint (GOM), no-prior, ..."""
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    """Factor graph and alternation (gom_graph.graph.backend.BackendConfig); its
+    ``mapper_config`` is ignored: ``mapper`` above is used."""
     output: OutputConfig = field(default_factory=OutputConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     seed: int = 0

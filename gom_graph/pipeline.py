@@ -100,6 +100,10 @@ def _ground_truth_of(dataset: Any) -> list[GroundTruthObject]:
     return list(objects or [])
 
 
+FAIL_FAST_FRAMES = 3
+"""When this many frames fail before any succeeds, the problem is systematic: stop at once."""
+
+
 def read_frames(dataset: Any, config: GomConfig, show_progress: bool = True
                 ) -> tuple[list[RGBDFrame], list[str]]:
     """The selected frames; unreadable ones are skipped (logged) up to a limit."""
@@ -109,12 +113,18 @@ def read_frames(dataset: Any, config: GomConfig, show_progress: bool = True
         try:
             frames.append(dataset[i])
         except InputError as err:
-            log.warning("skipping frame %d: %s", i, err)
+            log.info("skipping frame %d: %s", i, err)
             skipped.append(f"frame {i}: {err}")
-    bad_fraction = len(skipped) / max(len(indices), 1)
-    if not frames or bad_fraction > config.input.max_bad_frame_fraction:
-        first = skipped[0] if skipped else "the sequence has no frames"
-        raise InputError(f"{len(skipped)} of {len(indices)} frames are unreadable; first: {first}")
+            if not frames and len(skipped) == min(FAIL_FAST_FRAMES, len(indices)):
+                raise InputError(f"the first {len(skipped)} frames are unreadable; "
+                                 f"{skipped[0]}") from None
+    if not indices:
+        raise InputError("the sequence has no frames (check dataset.stride / max_frames)")
+    if len(skipped) / len(indices) > config.input.max_bad_frame_fraction:
+        raise InputError(f"{len(skipped)} of {len(indices)} frames are unreadable; first: "
+                         f"{skipped[0]}")
+    if skipped:
+        log.warning("skipped %d unreadable frame(s); first: %s", len(skipped), skipped[0])
     return frames, skipped
 
 
@@ -202,22 +212,36 @@ class Odometry:
     T_world_cam: list[np.ndarray]
     """One 4 x 4 camera-to-world pose per frame, in frame order."""
     noise: Any = None
-    """Per-step odometry uncertainty as the pose source reports it (None = backend default)."""
+    """Odometry uncertainty of one keyframe step, 6 sigmas [rot (rad) x3, trans (m) x3]
+    (None = the back-end's default)."""
+    keyframes: list[int] | None = None
+    """Positions of the keyframes in the frame list (None = every frame)."""
+
+
+def _pose_source(config: GomConfig) -> Any:
+    settings = {"kiss-icp": config.odometry.kiss_icp, "open3d-rgbd": config.odometry.open3d_rgbd}
+    name = config.odometry.source
+    return (POSE_SOURCES.create(name, settings[name]) if name in settings
+            else POSE_SOURCES.create(name))
+
+
+def keyframe_noise(trajectory: Any, keyframes: list[int]) -> np.ndarray | None:
+    """Median sigmas of the composed odometry steps between consecutive keyframes."""
+    sigmas = [trajectory.relative(i, j).sigmas() for i, j in zip(keyframes[:-1], keyframes[1:])]
+    return np.median(np.array(sigmas), axis=0) if sigmas else None
 
 
 def estimate_odometry(frames: list[RGBDFrame], config: GomConfig) -> Odometry:
-    """Run the pose source named ``config.odometry.source`` over the frames."""
-    source = POSE_SOURCES.create(config.odometry.source, **config.odometry.options)
-    estimate = source(frames) if callable(source) else source.estimate(frames)
-    if isinstance(estimate, tuple):
-        poses, noise = estimate
-    else:
-        poses, noise = getattr(estimate, "T_world_cam", estimate), getattr(estimate, "noise", None)
-    poses = list(poses)
-    if len(poses) != len(frames):
-        raise InputError(f"pose source '{config.odometry.source}' gave {len(poses)} poses for "
-                         f"{len(frames)} frames")
-    return Odometry(poses, noise)
+    """Run the pose source named ``config.odometry.source`` over the frames, pick keyframes."""
+    from gom_graph.graph.frontend import track as track_poses
+
+    trajectory = track_poses(_pose_source(config), frames, config.odometry.keyframes,
+                             config.odometry.step_noise)
+    if len(trajectory.T_world_cam) != len(frames):
+        raise InputError(f"pose source '{config.odometry.source}' gave "
+                         f"{len(trajectory.T_world_cam)} poses for {len(frames)} frames")
+    keyframes = list(trajectory.keyframes)
+    return Odometry(list(trajectory.T_world_cam), keyframe_noise(trajectory, keyframes), keyframes)
 
 
 def load_prior(config: GomConfig) -> Any:
@@ -239,26 +263,67 @@ def check_prompts(frames: list[RGBDFrame], prior: Any, config: GomConfig) -> lis
     return notes
 
 
-def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config, sink):
-    from gom_graph.graph.backend import map_sequence
+class PromptModeRefiner:
+    """The object mapper as the back-end's ``LatentRefiner``, with the configured prompts
+    (category -> text) and refinement mode (e.g. no-prior for the baseline)."""
 
-    return map_sequence(frames, odometry_poses, odometry_noise, prior, config, sink)
+    def __init__(self, mapper: Any, prompts: dict[str, str], mode: str) -> None:
+        self.mapper, self.prompts, self.mode = mapper, prompts, mode
+
+    def initialise(self, observations: list, label: str) -> Any:
+        return self.mapper.initialise(observations, self.prompts.get(label, label))
+
+    def refine(self, state: Any, observations: list, label: str, iterations: int,
+               optimise_pose: bool = False) -> tuple[Any, list[float]]:
+        return self.mapper.refine(state, observations, self.prompts.get(label, label), iterations,
+                                  optimise_pose, mode=self.mode)
+
+
+def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: GomConfig, sink):
+    """The factor-graph back-end with the run's mapper settings, prompts and mode."""
+    from gom_graph.graph.backend import map_sequence
+    from gom_graph.mapping.modes import get_mode
+    from gom_graph.mapping.object_mapper import ObjectMapper
+
+    get_mode(config.mode)  # unknown modes fail before any work
+    refiner = PromptModeRefiner(ObjectMapper(prior, config.mapper, sink), config.prior.prompts,
+                                config.mode)
+    backend = dataclasses.replace(config.backend, mapper_config=config.mapper)
+    return map_sequence(frames, odometry_poses, odometry_noise, prior, backend, sink, refiner)
 
 
 # ----------------------------------------------------------------------------- evaluation
+def match_ground_truth(objects: list[MappedObject], truth: list[GroundTruthObject],
+                       max_distance: float) -> dict[int, GroundTruthObject]:
+    """Mapped object id -> ground-truth object: a one-to-one assignment minimising the box-centre
+    distance (different categories cost an extra ``max_distance``); pairs farther apart than
+    ``max_distance`` stay unmatched. Mapped ids are the back-end's track ids, not instance ids."""
+    from scipy.optimize import linear_sum_assignment
+
+    if not objects or not truth:
+        return {}
+    centres = np.array([o.pose.t_world_obj for o in objects])
+    true_centres = np.array([gt.pose.t_world_obj for gt in truth])
+    cost = np.linalg.norm(centres[:, None] - true_centres[None], axis=-1)
+    cost += max_distance * np.array([[o.category != gt.category for gt in truth] for o in objects])
+    rows, cols = linear_sum_assignment(cost)
+    return {objects[r].object_id: truth[c] for r, c in zip(rows, cols) if cost[r, c] <= max_distance}
+
+
 def evaluate(result: MapResult, sequence: LoadedSequence, config: GomConfig
              ) -> tuple[dict[int, dict[str, float]], dict[str, float]]:
     """Per-object and whole-map metrics against the ground truth the sequence has."""
     from gom_graph import metrics
 
     ev = config.evaluation
-    truth = {gt.object_id: gt for gt in sequence.ground_truth}
+    matches = match_ground_truth(result.objects, sequence.ground_truth, ev.max_match_distance)
     per_object: dict[int, dict[str, float]] = {}
     for obj in result.objects:
-        gt = truth.get(obj.object_id)
+        gt = matches.get(obj.object_id)
         if gt is None:
             continue
-        row = {"iou_aabb": metrics.box_iou_aabb(obj.pose, gt.pose),
+        row = {"ground_truth_id": float(gt.object_id),
+               "iou_aabb": metrics.box_iou_aabb(obj.pose, gt.pose),
                "iou_oriented": metrics.box_iou_oriented(obj.pose, gt.pose)}
         if obj.mesh_world is not None and gt.mesh_world is not None:
             row["chamfer"] = metrics.chamfer_distance(obj.mesh_world, gt.mesh_world, ev.num_samples)
@@ -287,14 +352,35 @@ def _map_metrics(per_object: dict[int, dict[str, float]], result: MapResult,
 
 
 # ----------------------------------------------------------------------------- outputs
-def crop_views(frames: list[RGBDFrame], obj: MappedObject, n: int, pad: float = 0.15
-               ) -> list[np.ndarray]:
-    """Up to ``n`` colour crops around the object's mask in the frames that observe it."""
+def _object_mask(frame: RGBDFrame, obj: MappedObject, instance_id: int | None) -> np.ndarray:
+    """The object's pixels: its matched instance id, else its projected box."""
+    if instance_id is not None and frame.instance_mask is not None:
+        return frame.instance_mask == instance_id
+    from gom_graph.geometry import invert_T, transform_points
+
+    mask = np.zeros((frame.intrinsics.height, frame.intrinsics.width), bool)
+    if frame.T_world_cam is None:
+        return mask
+    corners = transform_points(invert_T(frame.T_world_cam), obj.pose.box_corners())
+    if (corners[:, 2] <= 0.05).any():
+        return mask
+    uv = corners[:, :2] / corners[:, 2:] @ np.diag([frame.intrinsics.fx, frame.intrinsics.fy]) \
+        + [frame.intrinsics.cx, frame.intrinsics.cy]
+    u0, v0 = np.clip(uv.min(0).astype(int), 0, None)
+    u1, v1 = uv.max(0).astype(int)
+    mask[v0:max(v1, 0), u0:max(u1, 0)] = True
+    return mask
+
+
+def crop_views(frames: list[RGBDFrame], obj: MappedObject, n: int, pad: float = 0.15,
+               instance_id: int | None = None) -> list[np.ndarray]:
+    """Up to ``n`` colour crops around the object in the frames that observe it."""
+    observed = set(obj.observed_frames)
     crops = []
     for frame in frames:
-        if len(crops) >= n or frame.instance_mask is None:
+        if len(crops) >= n or (observed and frame.index not in observed):
             continue
-        vs, us = np.nonzero(frame.instance_mask == obj.object_id)
+        vs, us = np.nonzero(_object_mask(frame, obj, instance_id))
         if len(us) == 0:
             continue
         h, w = frame.instance_mask.shape
@@ -309,10 +395,14 @@ def build_extras(result: MapResult, sequence: LoadedSequence, config: GomConfig,
                  metrics_per_object: dict, metrics_map: dict, recording: str | None
                  ) -> outputs.OutputExtras:
     truth = {gt.object_id: gt for gt in sequence.ground_truth}
-    gt_meshes = ({o.object_id: truth[o.object_id].mesh_world for o in result.objects
-                  if o.object_id in truth and truth[o.object_id].mesh_world is not None}
+    matched = {obj_id: truth.get(int(row["ground_truth_id"]))
+               for obj_id, row in metrics_per_object.items() if "ground_truth_id" in row}
+    gt_meshes = ({k: gt.mesh_world for k, gt in matched.items()
+                  if gt is not None and gt.mesh_world is not None}
                  if config.output.ground_truth_meshes else {})
-    views = {o.object_id: crop_views(sequence.frames, o, config.output.view_crops)
+    views = {o.object_id: crop_views(sequence.frames, o, config.output.view_crops,
+                                     instance_id=matched[o.object_id].object_id
+                                     if matched.get(o.object_id) is not None else None)
              for o in result.objects} if config.output.view_crops > 0 else {}
     return outputs.OutputExtras(metrics_per_object, metrics_map, views, gt_meshes,
                                 config_to_yaml(config), recording)
@@ -372,9 +462,11 @@ def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Co
     odometry = components.estimate_odometry(sequence.frames, config)
     prior = components.load_prior(config)
     sequence.skipped += check_prompts(sequence.frames, prior, config)
-    frames = _with_poses(sequence.frames, odometry.T_world_cam)
-    log.info("mapping %d frames", len(frames))
-    result = components.map_sequence(frames, odometry.T_world_cam, odometry.noise, prior, config, sink)
+    keep = odometry.keyframes if odometry.keyframes is not None else range(len(sequence.frames))
+    poses = [odometry.T_world_cam[k] for k in keep]
+    frames = _with_poses([sequence.frames[k] for k in keep], poses)
+    log.info("mapping %d keyframes of %d frames", len(frames), len(sequence.frames))
+    result = components.map_sequence(frames, poses, odometry.noise, prior, config, sink)
     for obj in result.objects:
         sink.log_object(obj)
     if result.T_world_cam:

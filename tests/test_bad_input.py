@@ -31,12 +31,13 @@ def assert_clean_failure(result, tmp_path, *fragments: str, out_name: str = "out
     assert result.exit_code != 0, result.output
     assert "Traceback" not in result.output
     lines = [line for line in result.stderr.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    errors = [line for line in lines if line.startswith("error: ")]
+    assert len(errors) == 1 and lines[-1] == errors[0], result.stderr
     for fragment in fragments:
-        assert fragment in lines[0], (fragment, lines[0])
+        assert fragment in errors[0], (fragment, errors[0])
     assert not (tmp_path / out_name).exists()
     assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
-    return lines[0]
+    return errors[0]
 
 
 @pytest.fixture
@@ -50,8 +51,9 @@ def use_frames(monkeypatch):
     return use
 
 
-def _map(tmp_path, *extra):
-    return invoke("map", tmp_path, "-o", tmp_path / "out", *extra)
+def _map(tmp_path, *extra, seq=None, verbose=False):
+    """``gom-graph map`` of ``seq`` (default: tmp_path, read by the fakes) into tmp_path/out."""
+    return invoke(*(["-v"] if verbose else []), "map", seq or tmp_path, "-o", tmp_path / "out", *extra)
 
 
 def _objects(tmp_path) -> dict[int, dict]:
@@ -69,40 +71,34 @@ def _raise(message):
 def test_missing_depth_image(tmp_path):
     seq = write_tum_sequence(tmp_path / "seq")
     (seq / "depth" / "0001.png").unlink()
-    assert_clean_failure(_map(tmp_path, "--format", "tum"), tmp_path, "missing depth image", "0001")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path, "missing depth image",
+                         "0001")
 
 
 def test_one_corrupt_image_is_a_logged_skip(tmp_path, caplog, monkeypatch):
     seq = write_tum_sequence(tmp_path / "seq", n=4)
     (seq / "rgb" / "0002.png").write_bytes(b"not a png at all")
-    frames = []
-
-    def fake_load(path, config, show_progress=True):
-        dataset = pipeline.open_sequence(path, config)
-        with caplog.at_level(logging.WARNING, logger="gom_graph"):
-            frames_, skipped = pipeline.read_frames(dataset, config, False)
-        frames.extend(frames_)
-        return pipeline.LoadedSequence("seq", frames_, [], skipped)
-
     monkeypatch.setattr(pipeline, "default_components",
-                        lambda: fake_components(load_sequence=fake_load))
-    result = invoke("map", seq, "--format", "tum", "-o", tmp_path / "out")
+                        lambda: fake_components(load_sequence=pipeline.load_sequence))
+    with caplog.at_level(logging.WARNING, logger="gom_graph"):
+        result = _map(tmp_path, "--format", "tum", seq=seq)
     assert result.exit_code == 0, result.output
-    assert [f.index for f in frames] == [0, 1, 3]
-    assert "skipping frame 2" in caplog.text and "corrupt or unreadable image" in caplog.text
+    assert "skipped 1 unreadable frame(s); first: frame 2: corrupt or unreadable image" in caplog.text
+    stamps, _ = outputs.read_trajectory_tum(tmp_path / "out" / "trajectory.txt")
+    np.testing.assert_allclose(stamps, [0.0, 0.1, 0.3])
 
 
 def test_all_images_corrupt(tmp_path):
     seq = write_tum_sequence(tmp_path / "seq", n=2)
     for path in (seq / "rgb").iterdir():
         path.write_bytes(b"\x89PNG garbage")
-    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
-                         "2 of 2 frames are unreadable", "corrupt")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path,
+                         "the first 2 frames are unreadable", "corrupt")
 
 
 def test_depth_in_the_wrong_unit_is_detected(tmp_path):
     write_tum_sequence(tmp_path / "seq", depth_raw=2)  # metres stored as integers, scale 5000
-    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=tmp_path / "seq"), tmp_path,
                          "depth scale is probably wrong")
 
 
@@ -112,26 +108,27 @@ def test_mismatched_image_sizes(tmp_path):
 
     for path in (seq / "depth").iterdir():
         Image.fromarray(np.full((12, 16), 10000, np.uint16)).save(path)
-    assert_clean_failure(_map(seq, "--format", "tum"), seq, "the intrinsics say 32x24")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path,
+                         "the intrinsics say 32x24")
 
 
 def test_missing_intrinsics_field(tmp_path):
     write_tum_sequence(tmp_path / "seq", camera={"fy": 40.0, "cx": 16, "cy": 12,
                                                   "width": 32, "height": 24})
-    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq", "'fx'")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=tmp_path / "seq"), tmp_path, "'fx'")
 
 
 def test_invalid_intrinsics_values(tmp_path):
     write_tum_sequence(tmp_path / "seq", camera={"fx": -1, "fy": 40.0, "cx": 16, "cy": 12,
                                                   "width": 32, "height": 24})
-    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=tmp_path / "seq"), tmp_path,
                          "invalid camera intrinsics")
 
 
 def test_invalid_pose_in_groundtruth(tmp_path):
     seq = write_tum_sequence(tmp_path / "seq")
     (seq / "groundtruth.txt").write_text("0 0 0 0 0 0 0 0\n0.1 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n")
-    assert_clean_failure(_map(seq, "--format", "tum"), seq, "invalid TUM pose")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path, "invalid TUM pose")
 
 
 def test_sequence_folder_missing(tmp_path):
@@ -141,7 +138,7 @@ def test_sequence_folder_missing(tmp_path):
 
 def test_not_a_tum_folder(tmp_path):
     (tmp_path / "seq").mkdir()
-    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum"), tmp_path / "seq",
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=tmp_path / "seq"), tmp_path,
                          "not a TUM sequence")
 
 
@@ -168,7 +165,7 @@ def test_frame_without_valid_depth_is_skipped(tmp_path, use_frames, caplog):
     frames[1].depth[:] = 0.0
     use_frames(frames)
     with caplog.at_level(logging.INFO, logger="gom_graph"):
-        assert _map(tmp_path).exit_code == 0
+        assert _map(tmp_path, verbose=True).exit_code == 0
     assert "frame 1: only 0.0% of the depth is valid; skipped" in caplog.text
     assert _objects(tmp_path)[1]["observed_frames"] == [0, 2, 3]
 
@@ -187,6 +184,14 @@ def test_non_orthonormal_pose_frames_are_skipped_then_fail(tmp_path, use_frames)
     assert_clean_failure(_map(tmp_path), tmp_path, "2 of 3 frames are unreadable", "orthonormal")
 
 
+def test_a_few_unreadable_frames_are_skipped(tmp_path, use_frames, caplog):
+    use_frames([make_frame(0), _raise("frame 1: corrupt"), make_frame(2), make_frame(3)])
+    with caplog.at_level(logging.WARNING, logger="gom_graph"):
+        assert _map(tmp_path).exit_code == 0
+    assert "skipped 1 unreadable frame(s); first: frame 1: frame 1: corrupt" in caplog.text
+    assert _objects(tmp_path)[1]["observed_frames"] == [0, 2, 3]
+
+
 def test_mismatched_colour_and_depth_arrays():
     with pytest.raises(InputError, match="depth is"):
         RGBDFrame(0, 0.0, np.zeros((24, 32, 3), np.uint8), np.ones((12, 16), np.float32), INTR)
@@ -200,7 +205,7 @@ def test_empty_and_one_pixel_masks_are_dropped(tmp_path, use_frames, caplog):
     frames[0].instance_labels[3] = "sofa"  # a label whose mask is empty
     use_frames(frames)
     with caplog.at_level(logging.INFO, logger="gom_graph"):
-        assert _map(tmp_path).exit_code == 0
+        assert _map(tmp_path, verbose=True).exit_code == 0
     assert sorted(_objects(tmp_path)) == [1]
     assert "mask of object 2 has 1 pixels" in caplog.text
     assert all(2 not in f.instance_labels and 3 not in f.instance_labels for f in frames)
@@ -211,7 +216,7 @@ def test_object_seen_in_one_frame_is_skipped(tmp_path, use_frames, caplog):
     frames = [make_frame(i, {1: "chair", 2: "table"} if i == 1 else {1: "chair"}) for i in range(3)]
     use_frames(frames)
     with caplog.at_level(logging.INFO, logger="gom_graph"):
-        result = _map(tmp_path)
+        result = _map(tmp_path, verbose=True)
     assert result.exit_code == 0
     assert "object 2: seen in fewer than input.min_views = 2 frames; skipped" in caplog.text
     assert sorted(_objects(tmp_path)) == [1]
@@ -233,19 +238,18 @@ def test_unknown_prompt_is_logged(tmp_path, use_frames, caplog):
     assert _objects(tmp_path)[1]["prompt"] == "spaceship"
 
 
-def test_pose_source_with_wrong_length(monkeypatch):
-    from gom_graph.registry import Registry
+def test_ground_truth_poses_missing(tmp_path, use_frames):
+    frames = [make_frame(i) for i in range(3)]
+    for frame in frames:
+        frame.T_world_cam = None
+    use_frames(frames, estimate_odometry=pipeline.estimate_odometry)
+    assert_clean_failure(_map(tmp_path), tmp_path, "frame 0 has no ground-truth pose")
 
-    class OnePose:
-        def estimate(self, frames):
-            return [np.eye(4)]
 
-    registry = Registry("pose source")
-    registry.register("one")(OnePose)
-    monkeypatch.setattr(pipeline, "POSE_SOURCES", registry)
-    with pytest.raises(InputError, match="gave 1 poses for 3 frames"):
-        pipeline.estimate_odometry([make_frame(i) for i in range(3)],
-                                   load_config(overrides=["odometry.source=one"]))
+def test_unknown_pose_source(tmp_path, use_frames):
+    use_frames(None, estimate_odometry=pipeline.estimate_odometry)
+    assert_clean_failure(_map(tmp_path, "--set", "odometry.source=vins"), tmp_path,
+                         "unknown pose source 'vins'", "kiss-icp")
 
 
 def test_odometry_with_non_rigid_pose(tmp_path, use_frames):
@@ -348,9 +352,9 @@ def test_bad_set_override(tmp_path, override, fragment):
 
 def test_bad_dataset_option(tmp_path):
     write_tum_sequence(tmp_path / "seq")
-    assert_clean_failure(_map(tmp_path / "seq", "--format", "tum", "--set",
-                              "dataset.options={no_such_option: 1}"), tmp_path / "seq",
-                         "bad dataset.options", "no_such_option")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", "--set",
+                              "dataset.options={no_such_option: 1}", seq=tmp_path / "seq"),
+                         tmp_path, "bad dataset.options", "no_such_option")
 
 
 def test_config_file_missing(tmp_path):

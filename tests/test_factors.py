@@ -74,11 +74,12 @@ def _batch(frames, objects, config: RenderFactorConfig, field=ellipsoid_field, l
     return batch, graph
 
 
-@pytest.mark.parametrize("use_colour", [False, True])
-def test_rendering_jacobians_match_central_differences(scene, use_colour):
+@pytest.mark.parametrize("model,use_colour", [("volume", False), ("volume", True),
+                                              ("surface", False), ("surface", True)])
+def test_rendering_jacobians_match_central_differences(scene, model, use_colour):
     frames, objects = scene
     config = RenderFactorConfig(weights=ResidualWeights(use_colour=use_colour), max_mask_pixels=40,
-                                max_band_pixels=24)
+                                max_band_pixels=24, residual_model=model)
     batch, _ = _batch(frames, objects[:1], config)
     values = _perturbed_values(frames, objects)
     for entry in range(len(batch)):

@@ -4,6 +4,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from gom_graph import metrics
 from gom_graph.errors import InputError
@@ -76,7 +77,7 @@ def test_odometry_tracks_known_motion(room_frames, name, tolerance):
         assert step.reliable and step.fitness > 0.5
         assert step.covariance.shape == (6, 6)
         assert np.all(np.linalg.eigvalsh(step.covariance) > 0)
-        assert 0.001 < step.sigmas[3] < 0.1  # translation sigma: millimetres to centimetres
+        assert 0.001 < step.sigmas()[3] < 0.1  # translation sigma: millimetres to centimetres
 
 
 def test_ground_truth_and_given_sources(room_frames):
@@ -112,7 +113,7 @@ def test_wrong_pose_misses_correspondences(room_frames):
                                  cfg)
     assert good.reliable and good.fitness > 0.8 and good.inlier_rmse < 0.03
     assert not bad.reliable and bad.fitness < good.fitness
-    assert bad.sigmas[3] == pytest.approx(cfg.failure_sigma_trans)
+    assert bad.sigmas()[3] == pytest.approx(cfg.failure_sigma_trans)
 
 
 def test_keyframe_selection_by_motion():
@@ -135,15 +136,17 @@ def test_compose_steps_matches_poses_and_grows_covariance():
     np.testing.assert_allclose(total.T_prev_cur, expected, atol=1e-12)
     assert np.trace(total.covariance) > 4 * np.trace(steps[0].covariance) * 0.99
     # first-order check by sampling: perturb each step on the right, compare covariances
-    samples = []
-    for _ in range(2000):
-        T = np.eye(4)
-        for s in steps:
-            xi = rng.multivariate_normal(np.zeros(6), s.covariance)
-            T = T @ s.T_prev_cur @ make_T(so3_exp(xi[:3]), xi[3:])
-        D = invert_T(total.T_prev_cur) @ T
-        samples.append(np.r_[fe.so3_log(D[:3, :3]), D[:3, 3]])
-    empirical = np.cov(np.array(samples).T)
+    n = 3000
+    T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+    for s in steps:
+        xi = rng.multivariate_normal(np.zeros(6), s.covariance, size=n)
+        E = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+        E[:, :3, :3] = Rotation.from_rotvec(xi[:, :3]).as_matrix()
+        E[:, :3, 3] = xi[:, 3:]
+        T = T @ s.T_prev_cur @ E
+    D = invert_T(total.T_prev_cur) @ T
+    samples = np.c_[Rotation.from_matrix(D[:, :3, :3]).as_rotvec(), D[:, :3, 3]]
+    empirical = np.cov(samples.T)
     np.testing.assert_allclose(np.diag(empirical), np.diag(total.covariance), rtol=0.15)
 
 

@@ -145,7 +145,8 @@ def test_kinect_noise_statistics() -> None:
     assert 0.03 < holes.mean() < 0.08, "dropout rate"
     edges = np.zeros_like(view.depth, bool)
     mask = view.instance_mask == 7
-    edges[1:-1, 1:-1] = mask[1:-1, 1:-1] & ~(mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:])
+    interior = mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    edges[1:-1, 1:-1] = mask[1:-1, 1:-1] & ~interior
     assert (samples[:, edges] == 0).mean() > 0.5, "holes along depth edges"
     same = add_depth_noise(view, np.random.default_rng(3), config)
     np.testing.assert_array_equal(same, samples[3])

@@ -8,7 +8,10 @@ dataset:
   options: {}              # extra loader keyword arguments
 odometry:
   source: ground-truth     # registry.POSE_SOURCES: kiss-icp, open3d-rgbd, ground-truth
-  options: {}
+  keyframes:               # only keyframes are mapped
+    min_translation: 0.10  # metres
+    min_rotation_deg: 10.0
+mode: joint                # joint (GOM), no-prior, prior-icp, ... (gom_graph.mapping.modes)
 prior:
   name: bundled            # registry.PRIORS: bundled, shap-e
   prompts: {}              # category -> text prompt (default: the category name)
@@ -21,6 +24,7 @@ evaluation:
   enabled: true
   num_samples: 5000
   fscore_tau: 0.05         # metres
+  max_match_distance: 0.5  # metres between box centres for a ground-truth match
 input:
   min_mask_pixels: 50      # smaller instance masks are dropped (logged)
   min_views: 2             # objects seen in fewer frames are skipped (logged)

@@ -635,8 +635,8 @@ def _bed(rng: np.random.Generator) -> list[Part]:
     mattress_top = frame_top + mattress_t
     head_top = max(rng.uniform(0.8, 1.3), mattress_top + 0.2)
     b.box("frame", (x_head, -W / 2, leg_h), (x_foot, W / 2, frame_top), frame_colour)
-    b.box("mattress", (x_head + inset, -W / 2 + inset, frame_top), (x_foot - inset, W / 2 - inset, mattress_top),
-          linen)
+    b.box("mattress", (x_head + inset, -W / 2 + inset, frame_top),
+          (x_foot - inset, W / 2 - inset, mattress_top), linen)
     b.box("headboard", (-L / 2, -W / 2, 0.0), (x_head, W / 2, head_top), frame_colour)
     if has_foot:
         b.box("footboard", (x_foot, -W / 2, 0.0), (L / 2, W / 2, frame_top + rng.uniform(0.1, 0.35)),

@@ -117,10 +117,9 @@ class SceneRenderer:
         safe_geometry = np.where(hit, geometry, 0).astype(np.int64)
         mask = np.where(hit, self._instance_of_geometry[safe_geometry], 0).astype(np.int32)
         normals = hits["primitive_normals"].numpy()
-        unit_dirs = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
-        cos_view = np.sum(normals * unit_dirs, axis=-1)
+        cos_view = np.sum(normals * directions, axis=-1) / np.linalg.norm(directions, axis=-1)
         # Orient normals towards the camera so every surface shades as if seen from its front.
-        normals = normals * -np.sign(np.where(cos_view == 0, 1.0, cos_view))[..., None]
+        normals = normals * np.where(cos_view > 0, np.float32(-1), np.float32(1))[..., None]
         face = self._face_offset[safe_geometry] + np.where(hit, hits["primitive_ids"].numpy(), 0)
         albedo = self._albedo[face]
         colour = self._shade(albedo, normals, np.abs(cos_view), hit, rng)
@@ -132,9 +131,9 @@ class SceneRenderer:
         sun = np.asarray(cfg.sun_direction, dtype=np.float32)
         sun = sun / np.linalg.norm(sun)
         light = cfg.ambient + cfg.sun * np.clip(normals @ sun, 0, None) + cfg.head_light * cos_view
-        rgb = albedo * light[..., None] * 255.0
+        rgb = albedo * (light[..., None] * np.float32(255.0))
         if rng is not None and cfg.pixel_noise > 0:
-            rgb = rgb + rng.normal(0.0, cfg.pixel_noise, size=rgb.shape)
+            rgb = rgb + rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(cfg.pixel_noise)
         rgb = np.where(hit[..., None], rgb, 0.0)
         return np.clip(np.round(rgb), 0, 255).astype(np.uint8)
 
@@ -158,12 +157,14 @@ def add_depth_noise(view: RenderedView, rng: np.random.Generator,
                     config: DepthNoiseConfig | None = None) -> np.ndarray:
     """Kinect-like H x W float32 depth in metres (0 = missing) from a clean render."""
     config = config or DepthNoiseConfig()
-    clean = view.depth.astype(np.float64)
+    clean = view.depth.astype(np.float32)
     valid = clean > 0
-    noisy = clean + rng.normal(size=clean.shape) * depth_noise_sigma(clean, config)
-    holes = depth_edges(view.depth, config) & (rng.uniform(size=clean.shape) < config.edge_hole_prob)
+    noise = rng.standard_normal(clean.shape, dtype=np.float32)
+    noisy = clean + noise * depth_noise_sigma(clean, config).astype(np.float32)
+    edge_draw, dropout_draw = rng.random((2, *clean.shape), dtype=np.float32)
+    holes = depth_edges(clean, config) & (edge_draw < config.edge_hole_prob)
     holes |= view.cos_incidence < config.grazing_cos
-    holes |= rng.uniform(size=clean.shape) < config.dropout_prob
+    holes |= dropout_draw < config.dropout_prob
     holes |= (noisy < config.min_depth_m) | (noisy > config.max_depth_m)
-    quantised = np.round(noisy / config.quantisation_m) * config.quantisation_m
+    quantised = np.round(noisy / np.float32(config.quantisation_m)) * np.float32(config.quantisation_m)
     return np.where(valid & ~holes, quantised, 0.0).astype(np.float32)

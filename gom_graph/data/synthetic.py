@@ -53,7 +53,8 @@ def object_mesh_name(object_id: int) -> str:
 # ----------------------------------------------------------------------------- writing
 def _png_bytes(array: np.ndarray) -> bytes:
     buffer = io.BytesIO()
-    Image.fromarray(array).save(buffer, format="PNG", compress_level=6)
+    # Level 1: about 4x faster than the default for ~15% larger files (frames are noisy).
+    Image.fromarray(array).save(buffer, format="PNG", compress_level=1)
     return buffer.getvalue()
 
 
@@ -249,7 +250,8 @@ class SyntheticSequence:
         for entry in self.object_entries():
             try:
                 pose = ObjectPose.from_dict(entry["pose"])
-                object_id, category, mesh_file = int(entry["object_id"]), str(entry["category"]), entry["mesh"]
+                object_id, category = int(entry["object_id"]), str(entry["category"])
+                mesh_file = str(entry["mesh"])
             except (KeyError, TypeError, ValueError) as err:
                 raise InputError(f"{self.root / 'gt' / 'objects.json'}: bad object entry ({err})") from None
             mesh = _load_mesh(self.root / "gt" / mesh_file) if load_meshes else None

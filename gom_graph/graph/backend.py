@@ -46,29 +46,18 @@ class LatentRefiner(Protocol):
 
 
 def make_observation(frame: RGBDFrame, mask: np.ndarray) -> Any:
-    """An ``ObjectObservation(frame, mask)`` of the object mapper (a plain stand-in with the same
-    fields when that module is not importable)."""
-    try:
-        from gom_graph.mapping.object_mapper import ObjectObservation
-    except ImportError:
-        return _Observation(frame, mask)
+    """An ``ObjectObservation(frame, mask)`` of the object mapper."""
+    from gom_graph.mapping.observations import ObjectObservation
+
     return ObjectObservation(frame=frame, mask=mask)
-
-
-@dataclass
-class _Observation:
-    frame: RGBDFrame
-    mask: np.ndarray
 
 
 def default_refiner(prior: Any, sink: Sink, mapper_config: Any = None) -> LatentRefiner:
     """The package's ObjectMapper (imported lazily: the graph does not need it to load)."""
     from gom_graph.mapping import object_mapper
 
-    if mapper_config is None:
-        config_cls = getattr(object_mapper, "ObjectMapperConfig", None)
-        mapper_config = config_cls() if config_cls is not None else None
-    return object_mapper.ObjectMapper(prior, mapper_config, sink)
+    config = object_mapper.MapperConfig() if mapper_config is None else mapper_config
+    return object_mapper.ObjectMapper(prior, config, sink)
 
 
 # ----------------------------------------------------------------------------- configuration

@@ -149,12 +149,12 @@ class RelativePose:
     reliable: bool
     """False when the step failed the fitness test (and got the failure covariance)."""
 
-    @property
     def information(self) -> np.ndarray:
+        """6 x 6 inverse covariance (same order and convention)."""
         return np.linalg.inv(self.covariance)
 
-    @property
     def sigmas(self) -> np.ndarray:
+        """Standard deviations [rot (rad) x3, trans (m) x3]."""
         return np.sqrt(np.diag(self.covariance))
 
 

@@ -69,7 +69,7 @@ class PoseInitConfig:
     with a direction cosine of at least this much along the axis."""
     default_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Typical half-extent ratios used when the prior has no ``typical_half_extents``."""
-    extent_percentile: float = 2.0
+    extent_percentile: float = 0.5
     """Robust extents: the [p, 100 - p] percentiles of the points along each axis."""
 
 

@@ -1,0 +1,273 @@
+"""The per-object mapping benchmark: tables shaped like GOM's Tables 1 and 2 and its ablation.
+
+Every object instance of the synthetic test scenes is mapped from 1, 3 and 10 views (its
+visible frames of a one-sided walk, evenly spaced), in every mode, with known cameras; poses
+and meshes are scored in world coordinates against the ground truth:
+
+- IoU: 3D IoU of the world axis-aligned boxes (as the paper) and of the oriented boxes;
+- CD: Chamfer distance in metres (mean of the two directed mean nearest-neighbour distances);
+- F: F-score at 5 cm.
+
+"Recon" rows start from, and keep, the ground-truth pose: they isolate shape quality.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable
+
+import numpy as np
+
+from gom_graph import metrics
+from gom_graph.data.procedural import CATEGORIES
+from gom_graph.data.synthetic import SyntheticSequence
+from gom_graph.errors import GomGraphError
+from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
+from gom_graph.mapping.observations import ObjectObservation
+from gom_graph.mapping.result import MappedObject
+from gom_graph.prior.base import ShapePrior
+from gom_graph.types import GroundTruthObject
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class MappingBenchConfig:
+    """What the mapping benchmark runs."""
+
+    views: tuple[int, ...] = (1, 3, 10)
+    """Numbers of views per object (Table 1 columns)."""
+    modes: tuple[str, ...] = ("joint", "no-prior", "prior-icp")
+    """Modes compared at every number of views."""
+    ablation_modes: tuple[str, ...] = ("joint", "optimize-then-diffuse", "diffuse-then-optimize",
+                                       "direct-diffuse", "no-prior")
+    """Modes of the ablation table (run at ``ablation_views``)."""
+    ablation_views: int = 3
+    """Number of views of the ablation and prompt tables."""
+    prompt_variants: tuple[str, ...] = ("precise", "an object", "wrong")
+    """Prompt variants for the joint mode at ``ablation_views``: the category noun, the
+    unconditional prompt, and a wrong category."""
+    recon: bool = True
+    """Also run joint and no-prior from the ground-truth pose, pose fixed (Table 2 "Recon")."""
+    min_mask_pixels: int = 150
+    """A frame counts as a view of an object when its mask has at least this many pixels."""
+    max_objects: int | None = None
+    """Cap on object instances (None = all in the sequences)."""
+    chamfer_samples: int = 5000
+    """Surface samples per mesh for CD and F-score."""
+    mapper: MapperConfig = field(default_factory=MapperConfig)
+    """The mapper's settings (iterations, rays, ...)."""
+
+
+@dataclass
+class Trial:
+    """One object mapped once."""
+
+    sequence: str
+    object_id: int
+    category: str
+    views: int
+    mode: str
+    prompt_kind: str
+    prompt: str
+    pose_source: str
+    iou_aabb: float = float("nan")
+    iou_oriented: float = float("nan")
+    cd: float = float("nan")
+    fscore: float = float("nan")
+    seconds: float = float("nan")
+    error: str = ""
+
+
+def wrong_category(category: str) -> str:
+    """A fixed, different category (the next one in CATEGORIES)."""
+    i = CATEGORIES.index(category) if category in CATEGORIES else -1
+    return CATEGORIES[(i + 3) % len(CATEGORIES)]
+
+
+def prompt_for(category: str, kind: str) -> str:
+    noun = {"precise": category, "wrong": wrong_category(category)}.get(kind)
+    return f"a {noun}" if noun else kind
+
+
+def select_views(sequence: SyntheticSequence, object_id: int, n_views: int,
+                 min_pixels: int) -> list[int]:
+    """Indices of ``n_views`` frames seeing the object, evenly spaced over the frames that see
+    it (empty when fewer frames see it)."""
+    counts = [(i, int((sequence[i].instance_mask == object_id).sum())) for i in range(len(sequence))]
+    visible = [i for i, c in counts if c >= min_pixels]
+    if len(visible) < n_views:
+        return []
+    picks = np.linspace(0, len(visible) - 1, n_views).round().astype(int)
+    return [visible[p] for p in picks]
+
+
+def score(mapped: MappedObject, gt: GroundTruthObject, samples: int) -> dict[str, float]:
+    out = {"iou_aabb": metrics.box_iou_aabb(mapped.pose, gt.pose),
+           "iou_oriented": metrics.box_iou_oriented(mapped.pose, gt.pose)}
+    if mapped.mesh_world is not None:
+        out["cd"] = metrics.chamfer_distance(mapped.mesh_world, gt.mesh_world, samples)
+        out["fscore"] = metrics.fscore(mapped.mesh_world, gt.mesh_world, num_samples=samples)
+    return out
+
+
+def _trial_specs(config: MappingBenchConfig) -> list[tuple[int, str, str, str]]:
+    """(views, mode, prompt kind, pose source) of every trial of one object."""
+    specs = [(v, m, "precise", "estimated") for v in config.views for m in config.modes]
+    specs += [(config.ablation_views, m, "precise", "estimated") for m in config.ablation_modes]
+    specs += [(config.ablation_views, "joint", k, "estimated") for k in config.prompt_variants]
+    if config.recon:
+        specs += [(v, m, "precise", "ground-truth") for v in config.views for m in ("joint", "no-prior")]
+    return list(dict.fromkeys(specs))
+
+
+def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTruthObject,
+               config: MappingBenchConfig) -> list[Trial]:
+    trials = []
+    views_cache: dict[int, list[int]] = {}
+    for n_views, mode, kind, pose_source in _trial_specs(config):
+        frames = views_cache.setdefault(n_views, select_views(sequence, gt.object_id, n_views,
+                                                              config.min_mask_pixels))
+        prompt = prompt_for(gt.category, kind)
+        trial = Trial(sequence.root.name, gt.object_id, gt.category, n_views, mode, kind, prompt,
+                      pose_source)
+        trials.append(trial)
+        if not frames:
+            trial.error = f"fewer than {n_views} views"
+            continue
+        observations = [ObjectObservation.from_instance(sequence[i], gt.object_id) for i in frames]
+        start = time.perf_counter()
+        try:
+            if pose_source == "ground-truth":
+                mapped = mapper.reconstruct_with_pose(observations, prompt, gt.pose, mode=mode,
+                                                      object_id=gt.object_id, category=gt.category)
+            else:
+                mapped = mapper.map_object(observations, prompt, mode=mode, object_id=gt.object_id,
+                                           category=gt.category)
+        except GomGraphError as err:
+            trial.error = str(err)
+            log.warning("%s object %d (%s, %d views): %s", trial.sequence, gt.object_id, mode,
+                        n_views, err)
+            continue
+        trial.seconds = time.perf_counter() - start
+        for key, value in score(mapped, gt, config.chamfer_samples).items():
+            setattr(trial, key, value)
+    return trials
+
+
+def run(sequences: Iterable[Path], prior: ShapePrior, config: MappingBenchConfig,
+        progress: Callable[[str], None] = lambda s: None) -> list[Trial]:
+    """Map every ground-truth object of ``sequences`` with every trial of ``config``."""
+    mapper = ObjectMapper(prior, config.mapper)
+    trials: list[Trial] = []
+    n_objects = 0
+    for path in sequences:
+        sequence = SyntheticSequence(path)
+        for gt in sequence.ground_truth():
+            if config.max_objects is not None and n_objects >= config.max_objects:
+                return trials
+            n_objects += 1
+            progress(f"{sequence.root.name} object {gt.object_id} ({gt.category})")
+            trials += run_object(mapper, sequence, gt, config)
+    return trials
+
+
+# ----------------------------------------------------------------------------- tables
+def _mean(trials: list[Trial], key: str) -> float:
+    values = [getattr(t, key) for t in trials if not t.error]
+    values = [v for v in values if np.isfinite(v)]
+    return float(np.mean(values)) if values else float("nan")
+
+
+def _select(trials: list[Trial], **where) -> list[Trial]:
+    return [t for t in trials if all(getattr(t, k) == v for k, v in where.items())]
+
+
+def _fmt(value: float, digits: int = 3) -> str:
+    return "-" if not np.isfinite(value) else f"{value:.{digits}f}"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def table_views(trials: list[Trial], config: MappingBenchConfig) -> str:
+    """Table 1: IoU (world AABB) and CD (cm) by number of views, per mode."""
+    header = ["mode"] + [f"IoU {v}v" for v in config.views] + [f"CD {v}v (cm)" for v in config.views]
+    rows = []
+    for mode in config.modes:
+        sel = [_select(trials, mode=mode, views=v, prompt_kind="precise", pose_source="estimated")
+               for v in config.views]
+        rows.append([mode] + [_fmt(_mean(s, "iou_aabb")) for s in sel]
+                    + [_fmt(100 * _mean(s, "cd"), 2) for s in sel])
+    return _table(header, rows)
+
+
+def table_categories(trials: list[Trial], config: MappingBenchConfig) -> str:
+    """Table 2: CD (cm) per category, Mapping (estimated pose) and Recon (ground-truth pose)."""
+    cats = sorted({t.category for t in trials})
+    header = ["method", "setting"] + cats + ["mean"]
+    rows = []
+    for source, setting in (("estimated", "Mapping"), ("ground-truth", "Recon")):
+        for mode in ("joint", "no-prior"):
+            sel = _select(trials, mode=mode, pose_source=source, prompt_kind="precise",
+                          views=config.ablation_views)
+            if not sel:
+                continue
+            rows.append([mode, setting] + [_fmt(100 * _mean(_select(sel, category=c), "cd"), 2)
+                                           for c in cats] + [_fmt(100 * _mean(sel, "cd"), 2)])
+    return _table(header, rows)
+
+
+def table_ablation(trials: list[Trial], config: MappingBenchConfig) -> str:
+    """Ablation: modes and prompt variants at ``ablation_views`` views."""
+    header = ["variant", "IoU", "oriented IoU", "CD (cm)", "F@5cm", "s / object", "failures"]
+    rows = []
+    variants = [(m, "precise") for m in config.ablation_modes]
+    variants += [("joint", k) for k in config.prompt_variants if k != "precise"]
+    for mode, kind in variants:
+        sel = _select(trials, mode=mode, prompt_kind=kind, views=config.ablation_views,
+                      pose_source="estimated")
+        name = mode if kind == "precise" else f"{mode}, prompt '{kind}'"
+        rows.append([name, _fmt(_mean(sel, "iou_aabb")), _fmt(_mean(sel, "iou_oriented")),
+                     _fmt(100 * _mean(sel, "cd"), 2), _fmt(_mean(sel, "fscore")),
+                     _fmt(_mean(sel, "seconds"), 1), str(sum(bool(t.error) for t in sel))])
+    return _table(header, rows)
+
+
+def table_time(trials: list[Trial], config: MappingBenchConfig) -> str:
+    header = ["mode"] + [f"s / object, {v} views" for v in config.views]
+    rows = [[m] + [_fmt(_mean(_select(trials, mode=m, views=v, prompt_kind="precise",
+                                      pose_source="estimated"), "seconds"), 1)
+                   for v in config.views] for m in config.modes]
+    return _table(header, rows)
+
+
+def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path,
+                  command: str) -> str:
+    """Write trials.csv and tables.md into ``out_dir``; return the Markdown."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / "trials.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(asdict(trials[0]).keys()))
+        writer.writeheader()
+        writer.writerows(asdict(t) for t in trials)
+    n_objects = len({(t.sequence, t.object_id) for t in trials})
+    md = "\n\n".join([
+        f"Command: `{command}`",
+        f"{n_objects} object instances, {config.mapper.iterations} iterations, "
+        f"{config.mapper.rays_per_iteration} rays per iteration.",
+        "### Table 1: IoU (world axis-aligned boxes) and CD by number of views\n\n"
+        + table_views(trials, config),
+        f"### Table 2: CD (cm) per category at {config.ablation_views} views\n\n"
+        + table_categories(trials, config),
+        f"### Ablation at {config.ablation_views} views\n\n" + table_ablation(trials, config),
+        "### Seconds per object\n\n" + table_time(trials, config),
+    ]) + "\n"
+    (out_dir / "tables.md").write_text(md)
+    return md

@@ -1,0 +1,223 @@
+"""Real-data benchmark: the TUM RGB-D ``freiburg3_cabinet`` subset.
+
+There are no masks and no object ground truth, so both are made from the data:
+
+- reference shape: a TSDF fusion (open3d) of all frames with the ground-truth poses, cut above
+  the floor plane, largest cluster;
+- reference box: yaw from the minimum-area rectangle of the reference's footprint, z from the
+  floor to the top;
+- per-frame mask: the frame's own depth points above the floor plane, largest cluster (no
+  information from other frames).
+
+The object is then mapped from 1, 3 and 10 frames of one side of the loop (known cameras) and
+scored against the reference (CD in metres, IoU of world boxes).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import ConvexHull, cKDTree
+
+from gom_graph.geometry import backproject, rot_z, transform_points
+from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CabinetConfig:
+    """Segmentation and fusion settings for the cabinet sequence."""
+
+    max_depth: float = 4.0
+    """Depth beyond this (metres) is ignored."""
+    min_height: float = 0.03
+    """Points less than this above the floor plane are floor."""
+    cluster_eps: float = 0.05
+    """DBSCAN neighbourhood radius, metres."""
+    cluster_points: int = 4000
+    """Points kept (by random subsampling) for clustering a frame."""
+    mask_radius: float = 0.03
+    """A pixel joins the mask when its point lies this close to the chosen cluster."""
+    tsdf_voxel: float = 0.01
+    """TSDF voxel size, metres."""
+    downscale: int = 2
+    """Frames are mapped at 1/downscale resolution."""
+
+
+def floor_plane(points_world: np.ndarray) -> np.ndarray:
+    """The dominant plane (a, b, c, d) with a*x + b*y + c*z + d = 0, normal pointing up."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_world))
+    plane, _ = cloud.segment_plane(distance_threshold=0.015, ransac_n=3, num_iterations=500)
+    plane = np.asarray(plane, dtype=np.float64)
+    return plane if plane[2] > 0 else -plane
+
+
+def heights(points_world: np.ndarray, plane: np.ndarray) -> np.ndarray:
+    return points_world @ plane[:3] + plane[3]
+
+
+def largest_cluster(points: np.ndarray, eps: float, min_points: int = 10) -> np.ndarray:
+    """Boolean mask of the largest DBSCAN cluster of ``points``."""
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    labels = np.asarray(cloud.cluster_dbscan(eps=eps, min_points=min_points))
+    if labels.max(initial=-1) < 0:
+        return np.zeros(len(points), bool)
+    best = np.bincount(labels[labels >= 0]).argmax()
+    return labels == best
+
+
+def frame_points_world(frame: RGBDFrame, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """World points of the frame's valid pixels (within ``max_depth``) and their pixel mask."""
+    valid = frame.valid_depth & (np.nan_to_num(frame.depth) < max_depth)
+    points_cam = backproject(frame.depth, frame.intrinsics, valid)
+    return transform_points(frame.T_world_cam, points_cam), valid
+
+
+def object_mask(frame: RGBDFrame, plane: np.ndarray, config: CabinetConfig,
+                rng: np.random.Generator) -> np.ndarray:
+    """H x W mask of the largest above-floor cluster seen in this frame alone."""
+    points, valid = frame_points_world(frame, config.max_depth)
+    above = heights(points, plane) > config.min_height
+    candidates = points[above]
+    mask = np.zeros(valid.shape, bool)
+    if len(candidates) < 50:
+        return mask
+    pick = rng.choice(len(candidates), min(config.cluster_points, len(candidates)), replace=False)
+    sample = candidates[pick]
+    cluster = sample[largest_cluster(sample, config.cluster_eps)]
+    if len(cluster) == 0:
+        return mask
+    dist, _ = cKDTree(cluster).query(candidates, distance_upper_bound=config.mask_radius)
+    pixels = np.flatnonzero(valid.ravel())[above]
+    mask.ravel()[pixels[np.isfinite(dist)]] = True
+    return mask
+
+
+def fuse_reference(frames: list[RGBDFrame], plane: np.ndarray,
+                   config: CabinetConfig) -> np.ndarray:
+    """Reference surface points of the object: TSDF fusion of all frames (open3d's tensor
+    VoxelBlockGrid), cut above the floor plane, largest cluster."""
+    import open3d.core as o3c
+
+    grid = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
+        attr_channels=((1), (1)), voxel_size=config.tsdf_voxel, block_resolution=16,
+        block_count=50000, device=o3c.Device("CPU:0"))
+    for frame in frames:
+        K = o3c.Tensor(frame.intrinsics.K, o3c.float64)
+        extrinsic = o3c.Tensor(np.linalg.inv(frame.T_world_cam), o3c.float64)
+        depth = o3d.t.geometry.Image(o3c.Tensor(
+            np.ascontiguousarray(np.nan_to_num(frame.depth).astype(np.float32))))
+        blocks = grid.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, config.max_depth)
+        grid.integrate(blocks, depth, K, extrinsic, 1.0, config.max_depth)
+    points = grid.extract_point_cloud().point.positions.numpy().astype(np.float64)
+    points = points[heights(points, plane) > config.min_height]
+    return points[largest_cluster(points, config.cluster_eps)]
+
+
+def reference_box(points_world: np.ndarray, plane: np.ndarray) -> ObjectPose:
+    """Upright box of the reference points: min-area footprint rectangle, floor to top."""
+    xy = points_world[:, :2]
+    hull = xy[ConvexHull(xy).vertices]
+    best = None
+    for i in range(len(hull)):
+        edge = hull[(i + 1) % len(hull)] - hull[i]
+        yaw = np.arctan2(edge[1], edge[0])
+        local = xy @ rot_z(yaw)[:2, :2]
+        lo, hi = local.min(0), local.max(0)
+        area = np.prod(hi - lo)
+        if best is None or area < best[0]:
+            best = (area, yaw, lo, hi)
+    _, yaw, lo, hi = best
+    centre_xy = rot_z(yaw)[:2, :2] @ ((lo + hi) / 2)
+    z_floor = -plane[3] / plane[2]
+    z_top = points_world[:, 2].max()
+    t = np.array([centre_xy[0], centre_xy[1], (z_floor + z_top) / 2])
+    scale = np.array([(hi - lo)[0] / 2, (hi - lo)[1] / 2, (z_top - z_floor) / 2])
+    return ObjectPose(rot_z(yaw), t, scale)
+
+
+def downscale_frame(frame: RGBDFrame, factor: int, mask: np.ndarray) -> tuple[RGBDFrame, np.ndarray]:
+    """Frame and mask at 1/factor resolution (depth and mask by nearest sampling: no mixed
+    depths at edges; colour by block averaging)."""
+    if factor == 1:
+        return frame, mask
+    h, w = frame.depth.shape
+    h2, w2 = h // factor, w // factor
+    colour = frame.colour[:h2 * factor, :w2 * factor].reshape(h2, factor, w2, factor, 3)
+    colour = colour.mean((1, 3)).round().astype(np.uint8)
+    o = factor // 2
+    intr = frame.intrinsics
+    small = CameraIntrinsics(intr.fx / factor, intr.fy / factor, intr.cx / factor, intr.cy / factor,
+                             w2, h2)
+    new = RGBDFrame(index=frame.index, timestamp=frame.timestamp, colour=colour,
+                    depth=frame.depth[o::factor, o::factor][:h2, :w2].copy(), intrinsics=small,
+                    T_world_cam=frame.T_world_cam)
+    return new, mask[o::factor, o::factor][:h2, :w2].copy()
+
+
+@dataclass
+class CabinetTrial:
+    views: int
+    mode: str
+    frames: list[int]
+    iou_aabb: float = float("nan")
+    iou_oriented: float = float("nan")
+    cd: float = float("nan")
+    fscore: float = float("nan")
+    seconds: float = float("nan")
+    error: str = ""
+
+
+def one_sided_views(n_views: int, side_frames: int = 10) -> list[int]:
+    """``n_views`` frames evenly spread over the first ``side_frames`` frames (one side of the
+    loop, about 60-90 degrees of it); a single view is the middle one."""
+    if n_views == 1:
+        return [side_frames // 2]
+    return sorted({int(round(x)) for x in np.linspace(0, side_frames - 1, n_views)})
+
+
+def run_cabinet(sequence, prior, mapper_config, views=(1, 3, 10),
+                modes=("joint", "no-prior", "prior-icp"), prompt: str = "a cabinet",
+                config: CabinetConfig = CabinetConfig()) -> tuple[list[CabinetTrial], ObjectPose]:
+    """Map the cabinet from one-sided views in each mode and score against the TSDF reference."""
+    import time
+
+    from gom_graph import metrics
+    from gom_graph.errors import GomGraphError
+    from gom_graph.mapping.object_mapper import ObjectMapper
+    from gom_graph.mapping.observations import ObjectObservation
+
+    frames = [sequence[i] for i in range(len(sequence))]
+    sample = np.concatenate([frame_points_world(f, config.max_depth)[0][::97] for f in frames])
+    plane = floor_plane(sample)
+    reference = fuse_reference(frames, plane, config)
+    ref_box = reference_box(reference, plane)
+    rng = np.random.default_rng(0)
+    mapper = ObjectMapper(prior, mapper_config)
+    trials = []
+    for n_views in views:
+        picks = one_sided_views(n_views)
+        observations = [ObjectObservation(*downscale_frame(frames[i], config.downscale,
+                                                            object_mask(frames[i], plane, config, rng)))
+                        for i in picks]
+        for mode in modes:
+            trial = CabinetTrial(n_views, mode, picks)
+            trials.append(trial)
+            start = time.perf_counter()
+            try:
+                mapped = mapper.map_object(observations, prompt, mode=mode, category="cabinet")
+            except GomGraphError as err:
+                trial.error = str(err)
+                continue
+            trial.seconds = time.perf_counter() - start
+            trial.iou_aabb = metrics.box_iou_aabb(mapped.pose, ref_box)
+            trial.iou_oriented = metrics.box_iou_oriented(mapped.pose, ref_box)
+            if mapped.mesh_world is not None:
+                trial.cd = metrics.chamfer_distance(mapped.mesh_world, reference)
+                trial.fscore = metrics.fscore(mapped.mesh_world, reference)
+    return trials, ref_box

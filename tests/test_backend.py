@@ -1,0 +1,132 @@
+"""Back-end: a small graph with perturbed cameras and objects converges to the truth; iSAM2
+stays determinate for an object seen once; the host plug-in adds, replaces and reports."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+import torch
+
+from gom_graph.factors.synthetic import AnalyticPrior, AnalyticState, StaticMapper, default_scene
+from gom_graph.geometry import so3_log
+from gom_graph.graph import keys
+from gom_graph.graph.backend import BackendConfig, IncrementalMapper, isam2_params, map_sequence
+from gom_graph.graph.plugin import ObjectLayer
+from gom_graph.graph.association import AssociationConfig
+
+
+class PerturbedTruthMapper(StaticMapper):
+    """Initialises each object at its true pose moved by a fixed perturbation (the test knows the
+    answer; a real mapper would start from ICP)."""
+
+    def __init__(self, prior, objects, rot=0.08, trans=0.06, log_scale=0.12) -> None:
+        super().__init__(prior)
+        self.objects = {o.label: o for o in objects}
+        self.delta = (rot, trans, log_scale)
+
+    def initialise(self, observations, prompt):
+        o = self.objects[prompt]
+        rot, trans, ls = self.delta
+        T = gtsam.Pose3(o.pose.rigid()).compose(gtsam.Pose3.Expmap(np.r_[rot, -rot, rot / 2, trans, trans, -trans]))
+        as_t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+        return AnalyticState(self.prior.mean_latent(prompt), as_t(T.translation()),
+                             as_t(so3_log(T.rotation().matrix())), as_t(o.pose.log_scale + ls))
+
+
+def _odometry(frames, sigma_rot=0.01, sigma_trans=0.03, seed=0):
+    rng = np.random.default_rng(seed)
+    out = [frames[0].T_world_cam]
+    for f in frames[1:]:
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, sigma_rot, 3), rng.normal(0, sigma_trans, 3)])
+        out.append(f.T_world_cam @ noise.matrix())
+    return out
+
+
+def _pose_errors(obj, truth):
+    dt = np.linalg.norm(obj.pose.t_world_obj - truth.pose.t_world_obj)
+    dr = np.degrees(np.linalg.norm(so3_log(obj.pose.R_world_obj.T @ truth.pose.R_world_obj)))
+    ds = np.abs(np.log(obj.pose.scale / truth.pose.scale)).max()
+    return dt, dr, ds
+
+
+def test_map_sequence_converges_to_the_truth():
+    frames, objects = default_scene(n_cameras=3, n_objects=2, width=128, height=96)
+    prior = AnalyticPrior()
+    mapper = PerturbedTruthMapper(prior, objects)
+    odometry = _odometry(frames)
+    config = BackendConfig(rounds=2, refine_iterations=5, association=AssociationConfig(min_frames=2))
+    result = map_sequence(frames, odometry, (0.01, 0.03), prior, config, mapper=mapper)
+    assert len(result.objects) == 2
+    assert mapper.refine_calls >= 2, "latents are refined in every round"
+    for obj in result.objects:
+        truth = mapper.objects[obj.category]
+        dt, dr, ds = _pose_errors(obj, truth)
+        assert dt < 0.015, f"{obj.category}: translation off by {dt:.3f} m"
+        assert dr < 2.5, f"{obj.category}: rotation off by {dr:.2f} deg"
+        assert ds < 0.05, f"{obj.category}: log-scale off by {ds:.3f}"
+        assert obj.pose_covariance.shape == (9, 9)
+        assert np.all(np.linalg.eigvalsh(obj.pose_covariance) > 0)
+        assert obj.observed_frames == [0, 1, 2]
+    initial = max(np.linalg.norm(T[:3, 3] - f.T_world_cam[:3, 3]) for T, f in zip(odometry, frames))
+    final = max(np.linalg.norm(result.T_world_cam[f.index][:3, 3] - f.T_world_cam[:3, 3]) for f in frames)
+    assert final < 0.6 * initial and final < 0.02, (initial, final)
+    assert result.stats["graph_error"] < result.stats["graph_error_initial"]
+
+
+def test_incremental_single_view_object_is_determinate():
+    frames, objects = default_scene(n_cameras=3, n_objects=1)
+    prior = AnalyticPrior()
+    mapper = PerturbedTruthMapper(prior, objects)
+    config = BackendConfig(association=AssociationConfig(min_frames=1), refine_every=2,
+                           refine_iterations=3)
+    inc = IncrementalMapper(prior, config, mapper=mapper, odometry_noise=(0.01, 0.03))
+    odometry = _odometry(frames)
+    inc.add_frame(frames[0], odometry[0])  # the object is seen once: weak priors hold it
+    cov = inc.covariance(1)
+    assert cov.shape == (9, 9) and np.all(np.isfinite(cov))
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+    for f, T in zip(frames[1:], odometry[1:]):
+        inc.add_frame(f, T)
+    assert mapper.refine_calls == 1, "refine_every=2 refines after the second frame"
+    result = inc.estimate()
+    dt, dr, ds = _pose_errors(result.objects[0], objects[0])
+    assert dt < 0.02 and dr < 3.0 and ds < 0.06, (dt, dr, ds)
+    assert np.trace(inc.covariance(1)) < np.trace(cov), "more views, less uncertainty"
+    assert sorted(result.T_world_cam) == [0, 1, 2]
+
+
+def test_host_plugin_adds_values_and_replaces_factors():
+    frames, objects = default_scene(n_cameras=2, n_objects=2)
+    prior = AnalyticPrior()
+    mapper = PerturbedTruthMapper(prior, objects)
+    layer = ObjectLayer(prior, mapper=mapper)
+    isam = gtsam.ISAM2(isam2_params())
+    host_keys = [gtsam.symbol("k", 100 + i) for i in range(len(frames))]  # the host's own keys
+    for i, (key, f) in enumerate(zip(host_keys, frames)):
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        values.insert(key, gtsam.Pose3(f.T_world_cam))
+        graph.add(gtsam.PriorFactorPose3(key, gtsam.Pose3(f.T_world_cam),
+                                         gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)))
+        n_host = graph.size()
+        update = layer.add_keyframe(key, f, f.T_world_cam)
+        assert all(not values.exists(k) for k in update.values.keys())
+        graph.push_back(update.factors)
+        values.insert(update.values)
+        result = isam.update(graph, values)
+        layer.commit(update, list(result.getNewFactorsIndices())[n_host:])
+    assert set(layer.objects) == {1, 2}
+    n_before = isam.getFactorsUnsafe().nrFactors()
+    old = list(layer.objects[1].factor_indices)
+    refresh = layer.refine(isam.calculateEstimate(), iterations=2, object_ids=[1])
+    assert refresh.remove_indices == old and refresh.factors.size() == len(old)
+    result = isam.update(refresh.factors, gtsam.Values(), refresh.remove_indices)
+    layer.commit(refresh, list(result.getNewFactorsIndices()))
+    assert isam.getFactorsUnsafe().nrFactors() == n_before
+    estimate = isam.calculateEstimate()
+    mapped = {o.object_id: o for o in layer.mapped_objects(estimate, isam)}
+    for object_id, obj in mapped.items():
+        truth = mapper.objects[obj.category]
+        dt, _, _ = _pose_errors(obj, truth)
+        assert dt < 0.05
+        assert obj.pose_covariance.shape == (9, 9)
