@@ -2,12 +2,14 @@
 vs per-factor callbacks, for the analytic ellipsoid field and the (untrained) ShapeDecoder.
 
     python benchmarks/bench_factors.py [--factors 12] [--repeats 5] [--threads 1]
+                                       [--models volume surface]
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -36,7 +38,8 @@ def build(field, latent, n_factors: int, batched: bool, config: RenderFactorConf
     return graph, values, batch
 
 
-def time_linearise(graph, values, repeats: int) -> float:
+def time_linearise(graph, values, repeats: int) -> tuple[float, float]:
+    """Median (wall, CPU) seconds of one ``graph.linearize`` at slightly moved values."""
     rng = np.random.default_rng(0)
     graph.linearize(values)  # warm-up
     times = []
@@ -45,10 +48,10 @@ def time_linearise(graph, values, repeats: int) -> float:
         for k in values.keys():
             vv.insert(k, rng.normal(0, 1e-3, 3 if gtsam.Symbol(k).chr() == ord("s") else 6))
         moved = values.retract(vv)
-        t = time.perf_counter()
+        wall, cpu = time.perf_counter(), time.process_time()
         graph.linearize(moved)
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+        times.append((time.perf_counter() - wall, time.process_time() - cpu))
+    return tuple(np.median(np.array(times), 0))
 
 
 def main() -> None:
@@ -56,26 +59,33 @@ def main() -> None:
     parser.add_argument("--factors", type=int, default=12)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--models", nargs="+", default=["volume", "surface"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    config = RenderFactorConfig()
     torch.manual_seed(0)
     spec = LatentSpec()
     fields = {
         "ellipsoid (analytic)": (ellipsoid_field, torch.ones(3, dtype=torch.float64)),
         "ShapeDecoder (untrained)": (float64_field(ShapeDecoder(spec)), 0.1 * torch.randn(spec.shape)),
     }
-    print(f"{args.factors} factors, {config.max_mask_pixels}+{config.max_band_pixels} pixels, "
-          f"{config.render.n_samples} samples/ray, {config.weights.n_terms} residuals/pixel, "
+    base = RenderFactorConfig()
+    print(f"{args.factors} factors, {base.max_mask_pixels}+{base.max_band_pixels} pixels, "
+          f"{base.render.n_samples} samples/ray, {base.weights.n_terms} residuals/pixel, "
           f"{args.threads} thread(s)")
-    print("| field | per-factor ms/factor | batched ms/factor | speed-up |")
-    print("|---|---|---|---|")
+    print("ms per factor and linearisation, CPU time (wall time in brackets)")
+    print("| field | residual model | per-factor | batched | speed-up (CPU) |")
+    print("|---|---|---|---|---|")
     for name, (field, latent) in fields.items():
-        per = {}
-        for batched in (False, True):
-            graph, values, batch = build(field, latent, args.factors, batched, config)
-            per[batched] = time_linearise(graph, values, args.repeats) / graph.size() * 1e3
-        print(f"| {name} | {per[False]:.1f} | {per[True]:.1f} | {per[False] / per[True]:.2f}x |")
+        for model in args.models:
+            config = replace(base, residual_model=model)
+            per = {}
+            for batched in (False, True):
+                graph, values, _ = build(field, latent, args.factors, batched, config)
+                wall, cpu = time_linearise(graph, values, args.repeats)
+                per[batched] = (cpu / graph.size() * 1e3, wall / graph.size() * 1e3)
+            cell = lambda t: f"{t[0]:.1f} ({t[1]:.1f})"  # noqa: E731
+            print(f"| {name} | {model} | {cell(per[False])} | {cell(per[True])} | "
+                  f"{per[False][0] / per[True][0]:.2f}x |", flush=True)
 
 
 if __name__ == "__main__":

@@ -74,14 +74,15 @@ def main() -> None:
                               Path(tmp) / f"stages_{s}") for s in seeds]
         mean = {k: float(np.mean([st[k] for st in stages])) for k in stages[0]}
         print("per frame: " + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in mean.items()))
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         for s in seeds:
             generate_sequence(Path(tmp) / f"seq_{s}", s, 0, args.trajectory, args.frames, intr,
                               GenerationConfig())
-        elapsed = time.perf_counter() - start
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - start_cpu
     n = args.scenes * args.frames
     print(f"end to end (scene build + render + noise + write + gt meshes): {elapsed:.2f} s for "
-          f"{n} frames = {n / elapsed:.1f} frames/s")
+          f"{n} frames = {n / elapsed:.1f} frames/s wall clock, {n / cpu:.1f} frames per CPU second")
+    print(f"load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":

@@ -113,8 +113,8 @@ def main() -> None:
     print(f"# prior={prior_name} views={args.views} iterations={args.iterations} "
           f"rays={config.rays_per_iteration} samples={config.render.n_samples} "
           f"threads={args.threads} image={intr.width}x{intr.height}")
-    print("| object | category | mode | init s | total s | ms/iter | t err cm | yaw err deg "
-          "| scale ratio | chamfer cm |")
+    print("| object | category | mode | init s | total s (cpu s) | ms/iter (cpu) | t err cm "
+          "| yaw err deg | scale ratio | chamfer cm |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     mapped_count = 0
     for gt in scene.objects:
@@ -128,15 +128,20 @@ def main() -> None:
         for mode in args.modes.split(","):
             mapper = ObjectMapper(prior, config)
             batch = mapper.prepare(observations)
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             state = mapper.initialise(batch, f"a {gt.category}")
-            t_init = time.perf_counter() - t0
-            t1 = time.perf_counter()
+            t_init, c_init = time.perf_counter() - t0, time.process_time() - c0
+            t1, c1 = time.perf_counter(), time.process_time()
             mapped = mapper.map_object(batch, f"a {gt.category}", mode=mode,
                                        object_id=gt.object_id, category=gt.category,
                                        init_pose=state.pose() if mode != "prior-icp" else None)
-            t_total = time.perf_counter() - t1 + t_init
-            ms = 1000 * (t_total - t_init) / max(args.iterations, 1)
+            t_map, c_map = time.perf_counter() - t1, time.process_time() - c1
+            t3, c3 = time.perf_counter(), time.process_time()
+            mapper._world_mesh(mapped.latent, mapped.pose)
+            t_mesh, c_mesh = time.perf_counter() - t3, time.process_time() - c3
+            t_total, c_total = t_init + t_map, c_init + c_map
+            ms = 1000 * (t_map - t_mesh) / max(args.iterations, 1)
+            ms_cpu = 1000 * (c_map - c_mesh) / max(args.iterations, 1)
             p = mapped.pose
             t_err = 100 * np.linalg.norm(p.t_world_obj - gt.pose.t_world_obj)
             yaw = yaw_error_deg(p.R_world_obj, gt.pose.R_world_obj)
@@ -146,8 +151,9 @@ def main() -> None:
                 from gom_graph.metrics import chamfer_distance
 
                 chamfer = 100 * chamfer_distance(mapped.mesh_world, gt.mesh_world)
-            print(f"| {gt.object_id} | {gt.category} | {mode} | {t_init:.2f} | {t_total:.2f} | "
-                  f"{ms:.1f} | {t_err:.1f} | {yaw:.1f} | {ratio} | {chamfer:.1f} |", flush=True)
+            print(f"| {gt.object_id} | {gt.category} | {mode} | {t_init:.2f} | {t_total:.1f} "
+                  f"({c_total:.1f}) | {ms:.0f} ({ms_cpu:.0f}) | {t_err:.1f} | {yaw:.1f} | {ratio} "
+                  f"| {chamfer:.1f} |", flush=True)
         mapped_count += 1
         if mapped_count >= args.max_objects:
             break

@@ -251,8 +251,9 @@ def _ray_samples(rays: torch.Tensor, config: RenderConfig) -> torch.Tensor:
 
 
 def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Tensor,
-                   config: RenderConfig) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Detached search along each ray: (t_surface (P,), d sdf / dt there (P,), t_min (P,)).
+                   config: RenderConfig) -> tuple[torch.Tensor, ...]:
+    """Detached search along each ray: (t_surface (P,), d sdf / dt there (P,), t_min (P,),
+    hit (P,) bool, sample spacing (P,)).
 
     ``t_surface`` is the first +/- crossing of the sdf (linear interpolation; the ray's closest
     approach where there is none), ``t_min`` the refined (parabola) location of the smallest sdf.
@@ -277,11 +278,19 @@ def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Te
         t_min = gather(t, i_min) + 0.5 * h * ((sa - sc) / curvature).clamp(-1.0, 1.0)
         t_surface = torch.where(has_hit, t_cross, t_min)
         eps = 1e-4
-        pair = torch.stack([t_surface - eps, t_surface + eps], -1)
-        s_pair = field_model(latent, o[:, None] + pair[..., None] * d[:, None])[0]
-        slope = (s_pair[:, 1] - s_pair[:, 0]) / (2 * eps)
-        slope = torch.where(slope.abs() < 1e-6, torch.full_like(slope, -1e-6), slope)
-    return t_surface, slope, t_min
+
+        def sdf_and_slope(t_at: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            at = torch.stack([t_at - eps, t_at, t_at + eps], -1)
+            s3 = field_model(latent, o[:, None] + at[..., None] * d[:, None])[0]
+            return s3[:, 1], (s3[:, 2] - s3[:, 0]) / (2 * eps)
+
+        for _ in range(2):  # Newton, kept inside the bracketing samples
+            s_at, slope = sdf_and_slope(t_surface)
+            newton = t_surface - s_at / torch.where(slope < -1e-6, slope, torch.full_like(slope, -1.0))
+            t_surface = torch.where(has_hit, torch.minimum(torch.maximum(newton, t0), t1), t_surface)
+        _, slope = sdf_and_slope(t_surface)
+        slope = torch.where(has_hit & (slope < -1e-6), slope, torch.full_like(slope, -1.0))
+    return t_surface, slope, t_min, has_hit, h
 
 
 def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torch.Tensor,
@@ -298,20 +307,29 @@ def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_o
     - opacity: ``sigmoid(-sharpness * sdf(p(t_min)))`` at the detached minimiser of the sdf
       along the ray (envelope theorem: the minimum's derivative is the partial derivative there).
     """
-    t_surface, slope, t_min = surface_points(field_model, latent, rays, render_config)
+    t_surface, slope, t_min, hit, spacing = surface_points(field_model, latent, rays, render_config)
     o, d = rays[:, :3], rays[:, 3:]
     points = o[:, None] + torch.stack([t_surface, t_min], -1)[..., None] * d[:, None]
-    sdf, rgb = field_model(latent, points)
-    depth_hat = t_surface - sdf[:, 0] / slope
+    sdf, _ = field_model(latent, points)
+    # Newton correction on hitting rays only (a miss has no surface: its depth term is scaled
+    # away by the opacity), bounded by the sample spacing against grazing rays
+    step = torch.where(hit, sdf[:, 0] / slope, torch.zeros_like(slope))
+    depth_hat = t_surface - torch.maximum(torch.minimum(step, spacing), -spacing)
     min_sdf = sdf[:, 1]
     opacity = torch.sigmoid(-render_config.sharpness * min_sdf)
     inside = mask * active
-    depth = opacity * (depth_hat - depth_obs) * depth_valid * active / weights.sigma_depth
+    # grazing rays (min sdf close to 0) have an ill-conditioned surface depth: fade their depth
+    # residual out smoothly over a margin of 4 / sharpness below the surface
+    depth_weight = torch.clamp(-min_sdf * render_config.sharpness / 4.0, 0.0, 1.0)
+    depth = depth_weight * (depth_hat - depth_obs) * depth_valid * active / weights.sigma_depth
     silhouette = (opacity - mask) * active / weights.sigma_silhouette
     miss = torch.relu(min_sdf) * inside * weights.miss_weight
     columns = [depth, silhouette, miss]
     if weights.use_colour:
-        colour = opacity[:, None] * (rgb[:, 0] - colour_obs) * inside[:, None]
+        # colour at the differentiable surface point (the detached t_surface would miss how
+        # the colour slides along the ray when the surface moves)
+        rgb_surface = field_model(latent, o + depth_hat[:, None] * d)[1]
+        colour = depth_weight[:, None] * (rgb_surface - colour_obs) * inside[:, None]
         columns += list((colour / weights.sigma_colour).unbind(-1))
     return torch.stack(columns, -1)
 

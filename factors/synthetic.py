@@ -138,7 +138,7 @@ class StaticMapper:
                                                   backproject(o.frame.depth, o.frame.intrinsics, o.mask))
                                  for o in observations])
         lo, hi = np.percentile(points, 2, 0), np.percentile(points, 98, 0)
-        as_t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+        as_t = lambda x: torch.tensor(np.array(x, dtype=np.float64))  # noqa: E731
         return AnalyticState(self.prior.mean_latent(prompt), as_t((lo + hi) / 2),
                              as_t([0.0, 0.0, self.yaw]), as_t(np.log(np.maximum((hi - lo) / 2, 0.05))))
 

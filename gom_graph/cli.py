@@ -140,7 +140,9 @@ def print_summary(summary: Any) -> None:
 @handles_errors
 def map_command(
     sequence: Path = typer.Argument(..., help="Sequence folder."),
-    format: str = typer.Option("synthetic", "--format", "-f", help="Dataset format: synthetic, tum, scannet."),
+    format: Optional[str] = typer.Option(None, "--format", "-f",
+                                         help="Dataset format: synthetic, tum, scannet "
+                                              "[default: dataset.format of the config, synthetic]."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (created atomically)."),
     config: Optional[Path] = ConfigOption,
     set_: Optional[list[str]] = SetOption,
@@ -150,7 +152,7 @@ def map_command(
     from gom_graph import pipeline
     from gom_graph.config import load_config
 
-    cfg = load_config(config, [f"dataset.format={format}", *(set_ or [])])
+    cfg = load_config(config, [*([f"dataset.format={format}"] if format else []), *(set_ or [])])
     pipeline.load_plugins()
     summary = pipeline.run_map(sequence, output, cfg, overwrite, show_progress=_progress())
     print_summary(summary)
@@ -227,25 +229,30 @@ def train_prior_command(
     config: Optional[Path] = ConfigOption,
     set_: Optional[list[str]] = SetOption,
 ) -> None:
-    """Train the bundled shape decoder and diffusion prior on procedural shapes (CPU)."""
+    """Train the bundled shape decoder and diffusion prior on procedural shapes (CPU).
+
+    Settings: gom_graph.prior.training.BundledTrainConfig, e.g. --set prior.steps=2000."""
     from gom_graph.config import load_section
 
     try:
         from gom_graph.prior import training
     except ImportError as err:
         raise InputError(f"prior training is not available: {err}") from None
-    config_cls = getattr(training, "BundledTrainConfig", None) or getattr(training, "TrainConfig")
-    train_config = load_section(config_cls, config, set_ or [])
-    result = training.train_bundled(train_config)
-    console.print(f"trained: {result}")
+    train_config = load_section(training.BundledTrainConfig, config, set_ or [])
+    prior = training.train_bundled(train_config)
+    console.print(f"bundled prior ({len(prior.categories)} categories: {', '.join(prior.categories)}) "
+                  f"written to {train_config.output_dir}")
 
 
 # ----------------------------------------------------------------------------- bench
 BENCH_SUITES: dict[str, str] = {
-    "views": "bench_views.py",
-    "prior": "bench_prior.py",
-    "graph": "bench_graph.py",
-    "speed": "bench_speed.py",
+    "mapping": "bench_mapping.py",
+    "object-mapper": "bench_object_mapper.py",
+    "factors": "bench_factors.py",
+    "fitting": "bench_fitting.py",
+    "generation": "bench_generation.py",
+    "odometry-tum": "bench_odometry_tum.py",
+    "tum-cabinet": "bench_tum_cabinet.py",
 }
 """Benchmark suite name -> script in benchmarks/ (each prints what it measured)."""
 

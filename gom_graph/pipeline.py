@@ -7,6 +7,7 @@ sources and priors come from ``gom_graph.registry`` by name.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import logging
@@ -65,6 +66,19 @@ def track(items: Iterable[T], description: str, total: int | None = None,
     yield from rich_track(items, description=description, total=total, transient=True)
 
 
+@contextlib.contextmanager
+def status(description: str, enabled: bool = True) -> Iterator[None]:
+    """A rich spinner on stderr for a stage without progress callbacks."""
+    log.info(description)
+    if not enabled:
+        yield
+        return
+    from rich.console import Console
+
+    with Console(stderr=True).status(description):
+        yield
+
+
 # ----------------------------------------------------------------------------- loading
 @dataclass
 class LoadedSequence:
@@ -94,7 +108,9 @@ def open_sequence(path: Path, config: GomConfig) -> Any:
 
 
 def _ground_truth_of(dataset: Any) -> list[GroundTruthObject]:
-    objects = getattr(dataset, "ground_truth_objects", None)
+    """The dataset's ground-truth objects: its ``ground_truth()`` method (synthetic) or
+    ``ground_truth_objects`` attribute; none for datasets without object ground truth."""
+    objects = getattr(dataset, "ground_truth", None) or getattr(dataset, "ground_truth_objects", None)
     if callable(objects):
         objects = objects()
     return list(objects or [])
@@ -456,17 +472,20 @@ def _with_poses(frames: list[RGBDFrame], poses: list[np.ndarray]) -> list[RGBDFr
     return [dataclasses.replace(f, T_world_cam=T) for f, T in zip(frames, poses)]
 
 
-def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Components
-         ) -> MapResult:
-    log.info("odometry: %s over %d frames", config.odometry.source, len(sequence.frames))
-    odometry = components.estimate_odometry(sequence.frames, config)
-    prior = components.load_prior(config)
+def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Components,
+         show_progress: bool) -> MapResult:
+    with status(f"odometry ({config.odometry.source}) over {len(sequence.frames)} frames",
+                show_progress):
+        odometry = components.estimate_odometry(sequence.frames, config)
+    with status(f"loading the shape prior '{config.prior.name}'", show_progress):
+        prior = components.load_prior(config)
     sequence.skipped += check_prompts(sequence.frames, prior, config)
     keep = odometry.keyframes if odometry.keyframes is not None else range(len(sequence.frames))
     poses = [odometry.T_world_cam[k] for k in keep]
     frames = _with_poses([sequence.frames[k] for k in keep], poses)
-    log.info("mapping %d keyframes of %d frames", len(frames), len(sequence.frames))
-    result = components.map_sequence(frames, poses, odometry.noise, prior, config, sink)
+    with status(f"mapping {len(frames)} keyframes of {len(sequence.frames)} frames "
+                f"(mode {config.mode})", show_progress):
+        result = components.map_sequence(frames, poses, odometry.noise, prior, config, sink)
     for obj in result.objects:
         sink.log_object(obj)
     if result.T_world_cam:
@@ -484,13 +503,15 @@ def map_into(staging: Path, sequence_path: Path, config: GomConfig,
     sequence = components.load_sequence(sequence_path, config, show_progress)
     sink, recording = _make_sink(staging, config, components)
     try:
-        result = _map(sequence, config, sink, components)
+        result = _map(sequence, config, sink, components, show_progress)
     finally:
         sink.close()
-    per_object, per_map = (evaluate(result, sequence, config)
-                           if config.evaluation.enabled else ({}, {}))
-    extras = build_extras(result, sequence, config, per_object, per_map, recording)
-    outputs.write_outputs(staging, result, extras)
+    with status("evaluating against ground truth", show_progress and bool(sequence.ground_truth)):
+        per_object, per_map = (evaluate(result, sequence, config)
+                               if config.evaluation.enabled else ({}, {}))
+    with status("writing outputs", show_progress):
+        extras = build_extras(result, sequence, config, per_object, per_map, recording)
+        outputs.write_outputs(staging, result, extras)
     return RunSummary(staging, sequence.name, len(sequence.frames), result, per_object, per_map,
                       sequence.skipped, time.perf_counter() - start)
 

@@ -29,7 +29,7 @@ class PerturbedTruthMapper(StaticMapper):
         o = self.objects[prompt]
         rot, trans, ls = self.delta
         T = gtsam.Pose3(o.pose.rigid()).compose(gtsam.Pose3.Expmap(np.r_[rot, -rot, rot / 2, trans, trans, -trans]))
-        as_t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))  # noqa: E731
+        as_t = lambda x: torch.tensor(np.array(x, dtype=np.float64))  # noqa: E731
         return AnalyticState(self.prior.mean_latent(prompt), as_t(T.translation()),
                              as_t(so3_log(T.rotation().matrix())), as_t(o.pose.log_scale + ls))
 

@@ -163,16 +163,16 @@ def test_view_spawns_rerun(tmp_path, monkeypatch):
 
 
 def test_bench_unknown_suite():
-    assert_one_line_error(invoke("bench", "nope"), "unknown benchmark suite", "views")
+    assert_one_line_error(invoke("bench", "nope"), "unknown benchmark suite", "mapping")
 
 
 def test_bench_dispatches_to_script(monkeypatch):
     calls = []
     monkeypatch.setattr(cli.subprocess, "call", lambda command: calls.append(command) or 0)
     monkeypatch.setattr(cli.Path, "is_file", lambda self: True)
-    result = invoke("bench", "views", "--quick")
+    result = invoke("bench", "mapping", "--quick")
     assert result.exit_code == 0, result.output
-    assert calls[0][1].endswith("benchmarks/" + cli.BENCH_SUITES["views"])
+    assert calls[0][1].endswith("benchmarks/" + cli.BENCH_SUITES["mapping"])
     assert calls[0][2:] == ["--quick"]
 
 

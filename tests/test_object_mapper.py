@@ -79,9 +79,9 @@ def test_every_mode_runs_and_reduces_the_loss(mode: str) -> None:
     if MODES[mode].prior_step is not None:
         assert len(sink.scalars["objects/3/prior/delta_norm"]) == FAST["iterations"] // 2
 
-    start = ObjectState.from_pose(START, torch.as_tensor(mapped.latent).reshape(-1))
-    end = ObjectState.from_pose(mapped.pose, mapped.latent.reshape(-1))
-    start.z = mapper._initial_latent("a chair", MODES[mode].latent_init or "mean")
+    start = ObjectState.from_pose(START, mapper._initial_latent("a chair",
+                                                                MODES[mode].latent_init or "mean"))
+    end = ObjectState.from_pose(mapped.pose, prior.normalise(mapped.latent))
     assert fixed_loss(mapper, end, batch) < 0.9 * fixed_loss(mapper, start, batch)
     # the pose moved toward the truth
     assert (np.linalg.norm(mapped.pose.t_world_obj - TRUE_POSE.t_world_obj)

@@ -95,3 +95,17 @@ def test_split_seeds_are_disjoint() -> None:
         split_seeds("val", 3)
     with pytest.raises(InputError):
         split_seeds("train", -1)
+
+
+def test_surface_samples_skip_buried_faces_and_keep_shared_exterior_faces() -> None:
+    big = Part("big", "box", np.zeros(3), np.ones(3), np.ones(3))
+    # A box inside the big one that shares its faces x = 1, y = +-1 and z = 1.
+    corner = Part("corner", "box", np.array([0.5, 0.0, 0.5]), np.array([0.5, 1.0, 0.5]), np.zeros(3))
+    shape = ProceduralShape("cabinet", 0, [big, corner], np.ones(3))
+    points = shape.sample_surface(12000, np.random.default_rng(0))
+    on_cube = np.isclose(np.abs(points).max(axis=1), 1.0)
+    assert on_cube.all(), "nothing is sampled on the inner box's buried faces"
+    front = np.isclose(points[:, 0], 1.0)
+    # Uniform over the cube: 1/6 of the samples on x = 1, half of those with z > 0, no duplicates.
+    assert abs(front.mean() - 1 / 6) < 0.02
+    assert abs((points[front, 2] > 0).mean() - 0.5) < 0.05

@@ -184,7 +184,7 @@ def test_write_read_round_trip(tmp_path: Path) -> None:
         np.testing.assert_allclose(loaded.T_world_cam, original.T_world_cam, atol=1e-8)
         assert loaded.timestamp == pytest.approx(original.timestamp, abs=1e-6)
         assert loaded.instance_labels == {1: "chair", 2: "table"}
-    objects = sequence.ground_truth()
+    objects = sequence.ground_truth_objects()
     assert [o.category for o in objects] == ["chair", "table"]
     np.testing.assert_allclose(objects[0].pose.scale, [0.3, 0.2, 0.4])
     np.testing.assert_allclose(objects[0].mesh_world.bounds, [[-0.3, -0.2, 0.0], [0.3, 0.2, 0.8]])
@@ -272,6 +272,14 @@ def test_missing_and_corrupt_files_raise_input_error(dataset: list[Path], tmp_pa
     (bad_json / "intrinsics.json").write_text("{not json")
     with pytest.raises(InputError, match="corrupt JSON"):
         SyntheticSequence(bad_json)
+    bad_intrinsics = _copy(dataset[0], tmp_path / "bad_intrinsics")
+    (bad_intrinsics / "intrinsics.json").write_text('{"fx": "wide", "fy": 1, "cx": 1, "cy": 1}')
+    with pytest.raises(InputError, match="intrinsics"):
+        SyntheticSequence(bad_intrinsics)
+    bad_labels = _copy(dataset[0], tmp_path / "bad_labels")
+    (bad_labels / "labels.json").write_text('{"one": "chair"}')
+    with pytest.raises(InputError, match="integer instance ids"):
+        SyntheticSequence(bad_labels)
     no_mesh = _copy(dataset[0], tmp_path / "no_mesh")
     (no_mesh / "gt" / "meshes" / "object_001.ply").unlink()
     with pytest.raises(InputError, match="missing ground-truth mesh"):

@@ -1,6 +1,14 @@
-# `gom-graph demo`: a small synthetic test scene mapped on CPU in a few minutes.
+# `gom-graph demo`: one small synthetic test scene mapped on CPU in a few minutes.
 # Applied on top of default.yaml; --config and --set still override it.
 odometry:
   source: ground-truth
+backend:
+  rounds: 2
+  refine_iterations: 20
+mapper:
+  iterations: 20
+  rays_per_iteration: 128
+  points_per_iteration: 128
+  mesh_resolution: 40
 evaluation:
   num_samples: 3000

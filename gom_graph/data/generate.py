@@ -120,5 +120,7 @@ def generate_dataset(out_dir: Path, n_scenes: int, split: str, seed: int,
     index = {"split": split, "seed": int(seed), "trajectory": trajectory, "n_frames": int(n_frames),
              "width": int(width), "height": int(height),
              "sequences": [{"path": p.name, "scene_seed": s} for p, s in zip(paths, seeds)]}
-    atomic_write_text(out_dir / "dataset.json", json.dumps(index, indent=1, sort_keys=True) + "\n")
+    text = json.dumps(index, indent=1, sort_keys=True) + "\n"
+    index_path = atomic_write_text(out_dir / "dataset.json", text)
+    index_path.chmod(0o644)  # temporary files are created private
     return paths

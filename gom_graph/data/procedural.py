@@ -6,7 +6,9 @@ front, y left, z up, floor at z = 0) and then normalised per axis so that the un
 has the axis-aligned bounding box [-1, 1]^3 exactly; the metric half-extents are kept in
 ``half_extents_m`` (the ``scale`` of a 9-DoF pose). Cylinders stand along z; under anisotropic
 normalisation their radius is divided by the geometric mean of the x and y half-extents so that
-they stay circular in the canonical frame (and exact SDFs stay available).
+they stay circular in the canonical frame (and exact SDFs stay available); scaled back to metres
+by ``half_extents_m`` such a cylinder is slightly elliptic, and the ground-truth world meshes of
+the synthetic scenes are built exactly that way.
 
 Parts thinner than ``MIN_HALF_SIZE`` canonical units (half-size) are thickened, so that a coarse
 latent grid (8^3 over [-1.25, 1.25]^3) can still represent them.
@@ -32,6 +34,8 @@ TEST_SEED_OFFSET = 1_000_000
 
 PART_KINDS = ("box", "cylinder")
 _SDF_CHUNK = 16384
+_NORMAL_STEP = 1e-6
+"""Step along a sample's normal used to test whether the space outside it is free."""
 _CYLINDER_SECTIONS = 32
 
 
@@ -82,21 +86,25 @@ class Part:
     def surface_area(self) -> float:
         return _AREA_BY_KIND[self.kind](self.half_size)
 
-    def sample_surface(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """``n`` points uniformly distributed on the primitive's surface."""
-        return _SAMPLER_BY_KIND[self.kind](self.half_size, n, rng) + self.centre
+    def sample_surface(self, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` points uniformly distributed on the primitive's surface, and their outward normals."""
+        points, normals = _SAMPLER_BY_KIND[self.kind](self.half_size, n, rng)
+        return points + self.centre, normals
 
 
 def _box_sdf(p: np.ndarray, h: np.ndarray) -> np.ndarray:
-    q = np.abs(p) - h
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
-    return outside + np.minimum(q.max(axis=-1), 0.0)
+    q = np.abs(p)
+    q -= h
+    inside = np.minimum(q.max(axis=-1), 0.0)
+    np.maximum(q, 0.0, out=q)
+    return np.sqrt(np.einsum("...k,...k->...", q, q)) + inside
 
 
 def _cylinder_sdf(p: np.ndarray, h: np.ndarray) -> np.ndarray:
-    d = np.stack([np.hypot(p[..., 0], p[..., 1]) - h[..., 0], np.abs(p[..., 2]) - h[..., 2]], axis=-1)
-    outside = np.linalg.norm(np.maximum(d, 0.0), axis=-1)
-    return outside + np.minimum(d.max(axis=-1), 0.0)
+    radial = np.hypot(p[..., 0], p[..., 1]) - h[..., 0]
+    axial = np.abs(p[..., 2]) - h[..., 2]
+    inside = np.minimum(np.maximum(radial, axial), 0.0)
+    return np.hypot(np.maximum(radial, 0.0), np.maximum(axial, 0.0)) + inside
 
 
 def _box_area(h: np.ndarray) -> float:
@@ -114,7 +122,9 @@ def _sample_box(h: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     points = rng.uniform(-1.0, 1.0, size=(n, 3))
     sign = rng.choice([-1.0, 1.0], size=n)
     points[np.arange(n), axis] = sign
-    return points * h
+    normals = np.zeros((n, 3))
+    normals[np.arange(n), axis] = sign
+    return points * h, normals
 
 
 def _sample_cylinder(h: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -124,7 +134,11 @@ def _sample_cylinder(h: np.ndarray, n: int, rng: np.random.Generator) -> np.ndar
     angle = rng.uniform(0.0, 2.0 * np.pi, size=n)
     radius = np.where(on_side, r, r * np.sqrt(rng.uniform(size=n)))
     z = np.where(on_side, rng.uniform(-hh, hh, size=n), rng.choice([-hh, hh], size=n))
-    return np.stack([radius * np.cos(angle), radius * np.sin(angle), z], axis=1)
+    points = np.stack([radius * np.cos(angle), radius * np.sin(angle), z], axis=1)
+    normals = np.where(on_side[:, None],
+                       np.stack([np.cos(angle), np.sin(angle), np.zeros(n)], axis=1),
+                       np.stack([np.zeros(n), np.zeros(n), np.sign(z)], axis=1))
+    return points, normals
 
 
 _SDF_BY_KIND: dict[str, Callable[[np.ndarray, np.ndarray], np.ndarray]] = {
@@ -183,10 +197,12 @@ class ProceduralShape:
         return trimesh.util.concatenate([p.mesh() for p in self.parts])
 
     def sample_surface(self, n: int, rng: np.random.Generator) -> np.ndarray:
-        """``n`` points on the exterior surface of the union.
+        """``n`` points uniformly distributed on the exterior surface of the union.
 
-        Points on one part's surface that lie inside (or on the surface of) another part are
-        rejected, so faces where two parts touch are not sampled.
+        A point drawn on one part's surface is kept when it is not inside another part and the
+        space just outside it (along the part's normal) is free, so faces buried against another
+        part are never sampled. Where two parts share an exterior face, only the first part's
+        samples are kept, so the density stays uniform.
         """
         if n < 0:
             raise InputError(f"cannot sample {n} points")
@@ -196,21 +212,25 @@ class ProceduralShape:
         for _ in range(100):
             if total >= n:
                 break
-            batch = max(2 * (n - total), 256)
-            counts = rng.multinomial(batch, areas / areas.sum())
+            counts = rng.multinomial(max(2 * (n - total), 256), areas / areas.sum())
             for i, (part, count) in enumerate(zip(self.parts, counts)):
-                if count == 0:
-                    continue
-                points = part.sample_surface(int(count), rng)
-                others = self.part_sdf(points)
-                others[:, i] = np.inf
-                exterior = points[others.min(axis=1) > 1e-7]
-                kept.append(exterior)
-                total += len(exterior)
+                if count > 0:
+                    exterior = self._exterior_samples(i, *part.sample_surface(int(count), rng))
+                    kept.append(exterior)
+                    total += len(exterior)
         if total < n:
             raise InputError(f"{self.category} {self.seed}: could not sample {n} surface points")
         points = np.concatenate(kept)
         return points[rng.permutation(len(points))[:n]]
+
+    def _exterior_samples(self, i: int, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        tol = 1e-9
+        others = np.delete(self.part_sdf(points), i, axis=1)
+        outside = np.delete(self.part_sdf(points + _NORMAL_STEP * normals), i, axis=1)
+        earlier = np.abs(others[:, :i]) <= tol  # columns of parts 0 .. i-1
+        keep = (others.min(axis=1, initial=np.inf) > -tol) & (outside.min(axis=1, initial=np.inf) > 0)
+        keep &= ~earlier.any(axis=1)
+        return points[keep]
 
     def aabb(self) -> tuple[np.ndarray, np.ndarray]:
         return _union_aabb(self.parts)
@@ -269,10 +289,10 @@ def normalise_parts(parts_m: list[Part]) -> tuple[list[Part], np.ndarray]:
     for _ in range(50):
         parts = _fit_unit_cube(_thicken(parts))
         lo, hi = _union_aabb(parts)
-        thin = min(float(p.half_size.min()) for p in parts)
-        if np.abs(lo + 1).max() < 1e-12 and np.abs(hi - 1).max() < 1e-12 and thin > 0.97 * MIN_HALF_SIZE:
-            break
-    return parts, half_extents
+        fits = max(np.abs(lo + 1).max(), np.abs(hi - 1).max()) < 1e-12
+        if fits and min(float(p.half_size.min()) for p in parts) > 0.97 * MIN_HALF_SIZE:
+            return parts, half_extents
+    raise RuntimeError(f"normalising {len(parts)} parts did not converge (AABB {lo} .. {hi})")
 
 
 # ----------------------------------------------------------------------------- building

@@ -173,21 +173,14 @@ def _room(rng: np.random.Generator, half: np.ndarray, config: SceneConfig) -> tr
     return trimesh.util.concatenate(meshes)
 
 
-def make_scene(seed: int, config: SceneConfig | None = None) -> Scene:
-    """The synthetic room ``seed``; deterministic in (seed, config)."""
-    config = config or SceneConfig()
-    if int(seed) != seed or seed < 0:
-        raise InputError(f"scene seeds are non-negative integers, got {seed!r}")
-    rng = np.random.default_rng(np.random.SeedSequence([7919, int(seed)]))
-    shape_offset = TEST_SEED_OFFSET if split_of_seed(seed) == "test" else 0
-    n_objects = int(rng.integers(config.min_objects, config.max_objects + 1))
-    categories = [config.categories[i] for i in rng.integers(len(config.categories), size=n_objects)]
-    shapes = [make_shape(c, shape_offset + int(rng.integers(TEST_SEED_OFFSET))) for c in categories]
+def _place_objects(rng: np.random.Generator, config: SceneConfig, shapes: list[ProceduralShape],
+                   seed: int) -> tuple[list[GroundTruthObject], dict[int, ProceduralShape], np.ndarray]:
+    """Objects (ids 1, 2, ...), their shapes by id, and all footprint corners (M, 2)."""
     # Largest first: big objects are the hardest to fit.
     order = np.argsort([-np.prod(s.half_extents_m[:2]) for s in shapes], kind="stable")
-    # The disc must be large enough for the footprints to fit at a packing density of ~40%.
+    # The disc must be large enough for the footprints to fit at a packing density of ~50%.
     area = sum(4.0 * s.half_extents_m[0] * s.half_extents_m[1] for s in shapes)
-    radius = max(rng.uniform(*config.cluster_radius_m), float(np.sqrt(2.5 * area / np.pi)))
+    radius = max(rng.uniform(*config.cluster_radius_m), float(np.sqrt(2.0 * area / np.pi)))
     placed: list[np.ndarray] = []
     objects: list[GroundTruthObject] = []
     by_id: dict[int, ProceduralShape] = {}
@@ -201,12 +194,25 @@ def make_scene(seed: int, config: SceneConfig | None = None) -> Scene:
             pose = _place(rng, config, shape.half_extents_m, placed, radius)
         if pose is None:
             if len(objects) >= config.min_objects:
-                continue
+                continue  # leave this one out
             raise InputError(f"scene {seed}: could not place {config.min_objects} objects")
         object_id = len(objects) + 1
         objects.append(GroundTruthObject(object_id, shape.category, pose, _object_mesh(shape, pose)))
         by_id[object_id] = shape
-    corners = np.concatenate(placed)
+    return objects, by_id, np.concatenate(placed)
+
+
+def make_scene(seed: int, config: SceneConfig | None = None) -> Scene:
+    """The synthetic room ``seed``; deterministic in (seed, config)."""
+    config = config or SceneConfig()
+    if int(seed) != seed or seed < 0:
+        raise InputError(f"scene seeds are non-negative integers, got {seed!r}")
+    rng = np.random.default_rng(np.random.SeedSequence([7919, int(seed)]))
+    shape_offset = TEST_SEED_OFFSET if split_of_seed(seed) == "test" else 0
+    n_objects = int(rng.integers(config.min_objects, config.max_objects + 1))
+    categories = [config.categories[i] for i in rng.integers(len(config.categories), size=n_objects)]
+    shapes = [make_shape(c, shape_offset + int(rng.integers(TEST_SEED_OFFSET))) for c in categories]
+    objects, by_id, corners = _place_objects(rng, config, shapes, int(seed))
     cluster = float(np.linalg.norm(corners, axis=1).max())
     half = np.full(2, cluster + config.wall_clearance_m) + rng.uniform(0.0, 1.0, size=2)
     centre = np.array([0.0, 0.0, config.look_at_height_m])

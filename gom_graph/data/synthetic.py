@@ -182,18 +182,32 @@ class SyntheticSequence:
         if not self.root.is_dir():
             raise InputError(f"synthetic sequence folder {self.root} does not exist")
         self.meta = self._read_meta()
-        intrinsics = _read_json(self.root / "intrinsics.json")
-        if not isinstance(intrinsics, dict):
-            raise InputError(f"{self.root / 'intrinsics.json'} must hold an object")
-        self.intrinsics = CameraIntrinsics.from_dict(intrinsics)
-        labels = _read_json(self.root / "labels.json")
-        if not isinstance(labels, dict):
-            raise InputError(f"{self.root / 'labels.json'} must map instance ids to categories")
-        self.labels = {int(k): str(v) for k, v in labels.items()}
+        self.intrinsics = self._read_intrinsics()
+        self.labels = self._read_labels()
         self.records = read_poses(self.root / "poses.txt")
         if len(self.records) != self.meta["n_frames"]:
             raise InputError(f"{self.root}: poses.txt has {len(self.records)} frames, meta.json says "
                              f"{self.meta['n_frames']}")
+
+    def _read_intrinsics(self) -> CameraIntrinsics:
+        path = self.root / "intrinsics.json"
+        data = _read_json(path)
+        if not isinstance(data, dict):
+            raise InputError(f"{path} must hold an object")
+        try:
+            return CameraIntrinsics.from_dict(data)
+        except InputError as err:
+            raise InputError(f"{path}: {err}") from None
+        except (TypeError, ValueError) as err:
+            raise InputError(f"{path}: non-numeric intrinsics ({err})") from None
+
+    def _read_labels(self) -> dict[int, str]:
+        path = self.root / "labels.json"
+        data = _read_json(path)
+        try:
+            return {int(k): str(v) for k, v in data.items()}
+        except (AttributeError, ValueError):
+            raise InputError(f"{path} must map integer instance ids to categories") from None
 
     def _read_meta(self) -> dict:
         meta = _read_json(self.root / "meta.json")
@@ -257,6 +271,10 @@ class SyntheticSequence:
             mesh = _load_mesh(self.root / "gt" / mesh_file) if load_meshes else None
             objects.append(GroundTruthObject(object_id, category, pose, mesh))
         return objects
+
+    def ground_truth_objects(self) -> list[GroundTruthObject]:
+        """Ground-truth objects with their world meshes (the name the pipeline looks for)."""
+        return self.ground_truth()
 
 
 def _load_mesh(path: Path) -> trimesh.Trimesh:

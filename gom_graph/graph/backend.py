@@ -143,7 +143,7 @@ def state_pose(state: Any) -> tuple[gtsam.Pose3, np.ndarray]:
 def with_pose(state: Any, pose: gtsam.Pose3, log_scale: np.ndarray) -> Any:
     """Copy of an ObjectState with a new pose (tensors keep their dtype)."""
     like = torch.as_tensor(state.t)
-    t = lambda x: torch.as_tensor(np.asarray(x), dtype=like.dtype)  # noqa: E731
+    t = lambda x: torch.tensor(np.array(x, dtype=np.float64), dtype=like.dtype)  # noqa: E731
     fields = dict(t=t(pose.translation()), rotvec=t(so3_log(pose.rotation().matrix())),
                   log_scale=t(log_scale))
     if dataclasses.is_dataclass(state):

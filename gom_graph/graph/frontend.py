@@ -32,7 +32,7 @@ import logging
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -440,7 +440,7 @@ def get_given(poses: dict[int, np.ndarray]) -> GivenPoses:
 
 
 # ----------------------------------------------------------------------------- driver
-def track(source: PoseSource, frames: Sequence[RGBDFrame] | object,
+def track(source: PoseSource, frames: Iterable[RGBDFrame],
           keyframe_config: KeyframeConfig | None = None,
           noise_config: StepNoiseConfig | None = None,
           T_world_ref: np.ndarray | None = None) -> Trajectory:

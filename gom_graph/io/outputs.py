@@ -123,6 +123,9 @@ def object_record(obj: MappedObject, files: dict[str, object],
     }
     if obj.pose_covariance is not None:
         record["pose_covariance"] = np.asarray(obj.pose_covariance).tolist()
+    metrics = dict(metrics or {})
+    if "ground_truth_id" in metrics:
+        record["ground_truth_id"] = int(metrics.pop("ground_truth_id"))
     if metrics:
         record["metrics"] = {k: float(v) for k, v in metrics.items()}
     return record

@@ -69,8 +69,12 @@ class PoseInitConfig:
     with a direction cosine of at least this much along the axis."""
     default_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Typical half-extent ratios used when the prior has no ``typical_half_extents``."""
-    extent_percentile: float = 0.5
+    extent_percentile: float = 2.0
     """Robust extents: the [p, 100 - p] percentiles of the points along each axis."""
+    floor_z: float | None = None
+    """If set, objects are assumed to stand on a floor at this world height: the box's bottom
+    extends down to it (the lower part of an object is often occluded by what stands in front).
+    Off by default: objects on tables break the assumption."""
 
 
 @dataclass
@@ -174,6 +178,9 @@ def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
         toward_cameras = np.mean(cams[:, i]) > 0
         centre[i] = hi[i] - completed if toward_cameras else lo[i] + completed
         half[i] = completed
+    if config.floor_z is not None and lo[2] > config.floor_z:
+        half[2] = (hi[2] - config.floor_z) / 2.0
+        centre[2] = (hi[2] + config.floor_z) / 2.0
     return ObjectPose(R, R @ centre, half)
 
 

@@ -20,10 +20,14 @@ def huber(residual: torch.Tensor, delta: float) -> torch.Tensor:
     return torch.where(a < delta, 0.5 * a * a, delta * (a - 0.5 * delta))
 
 
-def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values`` over ``mask``; 0 (still differentiable) when the mask is empty."""
+def masked_mean(values: torch.Tensor, mask: torch.Tensor,
+                weights: torch.Tensor | None = None) -> torch.Tensor:
+    """(Weighted) mean of ``values`` over ``mask``; 0 (still differentiable) when the mask is
+    empty."""
     m = mask.to(values.dtype)
-    return (values * m).sum() / m.sum().clamp_min(1.0)
+    if weights is not None:
+        m = m * weights
+    return (values * m).sum() / m.sum().clamp(min=1e-6 if weights is not None else 1.0)
 
 
 @dataclass
@@ -39,9 +43,13 @@ class RayTargets:
 
 def depth_loss(render: RenderOutput, targets: RayTargets, sigma: float,
                delta: float) -> torch.Tensor:
-    """Rendered vs observed z-depth on mask pixels with a depth measurement."""
+    """Rendered vs observed z-depth on mask pixels with a depth measurement, each ray weighted
+    by its (detached) opacity: the rendered depth is normalised by the opacity, so it means
+    little on a ray that (nearly) misses the surface; the silhouette and miss terms handle
+    those rays."""
     use = targets.in_mask & targets.depth_valid
-    return masked_mean(huber((render.depth - targets.depth) / sigma, delta), use)
+    residual = huber((render.depth - targets.depth) / sigma, delta)
+    return masked_mean(residual, use, render.opacity.detach())
 
 
 def colour_loss(render: RenderOutput, targets: RayTargets, sigma: float,

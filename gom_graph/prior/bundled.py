@@ -6,10 +6,14 @@
 - Network (``Denoiser``): a residual MLP on the flat latent. Time enters as a sinusoidal
   embedding through a small MLP; the condition as the 384-d sentence embedding of the category
   prompt through a linear layer, with a learned null embedding for the unconditional case.
-  The output is ``eps_hat = sigma_t z_t + MLP(z_t, t, c)``: ``sigma_t z_t`` is the exact
-  noise prediction for standardised Gaussian data, so the network only learns the correction and
-  can pass the input through (a bottleneck without this skip could not).
-- Diffusion: eps prediction, cosine schedule with T = 1000.
+- Output: the MLP's output ``F`` is an estimate of the clean latent and the noise prediction is
+  ``eps_hat = (z_t - alpha_t F) / sigma_t``, an identity skip ``z_t / sigma_t`` plus the network
+  term. The skip matters: the training latents span far fewer directions than ``D`` (N < D), and
+  in every direction without data variance the exact answer is ``eps = z_t / sigma_t``, a
+  full-rank map that an MLP with a narrow hidden layer cannot learn (without the skip, samples
+  came out with a normalised std ~20 instead of ~1).
+- Diffusion: the interface's eps prediction (via the skip above), cosine schedule with T = 1000;
+  training weights the per-step loss by the truncated signal-to-noise ratio (see training.py).
 - Guidance: classifier-free, ``eps = eps_u + w (eps_c - eps_u)`` (``w = 1``: no guidance); the
   network is trained with the condition dropped 15% of the time.
 - Weights: EMA of the training weights, stored in float16.
@@ -27,7 +31,7 @@ from torch import nn
 
 from gom_graph.errors import InputError, PriorUnavailableError
 from gom_graph.prior.base import Condition, NoiseSchedule, ShapePrior
-from gom_graph.prior.schedule import CosineSchedule
+from gom_graph.prior.schedule import CosineSchedule, eps_from_x0
 from gom_graph.prior.text import EMBEDDING_DIM, PromptEncoder, TextEncoderFn
 from gom_graph.registry import PRIORS
 from gom_graph.shape.field import LatentSpec, ShapeDecoder, load_decoder, save_decoder
@@ -81,7 +85,8 @@ class ResidualBlock(nn.Module):
 
 
 class Denoiser(nn.Module):
-    """eps_hat(z_t, t, c) for flat normalised latents (B, D)."""
+    """Clean-latent estimate ``F(z_t, t, c)`` (B, D) for flat normalised latents; the noise
+    prediction is ``(z_t - alpha_t F) / sigma_t`` (``BundledPrior.predict_noise``)."""
 
     def __init__(self, dim: int, config: DenoiserConfig = DenoiserConfig()) -> None:
         super().__init__()
@@ -98,10 +103,10 @@ class Denoiser(nn.Module):
         nn.init.zeros_(self.proj_out.weight)
         nn.init.zeros_(self.proj_out.bias)
 
-    def forward(self, z_t: torch.Tensor, t: torch.Tensor, sigma: torch.Tensor,
-                cond: torch.Tensor | None, use_cond: torch.Tensor | None = None) -> torch.Tensor:
-        """``z_t`` (B, D), ``t`` (B,), ``sigma`` (B,) the noise level of ``t``, ``cond`` (B, E)
-        or None; ``use_cond`` (B,) bool picks the null embedding where False."""
+    def forward(self, z_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | None,
+                use_cond: torch.Tensor | None = None) -> torch.Tensor:
+        """``z_t`` (B, D), ``t`` (B,), ``cond`` (B, E) or None; ``use_cond`` (B,) bool picks
+        the null embedding where False. Returns the x0 estimate (B, D)."""
         B = z_t.shape[0]
         scaled_t = t.to(torch.float32) * (1000.0 / self.config.num_train_steps)
         emb = self.time_mlp(timestep_features(scaled_t, self.config.time_dim))
@@ -116,7 +121,7 @@ class Denoiser(nn.Module):
         h = self.proj_in(z_t)
         for block in self.blocks:
             h = block(h, emb)
-        return sigma[:, None] * z_t + self.proj_out(self.norm_out(h))
+        return self.proj_out(self.norm_out(h))
 
 
 @dataclass
@@ -169,21 +174,27 @@ class BundledPrior(ShapePrior):
     def encode_prompt(self, prompt: str) -> Condition:
         return self.prompt_encoder.encode(prompt)
 
-    def predict_noise(self, z_t: torch.Tensor, cond: Condition, t: torch.Tensor) -> torch.Tensor:
+    def predict_clean(self, z_t: torch.Tensor, cond: Condition, t: torch.Tensor) -> torch.Tensor:
+        """The network's (guided) clean-latent estimate (B, D) at steps ``t`` (B,)."""
         z_t = z_t.to(torch.float32)
-        t = t.expand(z_t.shape[0]) if t.dim() == 0 or t.shape[0] == 1 else t
-        _, sigma = self.schedule.alpha_sigma(t)
-        if cond.embedding is None:
-            return self.denoiser(z_t, t, sigma, None)
-        emb = cond.embedding.to(torch.float32).reshape(1, -1).expand(z_t.shape[0], -1)
-        if self.guidance_scale == 1.0:
-            return self.denoiser(z_t, t, sigma, emb)
         B = z_t.shape[0]
+        t = t.expand(B) if t.numel() == 1 else t
+        if cond.embedding is None:
+            return self.denoiser(z_t, t, None)
+        emb = cond.embedding.to(torch.float32).reshape(1, -1).expand(B, -1)
+        if self.guidance_scale == 1.0:
+            return self.denoiser(z_t, t, emb)
         use = torch.cat([torch.zeros(B, dtype=torch.bool), torch.ones(B, dtype=torch.bool)])
-        both = self.denoiser(torch.cat([z_t, z_t]), torch.cat([t, t]), torch.cat([sigma, sigma]),
-                             torch.cat([emb, emb]), use)
-        eps_u, eps_c = both[:B], both[B:]
-        return eps_u + self.guidance_scale * (eps_c - eps_u)
+        both = self.denoiser(torch.cat([z_t, z_t]), torch.cat([t, t]), torch.cat([emb, emb]), use)
+        x0_u, x0_c = both[:B], both[B:]
+        # eps is affine in x0 at fixed (z_t, t), so guiding x0 is guiding eps
+        return x0_u + self.guidance_scale * (x0_c - x0_u)
+
+    def predict_noise(self, z_t: torch.Tensor, cond: Condition, t: torch.Tensor) -> torch.Tensor:
+        t = t.expand(z_t.shape[0]) if t.numel() == 1 else t
+        alpha, sigma = self.schedule.alpha_sigma(t)
+        x0 = self.predict_clean(z_t, cond, t)
+        return eps_from_x0(z_t.to(torch.float32), x0, alpha[:, None], sigma[:, None])
 
     def mean_latent(self, prompt: str) -> torch.Tensor:
         cond = self.encode_prompt(prompt)

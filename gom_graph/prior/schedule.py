@@ -89,3 +89,14 @@ def v_from_eps(z_t: torch.Tensor, eps: torch.Tensor, alpha: torch.Tensor, sigma:
 def karras_sigma(alpha: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
     """The Karras / EDM noise level ``sigma_t / alpha_t = sqrt((1 - abar) / abar)``."""
     return sigma / alpha
+
+
+class TabulatedSchedule(NoiseSchedule):
+    """A schedule given by its ``alphas_cumprod`` table (e.g. read from a scheduler config)."""
+
+    def __init__(self, alphas_cumprod: torch.Tensor) -> None:
+        self._abar = torch.as_tensor(alphas_cumprod, dtype=torch.float64).clone()
+        self.num_train_steps = int(self._abar.shape[0])
+
+    def alphas_cumprod(self) -> torch.Tensor:
+        return self._abar

@@ -1,7 +1,8 @@
 """Training of the bundled prior (and, end to end, of the decoder it sits on).
 
 ``train_prior`` fits the ``Denoiser`` of ``gom_graph.prior.bundled`` to a set of shape latents:
-eps-prediction MSE at uniformly drawn timesteps of the cosine schedule, AdamW with a short
+a truncated-SNR-weighted MSE of the clean-latent estimate (equivalently an eps MSE with weight
+``min(SNR, 5) / SNR``) at uniformly drawn timesteps of the cosine schedule, AdamW with a short
 warm-up and cosine decay, the condition dropped with probability ``cond_dropout`` (for
 classifier-free guidance), and an EMA of the weights that becomes the shipped network.
 
@@ -61,6 +62,12 @@ class PriorTrainConfig:
     """Gradient-norm clip."""
     ema_decay: float = 0.999
     """Decay of the exponential moving average of the weights."""
+    snr_max: float = 5.0
+    """The loss on the clean-latent estimate is weighted by the signal-to-noise ratio
+    ``alpha^2 / sigma^2`` (= the plain eps MSE) truncated to [snr_min, snr_max]
+    (min-SNR weighting): small t, where eps errors are tiny x0 errors, does not dominate."""
+    snr_min: float = 0.05
+    """Lower truncation of the loss weight, so the conditional mean at large t is learned too."""
     cond_dropout: float = 0.15
     """Probability of training a sample with the null condition."""
     guidance_scale: float = 1.5
@@ -131,8 +138,10 @@ def _fit_denoiser(z: torch.Tensor, cond: torch.Tensor, config: PriorTrainConfig)
         eps = torch.randn((config.batch_size, z.shape[1]), generator=gen)
         keep = torch.rand(config.batch_size, generator=gen) >= config.cond_dropout
         alpha, sigma = schedule.alpha_sigma(t)
-        z_t = alpha[:, None] * z[idx] + sigma[:, None] * eps
-        loss = ((model(z_t, t, sigma, cond[idx], keep) - eps) ** 2).mean()
+        x0 = z[idx]
+        z_t = alpha[:, None] * x0 + sigma[:, None] * eps
+        weight = (alpha ** 2 / sigma ** 2).clamp(config.snr_min, config.snr_max)
+        loss = (weight[:, None] * (model(z_t, t, cond[idx], keep) - x0) ** 2).mean()
         for group in opt.param_groups:
             group["lr"] = config.lr * _lr_factor(step, config)
         opt.zero_grad(set_to_none=True)

@@ -92,7 +92,7 @@ def positional_encoding(points: torch.Tensor, n_freqs: int) -> torch.Tensor:
 class ShapeDecoder(nn.Module):
     """Shared decoder: (latent grid, canonical points) -> (sdf, rgb)."""
 
-    def __init__(self, spec: LatentSpec = LatentSpec(), hidden: int = 128, n_layers: int = 3,
+    def __init__(self, spec: LatentSpec = LatentSpec(), hidden: int = 64, n_layers: int = 3,
                  n_freqs: int = 3) -> None:
         super().__init__()
         if spec.size > 4096:

@@ -10,7 +10,7 @@ jointly with the shared ``ShapeDecoder``. Loss per batch:
 
 Everything is seeded; a run with the same config and thread count gives the same weights.
 
-Run: ``python -m gom_graph.shape.training --per-category 150 --iterations 6000``.
+Run: ``python -m gom_graph.shape.training --per-category 120 --iterations 2500``.
 """
 
 from __future__ import annotations
@@ -55,21 +55,21 @@ class TrainConfig:
 
     categories: tuple[str, ...] = ()
     """Categories to train on; empty = all procedural categories."""
-    shapes_per_category: int = 150
+    shapes_per_category: int = 120
     """Training shapes per category (seeds from ``split_seeds("train", n)``)."""
-    iterations: int = 6000
+    iterations: int = 2500
     """Optimisation steps."""
-    batch_shapes: int = 24
-    """Shapes per step."""
-    points_per_shape: int = 2048
+    batch_shapes: int = 48
+    """Shapes per step (many shapes with few points each: every latent gets more updates)."""
+    points_per_shape: int = 512
     """Samples per shape per step."""
     lr_decoder: float = 2e-3
     """Adam learning rate of the decoder (cosine-decayed to 5% of it)."""
-    lr_latent: float = 1e-2
+    lr_latent: float = 2e-2
     """SparseAdam learning rate of the latents (cosine-decayed to 5% of it)."""
     latent_init_std: float = 0.01
     """Latents start as N(0, std^2)."""
-    hidden: int = 128
+    hidden: int = 64
     """Decoder hidden width."""
     n_layers: int = 3
     """Decoder hidden layers."""
@@ -83,7 +83,7 @@ class TrainConfig:
     seed: int = 0
     threads: int = 2
     """torch threads."""
-    log_every: int = 200
+    log_every: int = 100
 
 
 @dataclass
