@@ -86,6 +86,25 @@ def main() -> None:
             cell = lambda t: f"{t[0]:.1f} ({t[1]:.1f})"  # noqa: E731
             print(f"| {name} | {model} | {cell(per[False])} | {cell(per[True])} | "
                   f"{per[False][0] / per[True][0]:.2f}x |", flush=True)
+    solve_times(args.models)
+
+
+def solve_times(models: list[str]) -> None:
+    """CPU seconds of a whole ``map_sequence`` (3 cameras, 2 objects, 2 rounds, analytic field)."""
+    from gom_graph.factors.synthetic import AnalyticPrior, StaticMapper
+    from gom_graph.graph.backend import BackendConfig, map_sequence
+
+    frames, _ = default_scene(n_cameras=3, n_objects=2, width=128, height=96)
+    prior = AnalyticPrior()
+    print("| residual model | map_sequence CPU s | graph error initial -> final |")
+    print("|---|---|---|")
+    for model in models:
+        config = BackendConfig(rounds=2, factor=RenderFactorConfig(residual_model=model))
+        cpu = time.process_time()
+        result = map_sequence(frames, [f.T_world_cam for f in frames], (0.01, 0.03), prior, config,
+                              mapper=StaticMapper(prior))
+        print(f"| {model} | {time.process_time() - cpu:.2f} | "
+              f"{result.stats['graph_error_initial']:.0f} -> {result.stats['graph_error']:.1f} |")
 
 
 if __name__ == "__main__":

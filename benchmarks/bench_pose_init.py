@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import math
-from dataclasses import replace
 
 import numpy as np
 import trimesh
@@ -94,7 +93,7 @@ def main() -> None:
                                    box_iou_oriented(pose, gt.pose)))
             print(f"# scene {seed} object {gt.object_id} {gt.category}: " + ", ".join(
                 f"{k} {v[-1][1]:.0f}deg/{v[-1][0]:.0f}cm" for k, v in rows.items()), flush=True)
-    print(f"\n{len(rows['single'])} objects, {args.views} views max, one-sided walks, "
+    print(f"\n{len(next(iter(rows.values())))} objects, {args.views} views max, one-sided walks, "
           f"{intr.width}x{intr.height}")
     print("| variant | yaw < 15 deg | median yaw err deg | median t err cm | mean 3D IoU |")
     print("|---|---|---|---|---|")

@@ -16,7 +16,6 @@ import numpy as np
 import torch
 
 from gom_graph.factors.synthetic import AnalyticPrior, StaticMapper, default_scene
-from gom_graph.geometry import so3_log
 from gom_graph.graph.backend import isam2_params
 from gom_graph.graph.plugin import ObjectLayer, ObjectLayerConfig
 
@@ -68,10 +67,13 @@ def main() -> None:
     for obj in layer.mapped_objects(estimate, isam):
         gt = truth[obj.category]
         dt = np.linalg.norm(obj.pose.t_world_obj - gt.pose.t_world_obj)
-        dr = np.degrees(np.linalg.norm(so3_log(obj.pose.R_world_obj.T @ gt.pose.R_world_obj)))
+        # an ellipsoid is the same shape after swapping or flipping its axes, so compare the
+        # world-frame quadric R diag(s^2) R^T rather than the rotation itself
+        quadric = lambda p: p.R_world_obj @ np.diag(p.scale ** 2) @ p.R_world_obj.T  # noqa: E731
+        dq = np.linalg.norm(quadric(obj.pose) - quadric(gt.pose)) / np.linalg.norm(quadric(gt.pose))
         sigmas = np.sqrt(np.diag(obj.pose_covariance))
         print(f"object {obj.object_id} ({obj.category}): translation error {100 * dt:.1f} cm, "
-              f"rotation error {dr:.1f} deg, scale {np.round(obj.pose.scale, 3)} "
+              f"shape-matrix error {100 * dq:.1f} %, scale {np.round(obj.pose.scale, 3)} "
               f"(true {gt.pose.scale}); sigma trans {np.round(100 * sigmas[3:6], 1)} cm")
     for key, frame in zip(host_keys, frames):
         err = np.linalg.norm(estimate.atPose3(key).translation() - frame.T_world_cam[:3, 3])

@@ -100,9 +100,10 @@ class RenderFactorConfig:
     """Seed of the pixel sampling."""
     chunk_size: int = 16
     """Factors per vmap call (bounds memory: jacfwd carries 6 tangents of every activation)."""
-    residual_model: str = "volume"
-    """One of RESIDUAL_MODELS: "volume" (NeuS volume rendering, all samples differentiated) or
-    "surface" (detached search, two differentiated points per ray: much cheaper)."""
+    residual_model: str = "surface"
+    """One of RESIDUAL_MODELS: "surface" (detached search along the ray, two differentiated
+    points per ray: 3-6x cheaper) or "volume" (NeuS volume rendering, every sample
+    differentiated)."""
 
 
 def robust_unit_noise(dim: int, kernel: str = "huber", k: float = 1.5) -> gtsam.noiseModel.Base:

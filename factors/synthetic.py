@@ -9,8 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import torch
 
-from gom_graph.geometry import invert_T, make_T, pixel_grid, rot_z
+from gom_graph.geometry import make_T, pixel_grid, rot_z
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
 
 
@@ -86,19 +87,15 @@ def default_scene(n_cameras: int = 3, n_objects: int = 2, width: int = 64,
     return frames, objects
 
 
-def T_cam_world(T_world_cam: np.ndarray) -> np.ndarray:
-    return invert_T(T_world_cam)
-
-
 # ----------------------------------------------------------------------------- stand-ins
 @dataclass
 class AnalyticState:
     """An ObjectState-like record (same field names as the object mapper's)."""
 
-    z: "torch.Tensor"
-    t: "torch.Tensor"
-    rotvec: "torch.Tensor"
-    log_scale: "torch.Tensor"
+    z: torch.Tensor
+    t: torch.Tensor
+    rotvec: torch.Tensor
+    log_scale: torch.Tensor
 
 
 class AnalyticPrior:
@@ -106,17 +103,15 @@ class AnalyticPrior:
     canonical semi-axes: lets the graph run without a trained network."""
 
     def __init__(self, axes: np.ndarray = np.ones(3)) -> None:
-        import torch
-
         from gom_graph.factors.rendering import ellipsoid_field
 
         self.decoder = ellipsoid_field
         self._axes = torch.as_tensor(np.asarray(axes, dtype=np.float64))
 
-    def denormalise(self, z: "torch.Tensor") -> "torch.Tensor":
+    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
         return z
 
-    def mean_latent(self, prompt: str) -> "torch.Tensor":
+    def mean_latent(self, prompt: str) -> torch.Tensor:
         return self._axes.clone()
 
 
@@ -130,8 +125,6 @@ class StaticMapper:
         self.refine_calls = 0
 
     def initialise(self, observations: list, prompt: str) -> AnalyticState:
-        import torch
-
         from gom_graph.geometry import backproject, transform_points
 
         points = np.concatenate([transform_points(o.frame.T_world_cam,

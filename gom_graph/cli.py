@@ -231,14 +231,12 @@ def train_prior_command(
 ) -> None:
     """Train the bundled shape decoder and diffusion prior on procedural shapes (CPU).
 
-    Settings: gom_graph.prior.training.BundledTrainConfig, e.g. --set prior.steps=2000."""
-    from gom_graph.config import load_section
+    Settings: gom_graph.prior.training.BundledTrainConfig, e.g. --set prior.steps=2000
+    --set decoder.iterations=600 --set output_dir=/tmp/weights."""
+    from gom_graph.config import load_train_prior_config
+    from gom_graph.prior import training
 
-    try:
-        from gom_graph.prior import training
-    except ImportError as err:
-        raise InputError(f"prior training is not available: {err}") from None
-    train_config = load_section(training.BundledTrainConfig, config, set_ or [])
+    train_config = load_train_prior_config(config, set_ or [])
     prior = training.train_bundled(train_config)
     console.print(f"bundled prior ({len(prior.categories)} categories: {', '.join(prior.categories)}) "
                   f"written to {train_config.output_dir}")

@@ -325,3 +325,26 @@ def load_section(cls: type, path: Path | None = None, overrides: list[str] | tup
     for text in overrides:
         data = apply_override(data, text)
     return _from_dict(cls, data, "")
+
+
+def load_train_prior_config(path: Path | None = None, overrides: list[str] | tuple[str, ...] = ()
+                            ) -> Any:
+    """``gom_graph.prior.training.BundledTrainConfig`` resolved like ``load_config``, with its
+    ``decoder`` section typed as ``gom_graph.shape.training.TrainConfig`` (so that
+    ``--set decoder.iterations=300`` is checked like any other key)."""
+    from gom_graph.prior.training import BundledTrainConfig, PriorTrainConfig
+    from gom_graph.shape.training import TrainConfig as DecoderTrainConfig
+
+    @dataclass
+    class TrainPriorSections:
+        decoder: DecoderTrainConfig = field(default_factory=DecoderTrainConfig)
+        prior: PriorTrainConfig = field(default_factory=PriorTrainConfig)
+        output_dir: Path = BundledTrainConfig.output_dir
+
+    typing_namespace = {"DecoderTrainConfig": DecoderTrainConfig, "PriorTrainConfig": PriorTrainConfig,
+                        "Path": Path}
+    TrainPriorSections.__annotations__ = {k: typing_namespace[v] if isinstance(v, str) else v
+                                          for k, v in TrainPriorSections.__annotations__.items()}
+    sections = load_section(TrainPriorSections, path, overrides)
+    return BundledTrainConfig(decoder=sections.decoder, prior=sections.prior,
+                              output_dir=sections.output_dir)

@@ -285,14 +285,18 @@ class PromptModeRefiner:
 
     def __init__(self, mapper: Any, prompts: dict[str, str], mode: str) -> None:
         self.mapper, self.prompts, self.mode = mapper, prompts, mode
+        self.iterations_done = 0
+        """Refinement calls follow one another on the recording's iteration timeline."""
 
     def initialise(self, observations: list, label: str) -> Any:
         return self.mapper.initialise(observations, self.prompts.get(label, label))
 
     def refine(self, state: Any, observations: list, label: str, iterations: int,
                optimise_pose: bool = False) -> tuple[Any, list[float]]:
+        start = self.iterations_done
+        self.iterations_done += int(iterations)
         return self.mapper.refine(state, observations, self.prompts.get(label, label), iterations,
-                                  optimise_pose, mode=self.mode)
+                                  optimise_pose, mode=self.mode, start_iteration=start)
 
 
 def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: GomConfig, sink):
@@ -399,7 +403,7 @@ def crop_views(frames: list[RGBDFrame], obj: MappedObject, n: int, pad: float = 
         vs, us = np.nonzero(_object_mask(frame, obj, instance_id))
         if len(us) == 0:
             continue
-        h, w = frame.instance_mask.shape
+        h, w = frame.colour.shape[:2]
         du, dv = pad * (us.max() - us.min() + 1), pad * (vs.max() - vs.min() + 1)
         u0, u1 = int(max(us.min() - du, 0)), int(min(us.max() + du + 1, w))
         v0, v1 = int(max(vs.min() - dv, 0)), int(min(vs.max() + dv + 1, h))
@@ -486,6 +490,8 @@ def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Co
     with status(f"mapping {len(frames)} keyframes of {len(sequence.frames)} frames "
                 f"(mode {config.mode})", show_progress):
         result = components.map_sequence(frames, poses, odometry.noise, prior, config, sink)
+    for frame in frames:  # keyframes with their optimised poses
+        sink.log_frame(frame, result.T_world_cam.get(frame.index, frame.T_world_cam))
     for obj in result.objects:
         sink.log_object(obj)
     if result.T_world_cam:

@@ -82,8 +82,6 @@ class FakePrior:
 def fake_map_sequence(frames, odometry_poses, odometry_noise, prior, config, sink) -> MapResult:
     """Objects at a perturbed ground-truth pose with box meshes; logs a few scalars."""
     labels = {k: v for f in frames for k, v in f.instance_labels.items()}
-    for frame, T in zip(frames, odometry_poses):
-        sink.log_frame(frame, T)
     for it in range(3):
         sink.log_scalar("loss/total", 1.0 / (1 + it), it)
     objects = []

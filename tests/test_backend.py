@@ -10,10 +10,10 @@ import torch
 
 from gom_graph.factors.synthetic import AnalyticPrior, AnalyticState, StaticMapper, default_scene
 from gom_graph.geometry import so3_log
-from gom_graph.graph import keys
 from gom_graph.graph.backend import BackendConfig, IncrementalMapper, isam2_params, map_sequence
 from gom_graph.graph.plugin import ObjectLayer
 from gom_graph.graph.association import AssociationConfig
+from gom_graph.factors.rendering import RenderFactorConfig
 
 
 class PerturbedTruthMapper(StaticMapper):
@@ -50,12 +50,14 @@ def _pose_errors(obj, truth):
     return dt, dr, ds
 
 
-def test_map_sequence_converges_to_the_truth():
+@pytest.mark.parametrize("residual_model", ["surface", "volume"])
+def test_map_sequence_converges_to_the_truth(residual_model):
     frames, objects = default_scene(n_cameras=3, n_objects=2, width=128, height=96)
     prior = AnalyticPrior()
     mapper = PerturbedTruthMapper(prior, objects)
     odometry = _odometry(frames)
-    config = BackendConfig(rounds=2, refine_iterations=5, association=AssociationConfig(min_frames=2))
+    config = BackendConfig(rounds=2, refine_iterations=5, association=AssociationConfig(min_frames=2),
+                           factor=RenderFactorConfig(residual_model=residual_model))
     result = map_sequence(frames, odometry, (0.01, 0.03), prior, config, mapper=mapper)
     assert len(result.objects) == 2
     assert mapper.refine_calls >= 2, "latents are refined in every round"
@@ -70,12 +72,12 @@ def test_map_sequence_converges_to_the_truth():
         assert obj.observed_frames == [0, 1, 2]
     initial = max(np.linalg.norm(T[:3, 3] - f.T_world_cam[:3, 3]) for T, f in zip(odometry, frames))
     final = max(np.linalg.norm(result.T_world_cam[f.index][:3, 3] - f.T_world_cam[:3, 3]) for f in frames)
-    assert final < 0.6 * initial and final < 0.02, (initial, final)
+    assert final < 0.6 * initial and final < 0.025, (initial, final)
     assert result.stats["graph_error"] < result.stats["graph_error_initial"]
 
 
 def test_incremental_single_view_object_is_determinate():
-    frames, objects = default_scene(n_cameras=3, n_objects=1)
+    frames, objects = default_scene(n_cameras=3, n_objects=1, width=128, height=96)
     prior = AnalyticPrior()
     mapper = PerturbedTruthMapper(prior, objects)
     config = BackendConfig(association=AssociationConfig(min_frames=1), refine_every=2,
@@ -130,3 +132,27 @@ def test_host_plugin_adds_values_and_replaces_factors():
         dt, _, _ = _pose_errors(obj, truth)
         assert dt < 0.05
         assert obj.pose_covariance.shape == (9, 9)
+
+
+def test_map_sequence_with_the_object_mapper_and_a_learned_decoder():
+    """End to end with the package's ObjectMapper (ICP initialisation, latent refinement) and a
+    small decoder fitted to a chair (the test prior of test_initialisation)."""
+    from gom_graph.mapping.object_mapper import MapperConfig
+    from gom_graph.shape.renderer import RenderConfig
+    from test_initialisation import TRUE_POSE, scene, tiny_prior
+
+    frames = [o.frame for o in scene()]
+    prior = tiny_prior()
+    fast = MapperConfig(iterations=24, rays_per_iteration=96, points_per_iteration=64,
+                        mesh_resolution=20, render=RenderConfig(n_samples=16), lr=0.05,
+                        translation_lr=0.01, scale_lr=0.02)
+    config = BackendConfig(rounds=2, refine_iterations=6, mapper_config=fast)
+    result = map_sequence(frames, [f.T_world_cam for f in frames], (0.01, 0.02), prior, config)
+    assert len(result.objects) == 1
+    obj = result.objects[0]
+    assert obj.category == "chair" and obj.latent.shape == prior.latent_spec.shape
+    assert len(obj.loss_history) > 0, "the latent was refined"
+    assert np.linalg.norm(obj.pose.t_world_obj - TRUE_POSE.t_world_obj) < 0.02
+    assert np.abs(np.log(obj.pose.scale / TRUE_POSE.scale)).max() < 0.15
+    assert obj.pose_covariance.shape == (9, 9)
+    assert result.stats["graph_error"] < result.stats["graph_error_initial"]

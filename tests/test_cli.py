@@ -184,3 +184,33 @@ def test_verbose_logs_skips(tmp_path, monkeypatch):
     result = invoke("-v", "map", tmp_path, "-o", tmp_path / "out")
     assert result.exit_code == 0, result.output
     assert "object 2" in result.stderr and "min_views" in result.stderr
+
+
+def test_format_from_config_file_is_kept(tmp_path, fake_pipeline):
+    config = tmp_path / "run.yaml"
+    config.write_text("dataset:\n  format: tum\n")
+    assert invoke("map", tmp_path, "-o", tmp_path / "out", "-c", config).exit_code == 0
+    assert "format: tum" in (tmp_path / "out" / "config.yaml").read_text()
+
+
+@pytest.mark.slow
+def test_demo_end_to_end(tmp_path):
+    """The real demo on a tiny scene (skipped until the bundled prior's weights exist)."""
+    from gom_graph.errors import PriorUnavailableError
+    from gom_graph.prior.bundled import BundledPrior
+
+    try:
+        BundledPrior.load()
+    except PriorUnavailableError as err:
+        pytest.skip(str(err))
+    out = tmp_path / "demo"
+    result = invoke("demo", "--output", out, "--frames", 6, "--width", 96, "--height", 72,
+                    "--set", "backend.rounds=1", "--set", "backend.refine_iterations=4",
+                    "--set", "mapper.iterations=4", "--set", "mapper.mesh_resolution=24",
+                    "--set", "evaluation.num_samples=500")
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "map.json").read_text())
+    assert doc["objects"], "the demo mapped no object"
+    assert all(len(o["pose"]["scale"]) == 3 for o in doc["objects"])
+    assert "ate_rmse" in doc["metrics"]
+    assert (out / "recording.rrd").is_file() and (out / "trajectory.txt").is_file()

@@ -37,7 +37,7 @@ def tiny_decoder(count_file: str) -> ShapeDecoder:
 
 
 def fit_latent(decoder: ShapeDecoder, task: ObjectTask) -> dict:
-    """A few Adam steps fitting a latent to a sphere of radius ``payload`` from random points."""
+    """A few Adam steps fitting a latent to a sphere of radius ``payload`` at random points."""
     if task.payload == "raise":
         raise ValueError(f"object {task.object_id} has no views")
     if task.payload == "die":
@@ -45,15 +45,15 @@ def fit_latent(decoder: ShapeDecoder, task: ObjectTask) -> dict:
     generator = torch.Generator().manual_seed(task.seed)
     latent = (0.1 * torch.randn(decoder.spec.shape, generator=generator)).requires_grad_(True)
     optimiser = torch.optim.Adam([latent], lr=0.05)
+    points = 2.0 * torch.rand(256, 3, generator=generator) - 1.0
     losses = []
-    for _ in range(5):
-        points = 2.0 * torch.rand(256, 3, generator=generator) - 1.0
+    for _ in range(8):
         sdf, _ = decoder(latent, points)
         loss = (sdf - (points.norm(dim=-1) - task.payload)).abs().mean()
         optimiser.zero_grad()
         loss.backward()
         optimiser.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     return {"latent": latent.detach(), "losses": losses, "noise": float(torch.rand(()))}
 
 

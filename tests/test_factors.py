@@ -3,8 +3,6 @@ batched evaluation equal to per-factor evaluation, pixel sampling."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import gtsam
 import numpy as np
 import pytest
@@ -110,16 +108,19 @@ def test_gtsam_linearisation_uses_the_blocks_in_key_order(scene):
     np.testing.assert_allclose(b, -r, atol=1e-9)
 
 
-def test_box_field_jacobians(scene):
+@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2)])
+def test_box_field_jacobians(scene, model, tolerance):
+    """A rounded box has kinks in its sdf inside the object; the surface model's detached search
+    (parabola at the smallest sdf) is then a close but not exact envelope: looser tolerance."""
     frames, objects = scene
-    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20)
+    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20, residual_model=model)
     latent = torch.tensor([1.0, 1.0, 1.0, 0.2], dtype=torch.float64)
     batch, _ = _batch(frames[:1], objects[:1], config, field=box_field, latent=latent)
     values = _perturbed_values(frames, objects)
     r, blocks = batch.linearize_entry(0, values)
     numeric = numerical_blocks(lambda v: batch.error_entry(0, v), values, list(batch._entries[0].keys))
     for analytic, num in zip(blocks, numeric):
-        assert np.abs(analytic - num).max() < 2e-3 * max(1.0, np.abs(num).max())
+        assert np.abs(analytic - num).max() < tolerance * max(1.0, np.abs(num).max())
 
 
 def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):

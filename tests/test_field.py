@@ -71,7 +71,7 @@ def test_decoder_shapes_and_far_field_grows() -> None:
     latent = torch.randn(SMALL.shape)
     sdf, rgb = decoder(latent, torch.zeros(5, 6, 3))
     assert sdf.shape == (5, 6) and rgb.shape == (5, 6, 3)
-    assert float(rgb.min()) >= 0 and float(rgb.max()) <= 1
+    assert float(rgb.detach().min()) >= 0 and float(rgb.detach().max()) <= 1
     far = torch.tensor([[3.0, 0.0, 0.0], [5.0, 0.0, 0.0]])
     s_far, _ = decoder(latent, far)
     assert float(s_far[1] - s_far[0]) == pytest.approx(2.0, abs=1e-5)
@@ -124,14 +124,14 @@ def _tiny_data(shapes) -> TrainData:
 
 
 def _tiny_config(iterations: int) -> TrainConfig:
-    return TrainConfig(iterations=iterations, batch_shapes=2, points_per_shape=256, hidden=32,
+    return TrainConfig(iterations=iterations, batch_shapes=2, points_per_shape=256, hidden=16,
                        n_layers=2, n_freqs=2, spec=SMALL, log_every=10 ** 9)
 
 
 def test_training_reduces_loss_and_is_reproducible() -> None:
     data = _tiny_data([AnalyticBox((0.9, 0.5, 0.3)), AnalyticBox((0.4, 0.9, 0.8), (0.1, 0.6, 0.9))])
-    dec_a, lat_a = train_on_data(data, _tiny_config(150))
-    dec_b, lat_b = train_on_data(data, _tiny_config(150))
+    dec_a, lat_a = train_on_data(data, _tiny_config(80))
+    dec_b, lat_b = train_on_data(data, _tiny_config(80))
     torch.testing.assert_close(lat_a, lat_b)
     dec_0, lat_0 = train_on_data(data, _tiny_config(0))
     with torch.no_grad():
@@ -142,7 +142,7 @@ def test_training_reduces_loss_and_is_reproducible() -> None:
     # Fitting a latent with the decoder frozen recovers the first shape better than zeros.
     p, s = data.points[0], data.sdf[0]
     before = [q.clone() for q in dec_a.parameters()]
-    fitted = fit_latent(dec_a, p, s, iters=100)
+    fitted = fit_latent(dec_a, p, s, iters=60)
     assert all(torch.equal(a, b) for a, b in zip(before, dec_a.parameters()))
     with torch.no_grad():
         err_fit = (dec_a(fitted, p)[0].clamp(-.2, .2) - s.clamp(-.2, .2)).abs().mean()

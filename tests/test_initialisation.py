@@ -301,3 +301,32 @@ def test_observation_needs_a_camera_pose() -> None:
     frame = RGBDFrame(0, 0.0, obs.frame.colour, obs.frame.depth, INTRINSICS, None)
     with pytest.raises(InputError, match="T_world_cam"):
         ObjectObservation(frame, obs.mask)
+
+
+def test_typical_aspect_prefers_the_prior_hook_then_the_table() -> None:
+    from gom_graph.mapping.initialisation import typical_aspect
+
+    prior = tiny_prior()
+    table = PoseInitConfig(category_half_extents={"chair": (0.3, 0.25, 0.4)})
+    assert np.allclose(typical_aspect(prior, "a chair", PoseInitConfig()), 1.0)
+    assert np.allclose(typical_aspect(prior, "a chair", table), (0.3, 0.25, 0.4))
+    assert np.allclose(typical_aspect(prior, "an object", table), 1.0)
+
+    class WithHook(GaussianTestPrior):
+        def typical_half_extents(self, prompt: str):
+            return (0.5, 0.2, 0.1) if "chair" in prompt else None
+
+    hooked = WithHook(prior.decoder, prior.means, prior.std)
+    assert np.allclose(typical_aspect(hooked, "a chair", table), (0.5, 0.2, 0.1))
+    assert np.allclose(typical_aspect(hooked, "a table", table), 1.0)
+
+
+def test_floor_option_extends_the_box_down() -> None:
+    rng = np.random.default_rng(0)
+    top = np.stack([rng.uniform(-0.3, 0.3, 500), rng.uniform(-0.3, 0.3, 500),
+                    rng.uniform(0.5, 0.8, 500)], 1)
+    cams = np.array([[3.0, 0.0, 1.0], [-3.0, 0.0, 1.0], [0.0, 3.0, 1.0], [0.0, -3.0, 1.0]])
+    cfg = PoseInitConfig(extent_percentile=0.0, floor_z=0.0)
+    pose = box_from_points(top, 0.0, cams, np.ones(3), cfg)
+    assert pose.scale[2] == pytest.approx(0.4, abs=0.01)
+    assert pose.t_world_obj[2] == pytest.approx(0.4, abs=0.01)

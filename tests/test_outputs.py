@@ -153,3 +153,54 @@ def test_no_staging_folders_left_after_runs(tmp_path):
     pipeline.run_map(tmp_path / "seq", tmp_path / "out", config, components=fake_components(),
                      show_progress=False)
     assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
+
+
+def test_prompt_mode_refiner_passes_prompts_mode_and_iteration_offsets():
+    calls = []
+
+    class Mapper:
+        def initialise(self, observations, prompt):
+            calls.append(("init", prompt))
+            return "state"
+
+        def refine(self, state, observations, prompt, iterations, optimise_pose, mode,
+                   start_iteration):
+            calls.append((prompt, iterations, mode, start_iteration))
+            return state, [0.0] * iterations
+
+    refiner = pipeline.PromptModeRefiner(Mapper(), {"chair": "a wooden chair"}, "no-prior")
+    refiner.initialise([], "chair")
+    refiner.refine("state", [], "chair", 5)
+    refiner.refine("state", [], "table", 3)
+    assert calls == [("init", "a wooden chair"), ("a wooden chair", 5, "no-prior", 0),
+                     ("table", 3, "no-prior", 5)]
+
+
+def test_ground_truth_matching_ignores_ids():
+    from fakes_io import coloured_box, gt_pose
+    from gom_graph.mapping.result import MappedObject
+    from gom_graph.types import GroundTruthObject
+
+    truth = [GroundTruthObject(k, c, gt_pose(k), coloured_box(gt_pose(k))) for k, c in
+             ((1, "chair"), (2, "table"), (7, "sofa"))]
+    mapped = [MappedObject(10, "table", "table", gt_pose(2), torch.zeros(1)),
+              MappedObject(11, "chair", "chair", gt_pose(1), torch.zeros(1)),
+              MappedObject(12, "bed", "bed", gt_pose(9), torch.zeros(1))]  # far from everything
+    matches = pipeline.match_ground_truth(mapped, truth, max_distance=0.5)
+    assert {k: v.object_id for k, v in matches.items()} == {10: 2, 11: 1}
+
+
+def test_view_crops_without_instance_masks_use_the_projected_box():
+    from fakes_io import camera_pose, coloured_box
+    from gom_graph.mapping.result import MappedObject
+    from gom_graph.types import ObjectPose
+
+    frame = make_frame(0)
+    frame.instance_mask, frame.instance_labels = None, {}
+    # a box 2 m in front of the camera (camera looks along world +x from y = 0, z = 0.5)
+    pose = ObjectPose(np.eye(3), [2.0, 0.0, 0.5], [0.2, 0.2, 0.2])
+    obj = MappedObject(5, "box", "box", pose, torch.zeros(1), coloured_box(pose), [], [0])
+    crops = pipeline.crop_views([frame], obj, n=2)
+    assert len(crops) == 1
+    h, w = crops[0].shape[:2]
+    assert 4 < w < 32 and 4 < h < 24  # a crop around the box, not the whole frame

@@ -18,6 +18,8 @@ def _record(path, n_frames=3):
     sink = RerunSink(path)
     frames = [make_frame(i, {1: "chair", 2: "table"}) for i in range(n_frames)]
     result = fake_map_sequence(frames, [f.T_world_cam for f in frames], None, None, None, sink)
+    for frame in frames:
+        sink.log_frame(frame, result.T_world_cam[frame.index])
     for obj in result.objects:
         sink.log_object(obj)
     sink.log_trajectory(np.array([T[:3, 3] for T in result.T_world_cam.values()]))

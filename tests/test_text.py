@@ -106,10 +106,10 @@ def test_real_packaged_encoder():
     embeddings = PromptEncoder(cats).category_embeddings  # loads the encoder
     assert embeddings.shape == (7, 384)
     prompts = PromptEncoder(cats, embeddings)
-    assert prompts.encode("a chair").category == "chair" and not prompts.encoder_loaded
+    assert prompts.encode("a chair").category == "chair" and not prompts.encoder_used
     assert prompts.encode("an armchair").category == "chair"
     assert prompts.encode("a couch").category == "sofa"
     assert prompts.encode("a cupboard").category == "cabinet"
     assert prompts.encode("a car").category is None
     assert prompts.encode("a dog").category is None
-    assert prompts.encoder_loaded
+    assert prompts.encoder_used

@@ -5,6 +5,12 @@ odometry:
 backend:
   rounds: 2
   refine_iterations: 20
+  lm_max_iterations: 8
+  factor:
+    max_mask_pixels: 32
+    max_band_pixels: 24
+    render:
+      n_samples: 24
 mapper:
   iterations: 20
   rays_per_iteration: 128

@@ -42,7 +42,7 @@ class AssociationConfig:
     max_depth: float = 10.0
     """Depths beyond this are ignored, metres."""
     max_track_voxels: int = 50_000
-    """Cap on a track's voxel set (oldest kept)."""
+    """Cap on the size of a track's voxel set (larger sets are truncated)."""
 
 
 @dataclass

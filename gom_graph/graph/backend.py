@@ -103,8 +103,9 @@ class BackendConfig:
     """Attach 9x9 marginal covariances to the mapped objects."""
     mapper_config: Any = None
     """Config handed to the default ObjectMapper (None: its defaults)."""
-    isam_relinearize_threshold: float = 0.01
-    """iSAM2 relinearisation threshold (incremental mode)."""
+    isam_relinearize_threshold: float = 1e-3
+    """iSAM2 relinearisation threshold (incremental mode); 0.01 left objects ~3 deg off where
+    LM reached ~1 deg."""
     isam_extra_updates: int = 2
     """Extra iSAM2 update() calls after each frame (more nonlinear iterations)."""
     refine_every: int = 0
@@ -257,9 +258,9 @@ class BatchProblem:
         params.setMaxIterations(self.config.lm_max_iterations)
         params.setRelativeErrorTol(self.config.lm_relative_tol)
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-        moved = max((values.atPose3(k).localCoordinates(result.atPose3(k)).__abs__().max()
-                     for k in [keys.camera_key(i) for i in self.order]
-                     + [r.pose_key for r in self.objects.values()]), default=0.0)
+        pose_keys = [keys.camera_key(i) for i in self.order] + [r.pose_key for r in self.objects.values()]
+        moved = max((float(np.abs(values.atPose3(k).localCoordinates(result.atPose3(k))).max())
+                     for k in pose_keys), default=0.0)
         for k in self.order:
             self.cameras[k] = result.atPose3(keys.camera_key(k)).matrix()
         for record in self.objects.values():
@@ -423,7 +424,7 @@ class IncrementalMapper:
         return self.layer.covariance(self.isam, object_id)
 
 
-def isam2_params(relinearize_threshold: float = 0.01) -> gtsam.ISAM2Params:
+def isam2_params(relinearize_threshold: float = 1e-3) -> gtsam.ISAM2Params:
     """iSAM2 with Dogleg steps (Gauss-Newton steps diverged with weak priors)."""
     params = gtsam.ISAM2Params()
     params.setOptimizationParams(gtsam.ISAM2DoglegParams())

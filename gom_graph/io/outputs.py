@@ -193,7 +193,16 @@ def write_outputs(out_dir: Path, result: MapResult, extras: OutputExtras | None 
     if extras.config_yaml is not None:
         atomic_write_text(out_dir / CONFIG, extras.config_yaml)
     document = map_document(result, records, extras)
-    return atomic_write_text(out_dir / MAP_JSON, json.dumps(document, indent=2))
+    return atomic_write_text(out_dir / MAP_JSON, dumps_compact(document))
+
+
+_NUMBER_LIST = re.compile(r"\[\s+([-+0-9.eE,\s]+?)\s+\]")
+
+
+def dumps_compact(document: dict) -> str:
+    """Indented JSON with lists of numbers kept on one line (vectors, matrix rows)."""
+    text = json.dumps(document, indent=2)
+    return _NUMBER_LIST.sub(lambda m: "[" + " ".join(m.group(1).split()) + "]", text) + "\n"
 
 
 def load_map(out_dir: Path) -> dict:

@@ -67,8 +67,12 @@ class PoseInitConfig:
     two_sided_ratio: float = 0.25
     """An axis counts as seen from both sides when cameras lie on both sides of the object
     with a direction cosine of at least this much along the axis."""
+    category_half_extents: dict[str, tuple[float, float, float]] = field(default_factory=dict)
+    """Typical half-extents (metres, or just ratios) per category, used when the prior has no
+    ``typical_half_extents`` hook (e.g. the training set's means)."""
     default_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    """Typical half-extent ratios used when the prior has no ``typical_half_extents``."""
+    """Typical half-extent ratios when neither the prior nor ``category_half_extents`` knows
+    the prompt's category."""
     extent_percentile: float = 2.0
     """Robust extents: the [p, 100 - p] percentiles of the points along each axis."""
     floor_z: float | None = None
@@ -143,17 +147,25 @@ def principal_yaw(points: np.ndarray) -> float:
     return float(np.arctan2(major[1], major[0]))
 
 
+def _valid_extents(value) -> np.ndarray | None:
+    if value is None:
+        return None
+    value = np.asarray(value, dtype=np.float64).reshape(-1)
+    if value.shape != (3,) or not np.all(np.isfinite(value)) or not np.all(value > 0):
+        return None
+    return value
+
+
 def typical_aspect(prior: ShapePrior, prompt: str, config: PoseInitConfig) -> np.ndarray:
-    """The prompt's typical half-extent ratios: the prior's optional ``typical_half_extents``
-    hook, else ``config.default_aspect``."""
+    """The prompt's typical half-extent ratios: the prior's optional
+    ``typical_half_extents(prompt)`` hook, else ``config.category_half_extents`` of the
+    prompt's category, else ``config.default_aspect``."""
     hook = getattr(prior, "typical_half_extents", None)
-    if callable(hook):
-        value = hook(prompt)
-        if value is not None:
-            value = np.asarray(value, dtype=np.float64).reshape(3)
-            if np.all(np.isfinite(value)) and np.all(value > 0):
-                return value
-    return np.asarray(config.default_aspect, dtype=np.float64)
+    value = _valid_extents(hook(prompt)) if callable(hook) else None
+    if value is None and config.category_half_extents:
+        category = prior.encode_prompt(prompt).category
+        value = _valid_extents(config.category_half_extents.get(category))
+    return value if value is not None else np.asarray(config.default_aspect, dtype=np.float64)
 
 
 def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,

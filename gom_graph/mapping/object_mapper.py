@@ -149,11 +149,12 @@ class ObjectState:
 class ObjectMapper:
     """Maps one object at a time; holds no per-object state between calls."""
 
-    def __init__(self, prior: ShapePrior, config: MapperConfig = MapperConfig(),
-                 sink: Sink = NullSink()) -> None:
+    def __init__(self, prior: ShapePrior, config: MapperConfig | None = None,
+                 sink: Sink | None = None) -> None:
+        config = config if config is not None else MapperConfig()
         self.prior = prior
         self.config = config
-        self.sink = sink
+        self.sink = sink if sink is not None else NullSink()
         self._icp_config = replace(config.icp, n_yaw_hypotheses=config.n_yaw_hypotheses)
         self._obs_config = replace(config.observations, band_pixels=config.band_pixels)
         # The decoder is shared and frozen: call it on detached weights so no gradient is

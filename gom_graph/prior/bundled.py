@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import math
+import pickle
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -267,7 +268,8 @@ class BundledPrior(ShapePrior):
             decoder = load_decoder(dec_path)
             state = torch.load(prior_path, map_location="cpu", weights_only=True)
             prior = BundledPrior.from_state(state, decoder, encoder)
-        except (InputError, KeyError, RuntimeError, EOFError, OSError) as err:
+        except (InputError, KeyError, TypeError, ValueError, RuntimeError, EOFError, OSError,
+                pickle.UnpicklingError) as err:
             raise PriorUnavailableError(
                 f"cannot load the bundled prior from {prior_path} / {dec_path}: {err}; recreate "
                 f"the weights with `{TRAIN_COMMAND}`") from err

@@ -106,6 +106,8 @@ class PromptEncoder:
         self.threshold = threshold
         self.margin = margin
         self._encoder = encoder
+        self.encoder_calls = 0
+        """How often the sentence encoder ran (0: every prompt so far was a category name)."""
         self._embeddings: torch.Tensor | None = None
         if category_embeddings is not None:
             emb = torch.as_tensor(category_embeddings, dtype=torch.float32)
@@ -117,14 +119,15 @@ class PromptEncoder:
 
     # ------------------------------------------------------------------ embeddings
     @property
-    def encoder_loaded(self) -> bool:
-        return self._encoder is not None
+    def encoder_used(self) -> bool:
+        return self.encoder_calls > 0
 
     def embed(self, prompts: list[str]) -> torch.Tensor:
         """Unit-length embeddings (N, E) of ``prompts`` (loads the encoder if needed)."""
         if self._encoder is None:
             log.info("loading the sentence encoder %s", ENCODER_NAME)
             self._encoder = packaged_encoder()
+        self.encoder_calls += 1
         return torch.nn.functional.normalize(self._encoder(list(prompts)).to(torch.float32), dim=-1)
 
     @property

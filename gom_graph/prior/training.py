@@ -1,8 +1,8 @@
 """Training of the bundled prior (and, end to end, of the decoder it sits on).
 
 ``train_prior`` fits the ``Denoiser`` of ``gom_graph.prior.bundled`` to a set of shape latents:
-a truncated-SNR-weighted MSE of the clean-latent estimate (equivalently an eps MSE with weight
-``min(SNR, 5) / SNR``) at uniformly drawn timesteps of the cosine schedule, AdamW with a short
+an MSE of the clean-latent estimate weighted by the signal-to-noise ratio clamped to [1, 5]
+(equivalently an eps MSE with weight ``clamp(SNR, 1, 5) / SNR``) at uniformly drawn timesteps of the cosine schedule, AdamW with a short
 warm-up and cosine decay, the condition dropped with probability ``cond_dropout`` (for
 classifier-free guidance), and an EMA of the weights that becomes the shipped network.
 
@@ -64,10 +64,12 @@ class PriorTrainConfig:
     """Decay of the exponential moving average of the weights."""
     snr_max: float = 5.0
     """The loss on the clean-latent estimate is weighted by the signal-to-noise ratio
-    ``alpha^2 / sigma^2`` (= the plain eps MSE) truncated to [snr_min, snr_max]
-    (min-SNR weighting): small t, where eps errors are tiny x0 errors, does not dominate."""
-    snr_min: float = 0.05
-    """Lower truncation of the loss weight, so the conditional mean at large t is learned too."""
+    ``alpha^2 / sigma^2`` (which would be the plain eps MSE) clamped to [snr_min, snr_max]:
+    small t, where eps errors are tiny x0 errors, does not dominate (min-SNR weighting)."""
+    snr_min: float = 1.0
+    """Lower clamp of the loss weight. With the plain eps weight (SNR -> 0 at large t) the
+    network never learned the per-category mean that decides a sample's category: a 2-category
+    toy gave samples of the wrong category; with 1.0 the large-t estimate is the category mean."""
     cond_dropout: float = 0.15
     """Probability of training a sample with the null condition."""
     guidance_scale: float = 1.5

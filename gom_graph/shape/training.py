@@ -10,7 +10,7 @@ jointly with the shared ``ShapeDecoder``. Loss per batch:
 
 Everything is seeded; a run with the same config and thread count gives the same weights.
 
-Run: ``python -m gom_graph.shape.training --per-category 120 --iterations 2500``.
+Run: ``python -m gom_graph.shape.training --per-category 120 --iterations 1200``.
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ class TrainConfig:
     """Categories to train on; empty = all procedural categories."""
     shapes_per_category: int = 120
     """Training shapes per category (seeds from ``split_seeds("train", n)``)."""
-    iterations: int = 2500
+    iterations: int = 1200
     """Optimisation steps."""
     batch_shapes: int = 48
     """Shapes per step (many shapes with few points each: every latent gets more updates)."""
@@ -65,7 +65,7 @@ class TrainConfig:
     """Samples per shape per step."""
     lr_decoder: float = 2e-3
     """Adam learning rate of the decoder (cosine-decayed to 5% of it)."""
-    lr_latent: float = 2e-2
+    lr_latent: float = 3e-2
     """SparseAdam learning rate of the latents (cosine-decayed to 5% of it)."""
     latent_init_std: float = 0.01
     """Latents start as N(0, std^2)."""
@@ -195,13 +195,15 @@ def train_decoder(config: TrainConfig = TrainConfig()
     return decoder, latents, data.categories, data.seeds
 
 
-def save_latents(path: Path, latents: torch.Tensor, categories: list[str], seeds: list[int]) -> None:
-    """Atomically write {"latents", "categories", "seeds"}."""
+def save_latents(path: Path, latents: torch.Tensor, categories: list[str], seeds: list[int],
+                 run_id: str = "") -> None:
+    """Atomically write {"latents", "categories", "seeds", "run_id"}; ``run_id`` matches the
+    decoder weights' ``extra["run_id"]`` of the same training run."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
     torch.save({"latents": latents.to(torch.float32).contiguous(), "categories": list(categories),
-                "seeds": [int(s) for s in seeds]}, tmp)
+                "seeds": [int(s) for s in seeds], "run_id": run_id}, tmp)
     os.replace(tmp, path)
 
 
@@ -295,10 +297,11 @@ def main() -> None:
     wall = time.perf_counter() - t0
     cats = sorted(set(data.categories))
     by_cat = {c: latents[[i for i, k in enumerate(data.categories) if k == c]].mean(0) for c in cats}
-    extra = {"train_config": {k: v for k, v in asdict(config).items() if k != "spec"},
+    run_id = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    extra = {"run_id": run_id, "train_config": {k: v for k, v in asdict(config).items() if k != "spec"},
              "wall_s": wall, "sampling_s": t_data, "n_shapes": len(data.seeds),
              "mean_latent": latents.mean(0), "category_mean_latent": by_cat}
-    save_latents(args.latents, latents, data.categories, data.seeds)
+    save_latents(args.latents, latents, data.categories, data.seeds, run_id)
     save_decoder(decoder, args.weights, extra)
     log.info("wrote %s and %s; wall %.0f s", args.weights, args.latents, wall)
 
