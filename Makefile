@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml scripts/check_system.sh
 	$(PY) -m pip install -q --upgrade pip
 	# The CPU build first, so the project's torch range is already satisfied.
 	$(PY) -m pip install -q "torch==2.13.0"
-	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q -e ".[dev,ray,shap-e]"
 	touch $(STAMP)
 
 demo: $(STAMP)

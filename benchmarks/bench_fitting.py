@@ -49,7 +49,8 @@ def main() -> None:
     parser.add_argument("--per-category", type=int, default=5)
     parser.add_argument("--iterations", type=int, default=FitConfig.iterations)
     parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--resolution", type=int, default=96)
+    parser.add_argument("--points-per-iter", type=int, default=FitConfig.points_per_iter)
+    parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--weights", type=Path, default=DEFAULT_WEIGHTS)
     parser.add_argument("--categories", nargs="*", default=list(procedural.CATEGORIES))
     args = parser.parse_args()
@@ -70,7 +71,8 @@ def main() -> None:
     colour = torch.from_numpy(np.stack([o.colour for o in obs]))
     t0 = time.perf_counter()
     latents = fit_latents(decoder, points, sdf, colour, torch.stack(inits),
-                          FitConfig(iterations=args.iterations))
+                          FitConfig(iterations=args.iterations,
+                                    points_per_iter=args.points_per_iter))
     fit_s = time.perf_counter() - t0
     per_cat: dict[str, list[float]] = {}
     for i, shape in enumerate(shapes):

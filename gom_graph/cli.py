@@ -31,6 +31,8 @@ err_console = Console(stderr=True, highlight=False)
 log = logging.getLogger("gom_graph")
 
 DEMO_OUTPUT = Path("outputs/demo")
+SUMMARY_WIDTH = 100
+"""The summary table is laid out at least this wide (80 columns wrap its cells)."""
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -113,21 +115,25 @@ def _fmt(value: Optional[float], scale: float = 1.0, digits: int = 3) -> str:
 
 def summary_table(summary: Any) -> Table:
     """One row per mapped object: pose, size and (when ground truth exists) metrics."""
+    from rich import box
+
     table = Table(title=f"{summary.sequence}: {len(summary.result.objects)} objects from "
-                        f"{summary.num_frames} frames ({summary.seconds:.1f} s)")
+                        f"{summary.num_frames} frames ({summary.seconds:.1f} s)",
+                  box=box.SIMPLE_HEAD)
     for column in ("id", "category", "centre (m)", "size (m)", "views", "CD (cm)", "F@5cm", "IoU"):
         table.add_column(column, justify="left" if column == "category" else "right")
     for obj in summary.result.objects:
         m = summary.object_metrics.get(obj.object_id, {})
-        centre = ", ".join(f"{v:.2f}" for v in obj.pose.t_world_obj)
-        size = " x ".join(f"{2 * v:.2f}" for v in obj.pose.scale)
+        centre = ",".join(f"{v:.2f}" for v in obj.pose.t_world_obj)
+        size = "x".join(f"{2 * v:.2f}" for v in obj.pose.scale)
         table.add_row(str(obj.object_id), obj.category, centre, size, str(len(obj.observed_frames)),
                       _fmt(m.get("chamfer"), 100, 2), _fmt(m.get("fscore")), _fmt(m.get("iou_aabb")))
     return table
 
 
 def print_summary(summary: Any) -> None:
-    console.print(summary_table(summary))
+    wide = Console(highlight=False, width=max(console.width, SUMMARY_WIDTH))
+    wide.print(summary_table(summary))
     for key, value in summary.map_metrics.items():
         console.print(f"  {key}: {value:.4f}")
     if summary.skipped:
@@ -250,6 +256,7 @@ BENCH_SUITES: dict[str, str] = {
     "fitting": "bench_fitting.py",
     "generation": "bench_generation.py",
     "odometry-tum": "bench_odometry_tum.py",
+    "render-speed": "bench_render_speed.py",
     "tum-cabinet": "bench_tum_cabinet.py",
 }
 """Benchmark suite name -> script in benchmarks/ (each prints what it measured)."""

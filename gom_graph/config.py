@@ -335,16 +335,12 @@ def load_train_prior_config(path: Path | None = None, overrides: list[str] | tup
     from gom_graph.prior.training import BundledTrainConfig, PriorTrainConfig
     from gom_graph.shape.training import TrainConfig as DecoderTrainConfig
 
-    @dataclass
-    class TrainPriorSections:
-        decoder: DecoderTrainConfig = field(default_factory=DecoderTrainConfig)
-        prior: PriorTrainConfig = field(default_factory=PriorTrainConfig)
-        output_dir: Path = BundledTrainConfig.output_dir
-
-    typing_namespace = {"DecoderTrainConfig": DecoderTrainConfig, "PriorTrainConfig": PriorTrainConfig,
-                        "Path": Path}
-    TrainPriorSections.__annotations__ = {k: typing_namespace[v] if isinstance(v, str) else v
-                                          for k, v in TrainPriorSections.__annotations__.items()}
+    # Built with real (not string) annotations, as the classes are local to this function.
+    TrainPriorSections = dataclasses.make_dataclass("TrainPriorSections", [
+        ("decoder", DecoderTrainConfig, field(default_factory=DecoderTrainConfig)),
+        ("prior", PriorTrainConfig, field(default_factory=PriorTrainConfig)),
+        ("output_dir", Path, field(default=BundledTrainConfig.output_dir)),
+    ])
     sections = load_section(TrainPriorSections, path, overrides)
     return BundledTrainConfig(decoder=sections.decoder, prior=sections.prior,
                               output_dir=sections.output_dir)

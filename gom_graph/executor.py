@@ -222,8 +222,9 @@ class RayExecutor(Executor):
     """Per-object tasks on Ray actors, per-sequence tasks as Ray tasks.
 
     Connects to ``address`` ("auto": the running cluster, "ray://host:10001": Ray client) or,
-    with ``address=None`` and no Ray running in this process, starts a local instance with
-    ``num_cpus`` CPUs. Retries (a raising task or a dead worker) are driven from here, so a
+    with ``address=None`` and no Ray running in this process, starts a new local instance with
+    ``num_cpus`` CPUs (None: all). When this process already called ``ray.init`` that instance
+    is used (and left running by ``close()``). Retries (a raising task or a dead worker) are driven from here, so a
     result is always reported per task; a dead actor is replaced (its setup runs again)."""
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None,
@@ -241,9 +242,9 @@ class RayExecutor(Executor):
         self.cpus_per_worker = cpus_per_worker
         self._owns_ray = not ray.is_initialized()
         if self._owns_ray:
-            init_kwargs: dict[str, Any] = {"address": address, "include_dashboard": False,
+            init_kwargs: dict[str, Any] = {"address": address or "local", "include_dashboard": False,
                                            "runtime_env": runtime_env, "log_to_driver": True}
-            if address is None:
+            if address is None:  # a new local instance, never someone else's cluster
                 init_kwargs["num_cpus"] = num_cpus
             ray.init(**init_kwargs)
         elif address is not None or num_cpus is not None:
@@ -258,7 +259,12 @@ class RayExecutor(Executor):
 
     # ------------------------------------------------------------------ objects
     def workers_for(self, spec: WorkerSpec, n_tasks: int) -> list[Any]:
-        """The actor pool of ``spec`` (created on first use; grown up to the worker count)."""
+        """The actor pool of ``spec`` (created on first use; grown up to the worker count).
+
+        One pool at a time: its actors hold the cluster's CPUs, so a new spec's pool first
+        releases the pools of other specs."""
+        for other in [s for s in self._pools if s is not spec]:
+            self.release(other)
         pool = self._pools.setdefault(spec, [])
         wanted = min(max(n_tasks, 1), self._worker_count())
         while len(pool) < wanted:
@@ -298,6 +304,8 @@ class RayExecutor(Executor):
 
     # ------------------------------------------------------------------ sequences
     def map_sequences(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[TaskResult]:
+        for spec in list(self._pools):  # idle actors would hold the CPUs the tasks need
+            self.release(spec)
         remote = self._ray.remote(num_cpus=self.cpus_per_worker, max_retries=0)(fn)
         jobs = deque(_Job(i, item) for i, item in enumerate(items))
         in_flight: dict[Any, _Job] = {}
@@ -342,12 +350,15 @@ class RayExecutor(Executor):
         cpus = self._ray.cluster_resources().get("CPU", 1.0)
         return max(1, int(cpus // self.cpus_per_worker))
 
+    def release(self, spec: WorkerSpec) -> None:
+        """Stop the actors of ``spec`` (a later call with it builds its state again)."""
+        for actor in self._pools.pop(spec, []):
+            with contextlib.suppress(Exception):
+                self._ray.kill(actor, no_restart=True)
+
     def close(self) -> None:
-        for pool in self._pools.values():
-            for actor in pool:
-                with contextlib.suppress(Exception):
-                    self._ray.kill(actor, no_restart=True)
-        self._pools.clear()
+        for spec in list(self._pools):
+            self.release(spec)
         if self._owns_ray and self._ray.is_initialized():
             self._ray.shutdown()
         self._owns_ray = False

@@ -208,6 +208,9 @@ def filter_frames(frames: list[RGBDFrame], config: GomConfig) -> tuple[list[RGBD
         kept.append(frame)
     if not kept:
         raise InputError("no frame has usable depth (all depth missing, NaN or non-positive)")
+    if not any(f.instance_labels for f in kept):
+        log.warning("no frame has instance masks: no object will be mapped (only the camera "
+                    "trajectory); TUM has none, see examples/map_tum_cabinet.py for masks")
     rare = {k for k, n in _views_per_object(kept).items() if n < config.input.min_views}
     _drop_objects(kept, rare)
     dropped += [f"object {k}: seen in fewer than input.min_views = {config.input.min_views} "

@@ -392,3 +392,26 @@ def test_report_bench_csv_without_columns(tmp_path, use_frames):
 def test_zero_size_intrinsics():
     with pytest.raises(InputError, match="invalid image size"):
         CameraIntrinsics(40.0, 40.0, 16.0, 12.0, 0, 24)
+
+
+def test_train_prior_bad_override(tmp_path):
+    result = invoke("train-prior", "--set", "decoder.iteratons=5")
+    assert_clean_failure(result, tmp_path, "unknown config key 'decoder.iteratons'")
+
+
+def test_train_prior_config_sections_are_typed():
+    from gom_graph.config import load_train_prior_config
+
+    config = load_train_prior_config(None, ["decoder.iterations=5", "prior.steps=7",
+                                            "output_dir=/tmp/gom-weights"])
+    assert type(config.decoder).__name__ == "TrainConfig" and config.decoder.iterations == 5
+    assert config.prior.steps == 7 and str(config.output_dir) == "/tmp/gom-weights"
+
+
+def test_frames_without_any_mask_warn(tmp_path, use_frames, caplog):
+    frames = [make_frame(i, {}) for i in range(3)]
+    use_frames(frames)
+    with caplog.at_level(logging.WARNING, logger="gom_graph"):
+        assert _map(tmp_path).exit_code == 0
+    assert "no frame has instance masks" in caplog.text
+    assert _objects(tmp_path) == {}

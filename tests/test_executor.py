@@ -112,7 +112,7 @@ def ray_executor():
 
     # workers must import this module (the jobs) and test_initialisation (the test prior)
     path = os.pathsep.join([str(TESTS_DIR), os.environ.get("PYTHONPATH", "")])
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": path, "OMP_NUM_THREADS": "1"}})
     executor = RayExecutor(max_retries=1)
     yield executor

@@ -11,6 +11,13 @@ from gom_graph.shape.field import LatentSpec, ShapeDecoder
 from gom_graph.shape.renderer import RenderConfig, render_rays
 from gom_graph.types import CameraIntrinsics
 
+
+def assert_close(a: torch.Tensor, b: torch.Tensor, atol: float = 1e-6) -> None:
+    """Max-abs comparison (torch.testing's first call costs seconds of lazy imports)."""
+    assert a.shape == b.shape, (a.shape, b.shape)
+    diff = float((a.detach() - b.detach()).abs().max()) if a.numel() else 0.0
+    assert diff <= atol, f"max difference {diff:.3g} > {atol:.3g}"
+
 INTR = CameraIntrinsics(fx=60.0, fy=60.0, cx=16.0, cy=12.0, width=32, height=24)
 
 
@@ -138,6 +145,6 @@ def test_jacfwd_through_decoder_and_renderer() -> None:
     fn = lambda lat, orig: _rendered(decoder, lat, orig, d, config)  # noqa: E731
     j_lat, j_o = torch.func.jacfwd(fn, argnums=(0, 1))(latent, o)
     r_lat, r_o = torch.func.jacrev(fn, argnums=(0, 1))(latent, o)
-    torch.testing.assert_close(j_lat, r_lat)
-    torch.testing.assert_close(j_o, r_o)
+    assert_close(j_lat, r_lat)
+    assert_close(j_o, r_o)
     assert float(j_lat.detach().abs().sum()) > 0 and float(j_o.detach().abs().sum()) > 0

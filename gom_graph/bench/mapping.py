@@ -111,7 +111,7 @@ def score(mapped: MappedObject, gt: GroundTruthObject, samples: int) -> dict[str
            "iou_oriented": metrics.box_iou_oriented(mapped.pose, gt.pose)}
     if mapped.mesh_world is not None:
         out["cd"] = metrics.chamfer_distance(mapped.mesh_world, gt.mesh_world, samples)
-        out["fscore"] = metrics.fscore(mapped.mesh_world, gt.mesh_world, num_samples=samples)
+        out["fscore"] = metrics.fscore(mapped.mesh_world, gt.mesh_world, num_samples=samples).fscore
     return out
 
 
@@ -143,8 +143,9 @@ def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTrut
         start = time.perf_counter()
         try:
             if pose_source == "ground-truth":
-                mapped = mapper.reconstruct_with_pose(observations, prompt, gt.pose, mode=mode,
-                                                      object_id=gt.object_id, category=gt.category)
+                mapped = mapper.map_object(observations, prompt, mode=mode, object_id=gt.object_id,
+                                           category=gt.category, init_pose=gt.pose,
+                                           optimise_pose=False)
             else:
                 mapped = mapper.map_object(observations, prompt, mode=mode, object_id=gt.object_id,
                                            category=gt.category)

@@ -219,5 +219,5 @@ def run_cabinet(sequence, prior, mapper_config, views=(1, 3, 10),
             trial.iou_oriented = metrics.box_iou_oriented(mapped.pose, ref_box)
             if mapped.mesh_world is not None:
                 trial.cd = metrics.chamfer_distance(mapped.mesh_world, reference)
-                trial.fscore = metrics.fscore(mapped.mesh_world, reference)
+                trial.fscore = metrics.fscore(mapped.mesh_world, reference).fscore
     return trials, ref_box

@@ -10,7 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
+from gom_graph.errors import InputError
 from gom_graph.executor import ObjectTask, WorkerSpec, object_seed
+from gom_graph.prior.base import ShapePrior
 
 
 @dataclass(frozen=True)
@@ -53,7 +55,9 @@ def build_mapper_worker(prior: Any, mapper_config: Any = None, prior_kwargs: dic
 
         _import_prior_plugins()
         prior = PRIORS.create(prior, **kwargs)
-    elif callable(prior) and not hasattr(prior, "encode_prompt"):
+    elif not isinstance(prior, ShapePrior):
+        if not callable(prior):
+            raise InputError(f"prior must be a registry name, a factory or a ShapePrior, got {prior!r}")
         prior = prior(**kwargs)
     return MapperWorker(prior, MapperConfig() if mapper_config is None else mapper_config)
 

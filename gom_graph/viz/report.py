@@ -105,8 +105,12 @@ def _load_image(path: Path) -> np.ndarray | None:
     return np.asarray(Image.open(path).convert("RGB")) if path.is_file() else None
 
 
-def _records_by_id(document: dict | None) -> dict[int, dict]:
-    return {int(r["id"]): r for r in (document or {}).get("objects", [])}
+def baseline_record(record: dict, baseline: dict | None) -> dict | None:
+    """The baseline run's record of the same object: same ground-truth match when both runs
+    have one (object ids are per-run track ids), else the same id."""
+    candidates = (baseline or {}).get("objects", [])
+    key = "ground_truth_id" if "ground_truth_id" in record else "id"
+    return next((r for r in candidates if r.get(key) == record[key]), None)
 
 
 def _panel(ax, image: np.ndarray | None, title: str) -> None:
@@ -203,13 +207,15 @@ def make_report(run_dir: Path, out_dir: Path, baseline: Path | None = None,
                 bench_csv: Path | None = None, overwrite: bool = False) -> list[Path]:
     """Write the report's PNG figures into ``out_dir`` (atomically); returns their paths."""
     run_dir = Path(run_dir)
+    baseline = Path(baseline) if baseline is not None else None
     document = load_map(run_dir)
-    baseline_records = _records_by_id(load_map(baseline)) if baseline is not None else {}
+    baseline_document = load_map(baseline) if baseline is not None else None
     table = read_bench_csv(bench_csv) if bench_csv is not None else None
     names = []
     with atomic_output_dir(out_dir, overwrite) as staging:
         for record in document.get("objects", []):
-            figure = object_figure(run_dir, record, baseline, baseline_records.get(int(record["id"])))
+            figure = object_figure(run_dir, record, baseline,
+                                   baseline_record(record, baseline_document))
             name = f"object_{int(record['id']):03d}.png"
             figure.savefig(staging / name)
             names.append(name)

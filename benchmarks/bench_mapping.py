@@ -1,0 +1,62 @@
+"""Per-object mapping benchmark (GOM Tables 1, 2 and the ablation), measured here.
+
+    python benchmarks/bench_mapping.py --scenes 4 --iterations 100 --out outputs/bench_mapping
+
+Generates (or reuses) synthetic test scenes with one-sided trajectories, maps every object from
+1, 3 and 10 views in every mode with known cameras, and prints / saves the tables
+(tables.md, trials.csv) in --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shlex
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from gom_graph.bench.mapping import MappingBenchConfig, run, write_results
+from gom_graph.data.generate import generate_dataset
+from gom_graph.prior.bundled import BundledPrior
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--scenes", type=int, default=4)
+    parser.add_argument("--frames", type=int, default=30)
+    parser.add_argument("--iterations", type=int, default=200)
+    parser.add_argument("--max-objects", type=int, default=None)
+    parser.add_argument("--views", type=int, nargs="+", default=[1, 3, 10])
+    parser.add_argument("--no-ablation", action="store_true", help="main modes only")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench_mapping"))
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(args.threads)
+
+    index = args.data / "dataset.json"
+    if index.is_file():
+        sequences = sorted(p for p in args.data.iterdir() if p.is_dir())[: args.scenes]
+    else:
+        sequences = generate_dataset(args.data, args.scenes, "test", args.seed, "one-sided", args.frames)
+    config = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects)
+    config.mapper = replace(config.mapper, iterations=args.iterations)
+    if args.no_ablation:
+        config.ablation_modes, config.prompt_variants, config.recon = ("joint", "no-prior"), ("precise",), False
+    prior = BundledPrior.load()
+    start = time.perf_counter()
+    trials = run(sequences, prior, config, progress=lambda s: print(s, file=sys.stderr, flush=True))
+    command = "python benchmarks/bench_mapping.py " + shlex.join(sys.argv[1:])
+    md = write_results(trials, config, args.out, command)
+    print(md)
+    print(f"total wall time {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,48 @@
+"""Real data: map the TUM fr3 cabinet from 1, 3 and 10 one-sided frames (ground-truth cameras),
+scored against a TSDF fusion of all 58 frames.
+
+    python benchmarks/bench_tum_cabinet.py --iterations 200
+"""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+from gom_graph.bench.tum_cabinet import run_cabinet
+from gom_graph.data.tum import TUMSequence
+from gom_graph.mapping.object_mapper import MapperConfig
+from gom_graph.prior.bundled import BundledPrior
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--data", type=Path, default=DATA)
+    parser.add_argument("--iterations", type=int, default=200)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--prompt", default="a cabinet")
+    args = parser.parse_args()
+    if not args.data.is_dir():
+        sys.exit(f"the TUM cabinet data is not at {args.data}")
+    torch.set_num_threads(args.threads)
+    trials, ref_box = run_cabinet(TUMSequence(args.data), BundledPrior.load(),
+                                  replace(MapperConfig(), iterations=args.iterations),
+                                  prompt=args.prompt)
+    print(f"Command: `python benchmarks/bench_tum_cabinet.py {shlex.join(sys.argv[1:])}`\n")
+    print(f"reference box half-extents (m): {ref_box.scale.round(3).tolist()}\n")
+    print("| views | mode | IoU (AABB) | IoU (oriented) | CD (cm) | F@5cm | s |")
+    print("|---|---|---|---|---|---|---|")
+    for t in trials:
+        print(f"| {t.views} | {t.mode} | {t.iou_aabb:.3f} | {t.iou_oriented:.3f} | {100 * t.cd:.2f} | "
+              f"{t.fscore:.3f} | {t.seconds:.1f} |" + (f" error: {t.error}" if t.error else ""))
+
+
+if __name__ == "__main__":
+    main()
