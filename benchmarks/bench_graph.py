@@ -108,7 +108,7 @@ def main() -> None:
         if job_args.prior is None:
             job_args.prior = "analytic-box" if name == "tum" else "analytic"
         if job_args.lm_iterations is None:
-            job_args.lm_iterations = 3 if name == "scaling" else 10
+            job_args.lm_iterations = 3 if name == "scaling" else 30
         start = time.perf_counter()
         print(f"\n## {name}\n", flush=True)
         jobs[name](job_args)

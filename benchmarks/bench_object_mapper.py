@@ -51,10 +51,14 @@ class SurrogatePrior(ShapePrior):
 
     @torch.no_grad()
     def predict_noise(self, z_t: torch.Tensor, cond: Condition, t: torch.Tensor) -> torch.Tensor:
+        import inspect
+
         _, sigma = self.schedule.alpha_sigma(t)
         emb = cond.embedding.expand(2 * len(z_t), -1)   # classifier-free guidance: 2 passes
-        both = self.denoiser(torch.cat([z_t, z_t]), torch.cat([t, t]), torch.cat([sigma, sigma]), emb)
-        return both[len(z_t):]
+        args = [torch.cat([z_t, z_t]), torch.cat([t, t])]
+        if "sigma" in inspect.signature(self.denoiser.forward).parameters:
+            args.append(torch.cat([sigma, sigma]))
+        return self.denoiser(*args, emb)[len(z_t):]
 
     def mean_latent(self, prompt: str) -> torch.Tensor:
         return torch.zeros(self.latent_spec.size)

@@ -87,7 +87,8 @@ def main() -> None:
             points_obj, normals_obj = template(gt.category, 12345 + gt.object_id)
             for name, cfg in VARIANTS.items():
                 aspect = category_aspect(gt.category) if name in USES_ASPECT else np.ones(3)
-                pose, _ = initialise_pose(batch, points_obj, normals_obj, aspect, cfg)
+                typical = aspect if name in USES_ASPECT else None
+                pose, _ = initialise_pose(batch, points_obj, normals_obj, aspect, cfg, typical)
                 rows[name].append((100 * np.linalg.norm(pose.t_world_obj - gt.pose.t_world_obj),
                                    yaw_error_deg(pose.R_world_obj, gt.pose.R_world_obj),
                                    box_iou_oriented(pose, gt.pose)))

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import resource
 import time
 
 import numpy as np
@@ -95,6 +94,15 @@ def make_jobs(n_objects: int, views: int, iterations: int, width: int) -> list[R
     return jobs
 
 
+def timed_refine(worker: object, task: ObjectTask) -> tuple:
+    """``refine_object`` plus the CPU seconds this task took in its process."""
+    from gom_graph.mapping.distributed import refine_object
+
+    c0 = time.process_time()
+    value = refine_object(worker, task)
+    return value, time.process_time() - c0
+
+
 def empty(_: object, task: ObjectTask) -> None:
     return None
 
@@ -103,14 +111,9 @@ def noop(item: object) -> object:
     return item
 
 
-def cpu_seconds() -> float:
-    """CPU time of this process and its reaped children (Ray workers are not children we reap:
-    their CPU time is not in here)."""
-    self_ = resource.getrusage(resource.RUSAGE_SELF)
-    return self_.ru_utime + self_.ru_stime
-
-
-def timed_round(executor, spec: WorkerSpec, jobs: list[RefineJob], round_index: int) -> tuple[float, list]:
+def timed_round(executor, spec: WorkerSpec, jobs: list[RefineJob],
+                round_index: int) -> tuple[float, float, list]:
+    """Wall seconds, summed task CPU seconds, results of one round."""
     tasks = [refine_task(i, job, base_seed=0, round_index=round_index) for i, job in enumerate(jobs)]
     t0 = time.perf_counter()
     results = executor.map_objects(spec, tasks)
@@ -118,11 +121,11 @@ def timed_round(executor, spec: WorkerSpec, jobs: list[RefineJob], round_index: 
     failed = [r.error for r in results if not r.ok]
     if failed:
         raise SystemExit(f"refinement failed: {failed}")
-    return elapsed, results
+    return elapsed, sum(r.value[1] for r in results), results
 
 
 def max_difference(a: list, b: list) -> float:
-    return max(float((x.value[0].z - y.value[0].z).abs().max()) for x, y in zip(a, b))
+    return max(float((x.value[0][0].z - y.value[0][0].z).abs().max()) for x, y in zip(a, b))
 
 
 def throughput_table(per_object_s: float, overhead_s: float, solve_s: float, n_objects: int,
@@ -156,25 +159,23 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     jobs = make_jobs(args.objects, args.views, args.iterations, args.width)
-    spec = refine_spec(SurrogatePrior, torch_threads=1)  # built on each worker, once
+    spec = refine_spec(SurrogatePrior, torch_threads=1, fn=timed_refine)  # prior built per worker
     print(f"# {args.objects} objects x {args.iterations} iterations, {args.views} views, "
           f"1 torch thread per worker, load average at start {os.getloadavg()[0]:.1f}")
 
     with LocalExecutor() as local:
-        c0 = cpu_seconds()
-        local_first, _ = timed_round(local, spec, jobs, 0)
-        local_s, local_results = timed_round(local, spec, jobs, 1)
-        local_cpu = cpu_seconds() - c0
-    print(f"local: first round {local_first:.2f} s (includes the prior build), "
-          f"steady round {local_s:.2f} s, {local_s / args.objects:.2f} s/object "
-          f"(driver CPU {local_cpu:.1f} s for both rounds)")
+        local_first, _, _ = timed_round(local, spec, jobs, 0)
+        local_s, local_cpu, local_results = timed_round(local, spec, jobs, 1)
+    print(f"local: first round {local_first:.2f} s (includes the prior build), steady round "
+          f"{local_s:.2f} s wall, {local_cpu:.2f} s task CPU ({local_cpu / local_s:.2f} cores "
+          f"obtained), {local_s / args.objects:.2f} s/object wall, {local_cpu / args.objects:.2f} CPU")
 
     with RayExecutor(num_cpus=args.cpus, max_retries=2) as ray_exec:
         t0 = time.perf_counter()
         ray_exec.ping_workers(spec, 1)  # actors up, prior built
         start_s = time.perf_counter() - t0
-        ray_first, _ = timed_round(ray_exec, spec, jobs, 0)
-        ray_s, ray_results = timed_round(ray_exec, spec, jobs, 1)
+        ray_first, _, _ = timed_round(ray_exec, spec, jobs, 0)
+        ray_s, ray_cpu, ray_results = timed_round(ray_exec, spec, jobs, 1)
         t0 = time.perf_counter()
         ray_exec.ping_workers(spec, args.pings)
         ping_s = (time.perf_counter() - t0) / args.pings
@@ -184,21 +185,26 @@ def main() -> None:
         t0 = time.perf_counter()
         ray_exec.map_objects(empty_spec, empty_tasks)
         map_empty_s = (time.perf_counter() - t0) / args.pings
+        n_seq = max(args.pings // 4, 1)
+        ray_exec.map_sequences(noop, list(range(4)))  # task workers up
         t0 = time.perf_counter()
-        ray_exec.map_sequences(noop, list(range(args.pings // 4)))
-        task_s = (time.perf_counter() - t0) / (args.pings // 4)
+        ray_exec.map_sequences(noop, list(range(n_seq)))
+        task_s = (time.perf_counter() - t0) / n_seq
     print(f"ray: pool start + prior build {start_s:.2f} s, first round {ray_first:.2f} s, "
-          f"steady round {ray_s:.2f} s")
-    print(f"speed-up (steady round, wall): {local_s / ray_s:.2f}x; max |z_ray - z_local| = "
-          f"{max_difference(ray_results, local_results):.2e}")
+          f"steady round {ray_s:.2f} s wall, {ray_cpu:.2f} s task CPU ({ray_cpu / ray_s:.2f} "
+          f"cores obtained)")
+    print(f"speed-up (steady round, wall): {local_s / ray_s:.2f}x; CPU per object ray/local "
+          f"{ray_cpu / local_cpu:.2f}; max |z_ray - z_local| = "
+          f"{max_difference(ray_results, local_results):.2e}; load average now "
+          f"{os.getloadavg()[0]:.1f}")
     print(f"overhead: actor call round trip {1000 * ping_s:.2f} ms (pipelined), map_objects empty "
           f"task {1000 * map_empty_s:.2f} ms/task, Ray task (map_sequences) {1000 * task_s:.2f} ms/task")
 
     # graph solve: given, or ~5 LM linearisations of (objects x views) rendering factors at the
     # 27 ms/factor of bench_factors (decoder, surface model, batched)
     solve_s = args.solve_s if args.solve_s is not None else 5 * args.objects * args.views * 0.027
-    throughput_table(local_s / args.objects, map_empty_s, solve_s, args.objects, [1, 2, 4, 8, 16])
-    throughput_table(local_s / args.objects, map_empty_s, solve_s * 4, 4 * args.objects,
+    throughput_table(local_cpu / args.objects, map_empty_s, solve_s, args.objects, [1, 2, 4, 8, 16])
+    throughput_table(local_cpu / args.objects, map_empty_s, solve_s * 4, 4 * args.objects,
                      [1, 2, 4, 8, 16, 32])
 
 

@@ -142,6 +142,19 @@ def print_summary(summary: Any) -> None:
 
 
 # ----------------------------------------------------------------------------- map / demo
+ExecutorOption = typer.Option(None, "--executor",
+                              help="Where per-object refinement runs: local (default) or ray.")
+RayAddressOption = typer.Option(None, "--ray-address",
+                                help="Ray cluster to join (auto, or ray://host:10001); "
+                                     "without it a local Ray instance is started.")
+
+
+def executor_overrides(executor: str | None, ray_address: str | None) -> list[str]:
+    """Config overrides of the --executor / --ray-address options."""
+    overrides = [f"executor.name={executor}"] if executor else []
+    return overrides + ([f"executor.ray_address={ray_address}"] if ray_address else [])
+
+
 @app.command("map")
 @handles_errors
 def map_command(
@@ -153,12 +166,15 @@ def map_command(
     config: Optional[Path] = ConfigOption,
     set_: Optional[list[str]] = SetOption,
     overwrite: bool = OverwriteOption,
+    executor: Optional[str] = ExecutorOption,
+    ray_address: Optional[str] = RayAddressOption,
 ) -> None:
     """Map a sequence: odometry, object mapping with the shape prior, outputs and recording."""
     from gom_graph import pipeline
     from gom_graph.config import load_config
 
-    cfg = load_config(config, [*([f"dataset.format={format}"] if format else []), *(set_ or [])])
+    cfg = load_config(config, [*([f"dataset.format={format}"] if format else []),
+                               *executor_overrides(executor, ray_address), *(set_ or [])])
     pipeline.load_plugins()
     summary = pipeline.run_map(sequence, output, cfg, overwrite, show_progress=_progress())
     print_summary(summary)
@@ -174,13 +190,16 @@ def demo_command(
     config: Optional[Path] = ConfigOption,
     set_: Optional[list[str]] = SetOption,
     overwrite: bool = OverwriteOption,
+    executor: Optional[str] = ExecutorOption,
+    ray_address: Optional[str] = RayAddressOption,
 ) -> None:
     """Generate one small synthetic test scene and map it end to end (CPU, no downloads)."""
     from gom_graph import pipeline
     from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
     from gom_graph.io.atomic import atomic_output_dir
 
-    cfg = load_config(config, set_ or [], layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+    cfg = load_config(config, [*executor_overrides(executor, ray_address), *(set_ or [])],
+                      layers=(DEFAULT_CONFIG, DEMO_CONFIG))
     generate_dataset = _generator()
     with atomic_output_dir(output, overwrite) as staging:
         with console.status("generating a synthetic test scene"):

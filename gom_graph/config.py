@@ -24,6 +24,7 @@ from typing import Any
 
 import yaml
 
+from gom_graph.executor import ExecutorConfig
 from gom_graph.errors import InputError
 from gom_graph.graph.backend import BackendConfig
 from gom_graph.graph.frontend import KeyframeConfig, KissICPConfig, Open3DRGBDConfig, StepNoiseConfig
@@ -139,6 +140,9 @@ class GomConfig:
     ``mapper_config`` is ignored: ``mapper`` above is used."""
     output: OutputConfig = field(default_factory=OutputConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
+    """Where the per-object refinement of each round runs: "local" (this process) or "ray"
+    (gom_graph.executor; the graph solve always runs here)."""
     seed: int = 0
     """Seed of every random draw of the run."""
 

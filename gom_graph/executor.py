@@ -224,8 +224,10 @@ class RayExecutor(Executor):
     Connects to ``address`` ("auto": the running cluster, "ray://host:10001": Ray client) or,
     with ``address=None`` and no Ray running in this process, starts a new local instance with
     ``num_cpus`` CPUs (None: all). When this process already called ``ray.init`` that instance
-    is used (and left running by ``close()``). Retries (a raising task or a dead worker) are driven from here, so a
-    result is always reported per task; a dead actor is replaced (its setup runs again)."""
+    is used (and left running by ``close()``). Retries (a raising task or a dead worker) are
+    driven from here, so a result is always reported per task; a dead actor is replaced (its
+    setup runs again). Actors that the cluster cannot place (``num_workers`` above its free
+    CPUs) wait for CPUs: keep ``num_workers`` at or below them."""
 
     def __init__(self, address: str | None = None, num_cpus: int | None = None,
                  max_retries: int = 2, num_workers: int | None = None,
@@ -290,7 +292,8 @@ class RayExecutor(Executor):
             error, died = self._collect(ref, job, results)
             if died:
                 log.warning("worker %d died (%s); starting a new one", slot, error)
-                self._ray.kill(pool[slot], no_restart=True)
+                with contextlib.suppress(Exception):
+                    self._ray.kill(pool[slot], no_restart=True)
                 pool[slot] = self._actor_cls.remote(spec)
             if error is not None:
                 self._retry_or_fail(job, error, jobs, results)
@@ -332,8 +335,7 @@ class RayExecutor(Executor):
         except exceptions.RayTaskError as err:
             cause = getattr(err, "cause", None)
             return describe_error(cause) if cause is not None else str(err).splitlines()[0], False
-        except (exceptions.RayActorError, exceptions.WorkerCrashedError,
-                exceptions.ObjectLostError) as err:
+        except exceptions.RayError as err:  # actor died, worker crashed or OOM-killed, node lost
             return f"worker died: {describe_error(err).splitlines()[0]}", True
 
     def _retry_or_fail(self, job: _Job, error: str, jobs: deque, results: dict[int, TaskResult]) -> None:

@@ -30,28 +30,10 @@ from gom_graph.viz.sink import NullSink, Sink
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-PLUGIN_MODULES = (
-    "gom_graph.data.synthetic", "gom_graph.data.tum", "gom_graph.data.scannet",
-    "gom_graph.graph.frontend", "gom_graph.prior.bundled", "gom_graph.prior.shap_e",
-)
-"""Modules whose import registers datasets, pose sources and priors."""
-
 
 def load_plugins() -> None:
-    """Import the plug-in modules so the registries are filled (``gom_graph.plugins`` if present)."""
-    try:
-        importlib.import_module("gom_graph.plugins")
-        return
-    except ModuleNotFoundError as err:
-        if err.name != "gom_graph.plugins":
-            raise
-    for module in PLUGIN_MODULES:
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as err:
-            if err.name != module:
-                raise
-            log.debug("plug-in module %s is not available", module)
+    """Fill the dataset, pose-source and prior registries (see ``gom_graph.plugins``)."""
+    importlib.import_module("gom_graph.plugins")
 
 
 # ----------------------------------------------------------------------------- progress
@@ -304,7 +286,9 @@ class PromptModeRefiner:
 
 def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: GomConfig, sink):
     """The factor-graph back-end with the run's mapper settings, prompts and mode."""
-    from gom_graph.graph.backend import map_sequence
+    from gom_graph.executor import executor_from_config
+    from gom_graph.graph.backend import ExecutorRefinement, map_sequence
+    from gom_graph.mapping.distributed import refine_spec
     from gom_graph.mapping.modes import get_mode
     from gom_graph.mapping.object_mapper import ObjectMapper
 
@@ -312,7 +296,13 @@ def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: 
     refiner = PromptModeRefiner(ObjectMapper(prior, config.mapper, sink), config.prior.prompts,
                                 config.mode)
     backend = dataclasses.replace(config.backend, mapper_config=config.mapper)
-    return map_sequence(frames, odometry_poses, odometry_noise, prior, backend, sink, refiner)
+    with executor_from_config(config.executor) as executor:
+        refinement = ExecutorRefinement(
+            executor, refine_spec(prior, config.mapper),
+            prompt_of=lambda label: config.prior.prompts.get(label, label), mode=config.mode,
+            base_seed=config.seed, sink=sink)
+        return map_sequence(frames, odometry_poses, odometry_noise, prior, backend, sink, refiner,
+                            refinement)
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -2,7 +2,7 @@
 
 Plug-ins register a factory under a name; callers look them up by that name. There is no
 import-time discovery: each registry is filled by the modules that define its plug-ins, and the
-package imports those modules in ``gom_graph.plugins``.
+package lists those modules in ``gom_graph.plugins``.
 """
 
 from __future__ import annotations

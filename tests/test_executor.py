@@ -69,7 +69,7 @@ def tasks_of(payloads: list) -> list[ObjectTask]:
 
 # ----------------------------------------------------------------------------- no Ray needed
 def test_importing_the_executor_does_not_import_ray() -> None:
-    code = "import sys, gom_graph.executor, gom_graph.mapping.distributed; print('ray' in sys.modules)"
+    code = "import sys, gom_graph.executor; print('ray' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 
@@ -120,9 +120,15 @@ def ray_executor():
     ray.shutdown()
 
 
-def test_ray_matches_local_and_builds_the_state_once_per_worker(ray_executor, tmp_path: Path) -> None:
-    count = tmp_path / "count"
-    spec = WorkerSpec(fit_latent, tiny_decoder, (str(count),))
+@pytest.fixture(scope="module")
+def fit_spec(tmp_path_factory) -> WorkerSpec:
+    """One spec (so one actor pool) for the fit tests; the setup counts its calls in a file."""
+    return WorkerSpec(fit_latent, tiny_decoder, (str(tmp_path_factory.mktemp("fit") / "count"),))
+
+
+def test_ray_matches_local_and_builds_the_state_once_per_worker(ray_executor, fit_spec) -> None:
+    spec = fit_spec
+    count = Path(spec.setup_args[0])
     tasks = tasks_of([0.4, 0.5, 0.6, 0.7, 0.8, 0.9])
     remote = ray_executor.map_objects(spec, tasks)
     again = ray_executor.map_objects(spec, tasks[:3])
@@ -142,8 +148,8 @@ def test_ray_matches_local_and_builds_the_state_once_per_worker(ray_executor, tm
     assert not torch.allclose(remote[0].value["latent"], remote[1].value["latent"])
 
 
-def test_ray_reports_a_raising_task_and_a_dead_worker_per_object(ray_executor, tmp_path: Path) -> None:
-    spec = WorkerSpec(fit_latent, tiny_decoder, (str(tmp_path / "count"),))
+def test_ray_reports_a_raising_task_and_a_dead_worker_per_object(ray_executor, fit_spec) -> None:
+    spec = fit_spec
     results = ray_executor.map_objects(spec, tasks_of([0.5, "raise", "die", 0.7, 0.6]))
     assert [r.ok for r in results] == [True, False, False, True, True]
     assert results[1].error == "ValueError: object 11 has no views" and results[1].attempts == 2
@@ -196,3 +202,43 @@ def test_ray_map_sequences(ray_executor) -> None:
     assert [r.value for r in remote] == [r.value for r in local] == [9, None, 25]
     assert remote[1].error == local[1].error == "ValueError: negative item"
     assert remote[1].attempts == 2 and local[1].attempts == 1
+
+
+def test_ray_maps_a_tiny_scene_like_local(ray_executor) -> None:
+    """The whole alternation (ICP init, rounds of latent refinement on the executor, graph
+    solves) on a tiny scene: the same poses, latents and meshes with ray as with local."""
+    from gom_graph.graph.backend import BackendConfig, ExecutorRefinement, map_sequence
+    from gom_graph.mapping.distributed import refine_spec
+    from gom_graph.mapping.object_mapper import MapperConfig
+    from gom_graph.shape.mesh import extract_mesh
+    from gom_graph.shape.renderer import RenderConfig
+    from test_initialisation import TRUE_POSE, scene, tiny_prior
+
+    frames = [o.frame for o in scene()]
+    prior = tiny_prior()
+    fast = MapperConfig(iterations=6, rays_per_iteration=64, points_per_iteration=32,
+                        mesh_resolution=16, render=RenderConfig(n_samples=12))
+    config = BackendConfig(rounds=2, refine_iterations=4, mapper_config=fast)
+    spec = refine_spec(prior, fast)
+
+    def run(executor):
+        refinement = ExecutorRefinement(executor, spec, prompt_of=lambda label: f"a {label}")
+        return map_sequence(frames, [f.T_world_cam for f in frames], (0.01, 0.02), prior, config,
+                            refinement=refinement)
+
+    remote = run(ray_executor)
+    with LocalExecutor() as local:
+        expected = run(local)
+    assert len(remote.objects) == len(expected.objects) == 1
+    got, want = remote.objects[0], expected.objects[0]
+    assert len(got.loss_history) == 2 * 4  # two rounds of refinement ran on the workers
+    np.testing.assert_allclose(got.loss_history, want.loss_history, rtol=1e-5)
+    torch.testing.assert_close(got.latent, want.latent, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got.pose.t_world_obj, want.pose.t_world_obj, atol=1e-6)
+    np.testing.assert_allclose(got.pose.R_world_obj, want.pose.R_world_obj, atol=1e-6)
+    np.testing.assert_allclose(got.pose.scale, want.pose.scale, rtol=1e-6)
+    assert np.linalg.norm(got.pose.t_world_obj - TRUE_POSE.t_world_obj) < 0.05
+    mesh_got, mesh_want = (extract_mesh(prior.decoder, o.latent, 16) for o in (got, want))
+    assert (mesh_got is None) == (mesh_want is None)
+    if mesh_got is not None:
+        np.testing.assert_allclose(mesh_got.vertices, mesh_want.vertices, atol=1e-5)

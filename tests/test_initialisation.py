@@ -330,3 +330,15 @@ def test_floor_option_extends_the_box_down() -> None:
     pose = box_from_points(top, 0.0, cams, np.ones(3), cfg)
     assert pose.scale[2] == pytest.approx(0.4, abs=0.01)
     assert pose.t_world_obj[2] == pytest.approx(0.4, abs=0.01)
+
+
+def test_seen_axes_tell_hidden_depth_from_visible_width() -> None:
+    from gom_graph.mapping.initialisation import seen_axes
+
+    front = np.array([[1.0, 0.05, 0.3], [0.95, -0.1, 0.3]])
+    front /= np.linalg.norm(front, axis=1, keepdims=True)
+    assert seen_axes(front, 0.25, 0.5) == [False, True]      # depth (x) hidden, width seen
+    around = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    assert seen_axes(around, 0.25, 0.5) == [True, True]      # x seen from both sides, y faces
+    oblique = np.array([[0.7, 0.7, 0.0]])
+    assert seen_axes(oblique, 0.25, 0.5) == [True, True]     # two faces visible at 45 deg

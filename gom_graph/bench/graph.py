@@ -27,6 +27,7 @@ Evaluation conventions:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -116,7 +117,7 @@ def get_prior_setup(name: str) -> PriorSetup:
 
 def fast_backend(**overrides: Any) -> BackendConfig:
     """Back-end settings sized for the shared CPU (fewer rounds and LM iterations)."""
-    base = dict(rounds=2, refine_iterations=20, lm_max_iterations=10, compute_covariances=False,
+    base = dict(rounds=2, refine_iterations=20, lm_max_iterations=30, compute_covariances=False,
                 association=AssociationConfig(min_frames=2))
     base.update(overrides)
     return BackendConfig(**base)
@@ -325,6 +326,11 @@ def run_odometry_vs_graph(config: OdometryGraphConfig = OdometryGraphConfig(),
     return rows
 
 
+def _nanmean(values: list[float]) -> float:
+    finite = [v for v in values if np.isfinite(v)]
+    return float(np.mean(finite)) if finite else float("nan")
+
+
 def summarise_odometry_vs_graph(rows: list[dict]) -> list[dict]:
     """Means per (trajectory, source) and overall per source."""
     keys = ["ate_odometry", "ate_graph", "iou", "iou_gt_cameras", "cd", "cd_gt_cameras",
@@ -336,7 +342,7 @@ def summarise_odometry_vs_graph(rows: list[dict]) -> list[dict]:
     out = []
     for (trajectory, source), group in groups.items():
         summary = {"trajectory": trajectory, "source": source, "sequences": len(group)}
-        summary.update({k: float(np.nanmean([r[k] for r in group])) for k in keys})
+        summary.update({k: _nanmean([r[k] for r in group]) for k in keys})
         summary["ate_reduction"] = 1.0 - summary["ate_graph"] / summary["ate_odometry"]
         summary["iou_gap"] = summary["iou_gt_cameras"] - summary["iou"]
         out.append(summary)
@@ -359,7 +365,7 @@ class SolveScalingConfig:
     lm_iterations: int = 3
     """Levenberg-Marquardt iterations per round (fixed: tolerances off)."""
     field: str = "analytic"
-    """"analytic" (ellipsoid field) or "bundled" (the trained decoder with fixed latents)."""
+    """"analytic" (ellipsoid field) or "decoder" (the trained decoder, one fixed latent)."""
     perturb_trans: float = 0.03
     """Camera and object translation noise of the initial values (m)."""
     perturb_rot: float = 0.02
@@ -401,15 +407,49 @@ def _perturbed(T: np.ndarray, rng: np.random.Generator, rot: float, trans: float
     return T @ gtsam.Pose3.Expmap(xi).matrix()
 
 
+class FixedLatentDecoder:
+    """The trained decoder as a prior stand-in: raw latents, identity normalisation."""
+
+    def __init__(self, decoder: Any) -> None:
+        self.decoder = decoder
+
+    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
+        return z
+
+
+def fit_latent(decoder: Any, steps: int = 150, seed: int = 0) -> torch.Tensor:
+    """A raw latent whose decoded sdf approximates the ellipsoid that fills the object box
+    (decoder frozen; Adam on the latent only)."""
+    gen = torch.Generator().manual_seed(seed)
+    latent = torch.nn.Parameter(0.01 * torch.randn(decoder.spec.shape, generator=gen))
+    optimiser = torch.optim.Adam([latent], lr=0.05)
+    for _ in range(steps):
+        points = 2.5 * torch.rand(2048, 3, generator=gen) - 1.25
+        target = (points.norm(dim=-1) - 1.0).clamp(-0.3, 0.3)
+        sdf, _ = decoder(latent, points)
+        loss = (sdf.clamp(-0.3, 0.3) - target).abs().mean()
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+    return latent.detach().double()
+
+
+@functools.lru_cache(maxsize=2)
 def _scaling_prior(kind: str):
-    """(prior, latent of every object)."""
+    """(prior, latent of every object): the ellipsoid field, or the trained decoder
+    (``gom_graph/prior/weights/decoder.pt``) with one fixed latent fitted to an ellipsoid."""
     if kind == "analytic":
         from gom_graph.factors.synthetic import AnalyticPrior
 
         prior = AnalyticPrior()
         return prior, lambda label: prior.mean_latent(label)
-    setup = get_prior_setup(kind)
-    return setup.prior, lambda label: setup.prior.mean_latent("a chair")
+    if kind == "decoder":
+        from gom_graph.shape.field import load_decoder
+
+        decoder = load_decoder(Path(__file__).resolve().parents[1] / "prior" / "weights" / "decoder.pt")
+        latent = fit_latent(decoder)
+        return FixedLatentDecoder(decoder), lambda label: latent
+    raise InputError(f"unknown scaling field '{kind}'; known: analytic, decoder")
 
 
 def scaling_problem(frames: list[RGBDFrame], objects: list, config: SolveScalingConfig) -> BatchProblem:
@@ -551,6 +591,7 @@ def cabinet_frames(frames: list[RGBDFrame], label: str, downscale: int) -> list[
 def run_tum_cabinet_graph(config: TumCabinetGraphConfig = TumCabinetGraphConfig(),
                           progress: Callable[[str], None] = lambda s: None) -> list[dict]:
     """One row per pose source: ATE (m, SE(3)-aligned, keyframes) alone and with the object."""
+    import gom_graph.data.tum  # noqa: F401  (registers the "tum" loader)
     from gom_graph.registry import DATASETS
 
     if not Path(config.data).is_dir():

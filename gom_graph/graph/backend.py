@@ -13,7 +13,7 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Callable, Protocol
 
 import gtsam
 import numpy as np
@@ -284,12 +284,15 @@ def _records_from_tracks(tracks: list[ObjectTrack], frames: dict[int, RGBDFrame]
 
 def map_sequence(frames: list[RGBDFrame], odometry_poses: list[np.ndarray], odometry_noise: Any,
                  prior: Any, config: BackendConfig = BackendConfig(), sink: Sink = NullSink(),
-                 mapper: LatentRefiner | None = None) -> MapResult:
+                 mapper: LatentRefiner | None = None,
+                 refinement: "RoundRefinement | None" = None) -> MapResult:
     """Map a whole sequence of keyframes.
 
     ``odometry_poses[k]`` is the front-end's T_world_cam of ``frames[k]`` (initial values and
     relative-pose measurements); ``odometry_noise`` is a gtsam noise model, 6 sigmas
     [rot x3 (rad), trans x3 (m)] or (sigma_rot, sigma_trans) of one odometry step.
+    ``refinement`` runs step (a) of each round (default: ``mapper`` in this process, one object
+    after the other; ``ExecutorRefinement`` hands the objects to a local or Ray executor).
     """
     if not frames:
         raise InputError("map_sequence needs at least one frame")
@@ -297,6 +300,7 @@ def map_sequence(frames: list[RGBDFrame], odometry_poses: list[np.ndarray], odom
         raise InputError(f"{len(frames)} frames but {len(odometry_poses)} odometry poses")
     started = time.perf_counter()
     mapper = mapper if mapper is not None else default_refiner(prior, sink, config.mapper_config)
+    refinement = refinement if refinement is not None else SerialRefinement(mapper)
     problem = BatchProblem(frames, odometry_poses, odometry_noise, prior, config)
     tracks = associate(frames, [problem.cameras[f.index] for f in frames], config.association)
     for record in _records_from_tracks(tracks, problem.frames):
@@ -305,7 +309,7 @@ def map_sequence(frames: list[RGBDFrame], odometry_poses: list[np.ndarray], odom
     stats: dict[str, float] = {"n_objects": float(len(problem.objects))}
     previous = None
     for round_index in range(config.rounds):
-        _refine_all(problem, mapper, config.refine_iterations)
+        refinement.refine_all(problem, config.refine_iterations, round_index)
         before, after, moved = problem.solve()
         sink.log_scalar("graph/error", after, round_index)
         log.info("round %d: graph error %.4g -> %.4g, largest move %.2e", round_index, before, after, moved)
@@ -324,13 +328,67 @@ def map_sequence(frames: list[RGBDFrame], odometry_poses: list[np.ndarray], odom
     return result
 
 
-def _refine_all(problem: BatchProblem, mapper: LatentRefiner, iterations: int) -> None:
-    if iterations <= 0:
-        return
-    for record in problem.objects.values():
-        record.state, losses = mapper.refine(record.state, problem.observations_of(record),
-                                             record.label, iterations, optimise_pose=False)
-        record.losses.extend(float(x) for x in losses)
+class RoundRefinement(Protocol):
+    """Step (a) of a round: refine every object's latent with its pose fixed."""
+
+    def refine_all(self, problem: BatchProblem, iterations: int, round_index: int) -> None:
+        """Update ``record.state`` and extend ``record.losses`` of every object."""
+
+
+@dataclass
+class SerialRefinement:
+    """The objects one after the other, in this process, with the injected mapper."""
+
+    mapper: LatentRefiner
+
+    def refine_all(self, problem: BatchProblem, iterations: int, round_index: int) -> None:
+        if iterations <= 0:
+            return
+        for record in problem.objects.values():
+            record.state, losses = self.mapper.refine(record.state, problem.observations_of(record),
+                                                      record.label, iterations, optimise_pose=False)
+            record.losses.extend(float(x) for x in losses)
+
+
+@dataclass
+class ExecutorRefinement:
+    """The objects as tasks of a ``gom_graph.executor`` executor (local or Ray): the same
+    per-object seeds (base seed, object id, round) whichever executor runs them, so both give
+    identical results. A failed object keeps its previous state and is logged."""
+
+    executor: Any
+    """A ``gom_graph.executor.Executor``."""
+    spec: Any
+    """``gom_graph.mapping.distributed.refine_spec(prior, mapper_config)``, built once per run."""
+    prompt_of: Callable[[str], str] = str
+    """Category label -> text prompt."""
+    mode: str = "joint"
+    """Mapper mode of the refinement."""
+    base_seed: int = 0
+    sink: Sink = field(default_factory=NullSink)
+    """Loss histories are logged from the driver (workers have no sink)."""
+
+    def refine_all(self, problem: BatchProblem, iterations: int, round_index: int) -> None:
+        from gom_graph.mapping.distributed import RefineJob, refine_task
+
+        if iterations <= 0:
+            return
+        records = list(problem.objects.values())
+        tasks = [refine_task(r.object_id, RefineJob(r.state, problem.observations_of(r),
+                                                    self.prompt_of(r.label), iterations,
+                                                    mode=self.mode,
+                                                    start_iteration=round_index * iterations),
+                             self.base_seed, round_index) for r in records]
+        for record, result in zip(records, self.executor.map_objects(self.spec, tasks)):
+            if not result.ok:
+                log.warning("object %d: refinement failed, keeping its previous shape: %s",
+                            record.object_id, result.error)
+                continue
+            record.state, losses = result.value
+            for i, loss in enumerate(losses):
+                self.sink.log_scalar(f"objects/{record.object_id}/loss", float(loss),
+                                     round_index * iterations + i)
+            record.losses.extend(float(x) for x in losses)
 
 
 def _batch_result(problem: BatchProblem, frames: list[RGBDFrame], config: BackendConfig) -> MapResult:

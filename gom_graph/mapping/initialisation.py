@@ -9,18 +9,19 @@ Pose (see docs/mapping.md for the reasoning):
    hypotheses are ``yaw_0 + k 2 pi / n``, with ``yaw_0`` the principal horizontal axis of the
    observed points, so that with n = 4 every hypothesis has its box axes along the point
    cloud's axes.
-3. A box per hypothesis from the observed extents in that yaw frame. One-sided views
-   underestimate the extent along an axis that no camera saw from both sides; such an axis is
-   completed from the category's typical aspect ratio (``typical_half_extents`` on the prior when
-   it has one, else ``default_aspect``) scaled to the axes that were fully seen, and the box
-   grows *away* from the cameras (the visible points are its near face).
+3. A box per hypothesis from the observed extents in that yaw frame. One-sided views hide the
+   extent along an axis the cameras only look along (``seen_axes``); such an axis is completed
+   from the category's typical half-extents (the prior's optional ``typical_half_extents``
+   hook, else ``category_half_extents``, else ``default_aspect``) scaled to the seen axes, and
+   the box grows *away* from the cameras (the visible points are its near face).
 4. Point-to-plane ICP (open3d) from the observed points to the posed template, coarse to fine,
    each stage projected back to a yaw-only rotation about the object centre.
-5. Each hypothesis is scored by ``(1 - fitness) + rmse_weight * rmse / threshold +
-   free_space_weight * violation``: ``violation`` is the fraction of template points that
-   project in front of an observed depth (the cameras saw through them). ICP alone picks by
-   fitness and falls into mirrored / rotated local minima; the free-space term separates them
-   because a wrong yaw puts template surface where the cameras saw background.
+5. Each hypothesis is scored by ``(1 - fitness) + rmse_weight * rmse / d + free_space_weight *
+   violation (+ size_weight * mean |log(scale / typical)|)``, fitness and rmse at one distance
+   ``d`` for all hypotheses. ``violation`` is the fraction of template points that project in
+   front of an observed depth (the cameras saw through them). ICP alone picks by fitness and
+   falls into rotated / mirrored local minima; the free-space term separates them because a
+   wrong yaw puts template surface where the cameras saw background.
 """
 
 from __future__ import annotations
@@ -66,7 +67,14 @@ class PoseInitConfig:
     """Weight of the inlier RMSE (in units of the final ICP threshold) in the hypothesis cost."""
     two_sided_ratio: float = 0.25
     """An axis counts as seen from both sides when cameras lie on both sides of the object
-    with a direction cosine of at least this much along the axis."""
+    with a direction cosine of at least this much along it (see ``seen_axes``)."""
+    face_visible_cos: float = 0.5
+    """A face counts as seen (so the extents it spans are observed in full) when some camera
+    looks at it with at least this direction cosine (60 degrees from its normal); grazing views
+    see too little of a face to trust its extent."""
+    size_weight: float = 0.5
+    """Weight of ``mean |log(scale / typical)|`` in the hypothesis cost, when the typical
+    half-extents are metric (from the prior or ``category_half_extents``)."""
     category_half_extents: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     """Typical half-extents (metres, or just ratios) per category, used when the prior has no
     ``typical_half_extents`` hook (e.g. the training set's means)."""
@@ -92,9 +100,13 @@ class PoseHypothesis:
     violation: float
     cost: float = field(init=False)
 
-    def score(self, config: PoseInitConfig, threshold: float) -> "PoseHypothesis":
+    def score(self, config: PoseInitConfig, threshold: float,
+              typical: np.ndarray | None = None) -> "PoseHypothesis":
         self.cost = ((1.0 - self.fitness) + config.rmse_weight * self.rmse / threshold
                      + config.free_space_weight * self.violation)
+        if typical is not None:
+            self.cost += config.size_weight * float(np.mean(np.abs(np.log(self.pose.scale
+                                                                          / typical))))
         return self
 
 
@@ -156,21 +168,45 @@ def _valid_extents(value) -> np.ndarray | None:
     return value
 
 
-def typical_aspect(prior: ShapePrior, prompt: str, config: PoseInitConfig) -> np.ndarray:
-    """The prompt's typical half-extent ratios: the prior's optional
+def typical_half_extents(prior: ShapePrior, prompt: str,
+                         config: PoseInitConfig) -> np.ndarray | None:
+    """The prompt's typical metric half-extents: the prior's optional
     ``typical_half_extents(prompt)`` hook, else ``config.category_half_extents`` of the
-    prompt's category, else ``config.default_aspect``."""
+    prompt's category, else None."""
     hook = getattr(prior, "typical_half_extents", None)
     value = _valid_extents(hook(prompt)) if callable(hook) else None
     if value is None and config.category_half_extents:
         category = prior.encode_prompt(prompt).category
         value = _valid_extents(config.category_half_extents.get(category))
+    return value
+
+
+def typical_aspect(prior: ShapePrior, prompt: str, config: PoseInitConfig) -> np.ndarray:
+    """``typical_half_extents``, else ``config.default_aspect`` (ratios only)."""
+    value = typical_half_extents(prior, prompt, config)
     return value if value is not None else np.asarray(config.default_aspect, dtype=np.float64)
+
+
+def seen_axes(cosines: np.ndarray, ratio: float, face_cos: float) -> list[bool]:
+    """Whether the extent along each horizontal box axis was observed in full.
+
+    ``cosines`` (N, 3) are the camera directions from the box centre, in the box frame. Axis i
+    is seen in full when cameras lie on both of its sides, or when some camera sees a face that
+    spans it (a face whose normal is the other horizontal axis j: |cos_j| >= face_cos). An axis
+    the cameras only look *along* keeps its depth hidden behind the visible face."""
+    out = []
+    for i in range(2):
+        j = 1 - i
+        two_sided = cosines[:, i].max() > ratio and cosines[:, i].min() < -ratio
+        spanning_face = np.abs(cosines[:, j]).max() >= face_cos
+        out.append(bool(two_sided or spanning_face))
+    return out
 
 
 def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
                     aspect: np.ndarray, config: PoseInitConfig) -> ObjectPose:
-    """Upright box (pose with yaw ``yaw``) around the points, completed along one-sided axes."""
+    """Upright box (pose with yaw ``yaw``) around the points, completed along the horizontal
+    axes whose extent the cameras could not see (see ``seen_axes``)."""
     R = rot_z(yaw)
     q = points @ R
     lo = np.percentile(q, config.extent_percentile, axis=0)
@@ -178,13 +214,12 @@ def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
     half = np.maximum((hi - lo) / 2.0, 1e-3)
     cams = camera_centres @ R - (hi + lo) / 2.0
     cosines = cams / np.linalg.norm(cams, axis=1, keepdims=True).clip(1e-9)
-    two_sided = [(cosines[:, i].max() > config.two_sided_ratio
-                  and cosines[:, i].min() < -config.two_sided_ratio) for i in range(2)]
-    reference = [i for i in range(2) if two_sided[i]] or [0, 1]
+    seen = seen_axes(cosines, config.two_sided_ratio, config.face_visible_cos)
+    reference = [i for i in range(2) if seen[i]] or [0, 1]
     k = max(half[i] / aspect[i] for i in reference)
     centre = (hi + lo) / 2.0
     for i in range(2):
-        if two_sided[i]:
+        if seen[i]:
             continue
         completed = max(half[i], k * aspect[i])
         toward_cameras = np.mean(cams[:, i]) > 0
@@ -213,11 +248,15 @@ def _yaw_only(T: np.ndarray) -> np.ndarray:
 
 
 def icp_align(points_world: np.ndarray, pose: ObjectPose, points_obj: np.ndarray,
-              normals_obj: np.ndarray, config: PoseInitConfig) -> tuple[ObjectPose, float, float, float]:
+              normals_obj: np.ndarray, config: PoseInitConfig,
+              eval_threshold: float | None = None) -> tuple[ObjectPose, float, float, float]:
     """Yaw-only point-to-plane ICP of the observed points onto the posed template.
 
-    Returns (aligned pose, fitness, inlier rmse, final threshold). Coordinates are centred on
-    the object so that dropping the roll / pitch of each ICP result barely moves it."""
+    Returns (aligned pose, fitness, inlier rmse, evaluation threshold). The ICP stages'
+    distances scale with the box; fitness and rmse are evaluated at ``eval_threshold`` (default:
+    the last stage's), which should be the same for hypotheses that are compared, or larger
+    boxes win by their larger threshold. Coordinates are centred on the object so that dropping
+    the roll / pitch of each ICP result barely moves it."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -235,6 +274,7 @@ def icp_align(points_world: np.ndarray, pose: ObjectPose, points_obj: np.ndarray
         result = reg.registration_icp(source, target, threshold, T,
                                       reg.TransformationEstimationPointToPlane(), criteria)
         T = _yaw_only(result.transformation)
+    threshold = threshold if eval_threshold is None else eval_threshold
     final = reg.evaluate_registration(source, target, threshold, T)
     # T maps observed points onto the template: the object moves by T^-1
     T_inv = np.linalg.inv(T)
@@ -263,23 +303,32 @@ def free_space_violation(points_world: np.ndarray, batch: ObservationBatch,
 
 
 def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj: np.ndarray,
-                    aspect: np.ndarray, config: PoseInitConfig) -> tuple[ObjectPose, list[PoseHypothesis]]:
-    """Best-scoring upright pose over the yaw hypotheses, and all hypotheses (best first)."""
+                    aspect: np.ndarray, config: PoseInitConfig,
+                    typical: np.ndarray | None = None) -> tuple[ObjectPose, list[PoseHypothesis]]:
+    """Best-scoring upright pose over the yaw hypotheses, and all hypotheses (best first).
+
+    ``aspect``: half-extent ratios for completing unseen extents; ``typical``: metric typical
+    half-extents, when known, add the size term to the cost."""
     points = batch.points_world
     if len(points) < 3:
         raise InputError("pose initialisation needs at least 3 observed points")
     if config.n_yaw_hypotheses < 1:
         raise InputError("n_yaw_hypotheses must be at least 1")
     yaw0 = principal_yaw(points)
+    spread = (np.percentile(points, 100 - config.extent_percentile, axis=0)
+              - np.percentile(points, config.extent_percentile, axis=0))
+    eval_threshold = max(config.icp_thresholds[-1] * float(np.mean(spread)) / 2.0,
+                         config.icp_min_threshold)
     hypotheses = []
     for k in range(config.n_yaw_hypotheses):
         yaw = yaw0 + 2.0 * np.pi * k / config.n_yaw_hypotheses
         box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
-        pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config)
+        pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config,
+                                                   eval_threshold)
         template_world, _ = _posed_template(pose, points_obj, normals_obj)
         violation = free_space_violation(template_world, batch, config.free_space_margin)
         hypotheses.append(PoseHypothesis(yaw, pose, fitness, rmse, violation)
-                          .score(config, threshold))
+                          .score(config, threshold, typical))
     hypotheses.sort(key=lambda h: h.cost)
     return hypotheses[0].pose, hypotheses
 

@@ -20,7 +20,8 @@ from gom_graph.errors import InputError
 from gom_graph.geometry import so3_exp_t, so3_log, world_to_object_rays_t
 from gom_graph.mapping import losses
 from gom_graph.mapping.initialisation import (LATENT_INITS, PoseInitConfig, initialise_pose,
-                                              latent_surface_points, typical_aspect)
+                                              latent_surface_points, typical_aspect,
+                                              typical_half_extents)
 from gom_graph.mapping.modes import Mode, get_mode
 from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
                                             ObservationConfig, prepare_observations, sample_rays)
@@ -191,8 +192,10 @@ class ObjectMapper:
         points_obj, normals_obj = latent_surface_points(
             self.prior.decoder, latent, self._icp_config.template_points,
             self._icp_config.template_resolution, seed=self.config.seed)
+        typical = typical_half_extents(self.prior, prompt, self._icp_config)
         aspect = typical_aspect(self.prior, prompt, self._icp_config)
-        pose, hypotheses = initialise_pose(batch, points_obj, normals_obj, aspect, self._icp_config)
+        pose, hypotheses = initialise_pose(batch, points_obj, normals_obj, aspect,
+                                           self._icp_config, typical)
         best = hypotheses[0]
         log.debug("ICP init: yaw %.2f fitness %.2f rmse %.3f violation %.2f (of %d)",
                   best.yaw, best.fitness, best.rmse, best.violation, len(hypotheses))

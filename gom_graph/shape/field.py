@@ -13,7 +13,6 @@ forward-mode derivative for ``grid_sampler_3d`` and the factor Jacobians use ``j
 
 from __future__ import annotations
 
-import logging
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -22,8 +21,6 @@ import torch
 from torch import nn
 
 from gom_graph.errors import InputError
-
-log = logging.getLogger(__name__)
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "prior" / "weights" / "decoder.pt"
 """The bundled decoder, trained on the procedural categories (see docs/shape_model.md)."""

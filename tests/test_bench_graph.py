@@ -1,0 +1,127 @@
+"""Smoke tests of the back-end benchmarks (gom_graph.bench.graph) at minimal sizes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gom_graph.bench import graph as gb
+from gom_graph.data.generate import generate_dataset
+from gom_graph.graph.association import AssociationConfig
+
+
+def test_loglog_slope_recovers_powers():
+    x = [10, 20, 40, 80]
+    assert gb.loglog_slope(x, [2.0 * v for v in x]) == pytest.approx(1.0)
+    assert gb.loglog_slope(x, [0.1 * v ** 2 for v in x]) == pytest.approx(2.0)
+
+
+def test_match_objects_gates_by_distance():
+    from gom_graph.mapping.result import MappedObject
+    from gom_graph.types import GroundTruthObject, ObjectPose
+
+    def pose(x):
+        return ObjectPose(np.eye(3), np.array([x, 0.0, 0.3]), np.full(3, 0.2))
+
+    import torch
+
+    mapped = [MappedObject(7, "chair", "chair", pose(0.05), torch.zeros(3)),
+              MappedObject(8, "box", "box", pose(5.0), torch.zeros(3))]
+    truth = [GroundTruthObject(1, "chair", pose(0.0), None), GroundTruthObject(2, "box", pose(2.0), None)]
+    matches = gb.match_objects(mapped, truth, max_distance=0.5)
+    assert list(matches) == [1] and matches[1].object_id == 7
+
+
+def test_run_solve_scaling_smoke():
+    config = gb.SolveScalingConfig(keyframes=(3, 5), objects=(1, 2), width=64, height=48,
+                                   lm_iterations=1)
+    rows = gb.run_solve_scaling(config)
+    assert [(r["keyframes"], r["objects"]) for r in rows] == [(3, 1), (5, 1), (3, 2), (5, 2)]
+    for row in rows:
+        assert row["render_factors"] >= row["keyframes"] * row["objects"] // 2
+        assert row["round_s"] > 0 and row["iterations"] == 1
+        assert row["error_final"] < row["error_initial"], row
+    slopes = gb.scaling_slopes(rows)
+    assert set(slopes) >= {"vs keyframes, 1 objects", "vs objects, 3 keyframes"}
+    assert all(np.isfinite(v) for v in slopes.values())
+
+
+def test_run_odometry_vs_graph_smoke(tmp_path: Path):
+    config = gb.OdometryGraphConfig(
+        data_root=tmp_path, trajectories=("one-sided",), n_scenes=1, n_frames=12, width=64,
+        height=48, keyframe_stride=3, pose_sources=("open3d-rgbd",), chamfer_samples=200,
+        min_mask_pixels=20,
+        backend=gb.fast_backend(rounds=1, lm_max_iterations=2,
+                                association=AssociationConfig(min_frames=2)))
+    rows = gb.run_odometry_vs_graph(config)
+    assert len(rows) == 1
+    row = rows[0]
+    assert row["keyframes"] == 4 and row["source"] == "open3d-rgbd"
+    assert np.isfinite(row["ate_odometry"]) and np.isfinite(row["ate_graph"])
+    assert 0.0 <= row["iou"] <= 1.0 and 0.0 <= row["iou_gt_cameras"] <= 1.0
+    assert row["objects"] >= 1
+    assert row["mapped_gt_cameras"] >= 1 and np.isfinite(row["cd_gt_cameras"])
+    assert row["iou_gt_cameras"] > 0.1
+    summary = gb.summarise_odometry_vs_graph(rows)
+    assert {s["trajectory"] for s in summary} == {"one-sided", "all"}
+    assert "| trajectory |" in gb.markdown_table(summary, ["trajectory", "ate_graph"])
+    # the generated sequences are reused, not regenerated
+    again = gb.ensure_sequences(config, "one-sided")
+    assert again == [tmp_path / "one-sided_12f_64x48_s0" / "test_0000"]
+
+
+def _fake_tum(root: Path) -> Path:
+    """A TUM-layout folder (rgb.txt, depth.txt, groundtruth.txt) from a synthetic walk."""
+    from PIL import Image
+
+    from gom_graph.data.synthetic import SyntheticSequence
+    from gom_graph.geometry import so3_log
+
+    seq_path = generate_dataset(root / "syn", 1, "test", 0, trajectory="one-sided", n_frames=6,
+                                width=160, height=120)[0]
+    sequence = SyntheticSequence(seq_path)
+    tum = root / "tum_fr3_fake"
+    (tum / "rgb").mkdir(parents=True)
+    (tum / "depth").mkdir()
+    rgb, depth, gt = [], [], []
+    for frame in sequence:
+        stamp = 100.0 + frame.index
+        Image.fromarray(frame.colour).save(tum / "rgb" / f"{stamp:.6f}.png")
+        raw = (np.nan_to_num(frame.depth) * 5000).astype(np.uint16)
+        Image.fromarray(raw).save(tum / "depth" / f"{stamp:.6f}.png")
+        rgb.append(f"{stamp:.6f} rgb/{stamp:.6f}.png")
+        depth.append(f"{stamp:.6f} depth/{stamp:.6f}.png")
+        from scipy.spatial.transform import Rotation
+
+        q = Rotation.from_rotvec(so3_log(frame.T_world_cam[:3, :3])).as_quat()
+        t = frame.T_world_cam[:3, 3]
+        gt.append(f"{stamp:.6f} " + " ".join(f"{v:.6f}" for v in [*t, *q]))
+    for name, lines in (("rgb.txt", rgb), ("depth.txt", depth), ("groundtruth.txt", gt)):
+        (tum / name).write_text("\n".join(lines) + "\n")
+    intr = sequence.intrinsics
+    import json
+
+    (tum / "camera.json").write_text(json.dumps(intr.to_dict() | {"depth_scale": 5000.0}))
+    return tum
+
+
+def test_run_tum_cabinet_graph_smoke(tmp_path: Path):
+    tum = _fake_tum(tmp_path)
+    config = gb.TumCabinetGraphConfig(
+        data=tum, pose_sources=("open3d-rgbd",), frame_stride=2,
+        backend=gb.fast_backend(rounds=1, lm_max_iterations=2,
+                                association=AssociationConfig(voxel_size=0.25, min_overlap=0.05,
+                                                              min_frames=1)))
+    rows = gb.run_tum_cabinet_graph(config)
+    assert len(rows) == 1 and rows[0]["frames"] == 3
+    assert np.isfinite(rows[0]["ate_odometry"]) and np.isfinite(rows[0]["ate_graph"])
+    assert rows[0]["objects"] >= 1
+
+
+def test_tum_cabinet_graph_missing_data_is_input_error(tmp_path: Path):
+    from gom_graph.errors import InputError
+
+    with pytest.raises(InputError, match="absent"):
+        gb.run_tum_cabinet_graph(gb.TumCabinetGraphConfig(data=tmp_path / "nowhere"))
