@@ -43,7 +43,8 @@ def main() -> None:
     args = parser.parse_args()
     if DEFAULT_WEIGHTS.is_file():
         decoder, source = load_decoder(), "bundled weights"
-        latent = torch.load(DEFAULT_WEIGHTS, weights_only=True)["extra"]["mean_latent"]
+        extra = torch.load(DEFAULT_WEIGHTS, weights_only=True).get("extra", {})
+        latent = extra.get("mean_latent", torch.zeros(decoder.spec.shape))
     else:
         decoder, source = ShapeDecoder().eval(), "random weights (none bundled)"
         latent = 0.1 * torch.randn(decoder.spec.shape)

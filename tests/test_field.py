@@ -11,7 +11,7 @@ from gom_graph.errors import InputError
 from gom_graph.shape.field import (DEFAULT_WEIGHTS, LatentSpec, ShapeDecoder, load_decoder,
                                    save_decoder, trilinear)
 from gom_graph.shape.sdf_samples import SampleConfig, dense_observation, sample_shape
-from gom_graph.shape.training import (FitConfig, LossConfig, TrainConfig, TrainData, fit_latent,
+from gom_graph.shape.training import (DEFAULT_LATENTS, FitConfig, LossConfig, TrainConfig, TrainData, fit_latent,
                                       fit_latents, reconstruction_loss, save_latents, train_on_data)
 
 
@@ -101,7 +101,11 @@ def test_bundled_weights_load_and_decode_a_surface() -> None:
         pytest.skip(f"{DEFAULT_WEIGHTS} not trained yet")
     decoder = load_decoder()
     blob = torch.load(DEFAULT_WEIGHTS, map_location="cpu", weights_only=True)
-    mean = blob["extra"]["mean_latent"]
+    mean = blob.get("extra", {}).get("mean_latent")
+    if mean is None:  # the file was rewritten without the training extras
+        if not DEFAULT_LATENTS.is_file():
+            pytest.skip("no mean latent in the weights file and no training latents")
+        mean = torch.load(DEFAULT_LATENTS, weights_only=True)["latents"].mean(0)
     assert mean.shape == decoder.spec.shape
     axis = torch.linspace(-1, 1, 17)
     grid = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)

@@ -6,7 +6,7 @@ maps (trilinearly interpolated grid feature, positional encoding of the point) t
 distance (canonical units) and an RGB colour in [0, 1].
 
 Why a grid: the latent is local (a part of the object changes a part of the latent), which a
-diffusion prior on a flat 2048-vector learns well on a CPU budget, and decoding is one small MLP.
+diffusion prior on a flat 4000-vector learns well on a CPU budget, and decoding is one small MLP.
 Trilinear interpolation is written with gathers instead of ``grid_sample`` because torch has no
 forward-mode derivative for ``grid_sampler_3d`` and the factor Jacobians use ``jacfwd``.
 """
