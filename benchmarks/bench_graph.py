@@ -45,7 +45,8 @@ def synthetic(args: argparse.Namespace) -> None:
         data_root=args.data_root, trajectories=tuple(args.trajectories), n_scenes=args.scenes,
         n_frames=args.frames, width=args.width, height=args.height,
         keyframe_stride=args.keyframe_stride, prior=args.prior,
-        odometry_noise_scale=args.noise_scale,
+        odometry_noise_scale=args.noise_scale, init_views=args.init_views,
+        pose_sources=tuple(args.sources),
         backend=gb.fast_backend(rounds=args.rounds, refine_iterations=args.refine_iterations,
                                 lm_max_iterations=args.lm_iterations))
     rows = gb.run_odometry_vs_graph(config, progress)
@@ -63,15 +64,17 @@ def scaling(args: argparse.Namespace) -> None:
     print(f"\nfield {args.field}, {config.lm_iterations} LM iterations per round, "
           f"{config.width}x{config.height} frames\n")
     print(gb.markdown_table(rows, SCALING_COLUMNS))
-    print("\nlog-log slopes of round_s:")
-    for name, slope in gb.scaling_slopes(rows).items():
-        print(f"- {name}: {slope:.2f}")
+    for key in ("round_s", "cpu_s"):
+        print(f"\nlog-log slopes of {key}:")
+        for name, slope in gb.scaling_slopes(rows, key).items():
+            print(f"- {name}: {slope:.2f}")
 
 
 def tum(args: argparse.Namespace) -> None:
     config = gb.TumCabinetGraphConfig(pose_sources=tuple(args.sources), prior=args.prior,
                                       frame_stride=args.frame_stride,
-                                      odometry_noise_scale=args.noise_scale)
+                                      odometry_noise_scale=args.noise_scale,
+                                      init_views=args.init_views)
     if args.data is not None:
         config.data = args.data
     rows = gb.run_tum_cabinet_graph(config, progress)
@@ -95,9 +98,12 @@ def main() -> None:
     parser.add_argument("--refine-iterations", type=int, default=20)
     parser.add_argument("--lm-iterations", type=int, default=None)
     parser.add_argument("--field", default="analytic")
-    parser.add_argument("--sources", nargs="+", default=["open3d-rgbd", "kiss-icp"])
+    parser.add_argument("--sources", nargs="+", default=None,
+                        help="pose sources (default: kiss-icp open3d-rgbd; tum: open3d-rgbd kiss-icp)")
     parser.add_argument("--frame-stride", type=int, default=1)
     parser.add_argument("--data", type=Path, default=None, help="TUM cabinet folder")
+    parser.add_argument("--init-views", type=int, default=None,
+                        help="initialise objects from their first n observations only")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -107,6 +113,8 @@ def main() -> None:
         job_args = argparse.Namespace(**vars(args))
         if job_args.prior is None:
             job_args.prior = "analytic-box" if name == "tum" else "analytic"
+        if job_args.sources is None:
+            job_args.sources = ["open3d-rgbd", "kiss-icp"] if name == "tum" else ["kiss-icp", "open3d-rgbd"]
         if job_args.lm_iterations is None:
             job_args.lm_iterations = 3 if name == "scaling" else 30
         start = time.perf_counter()

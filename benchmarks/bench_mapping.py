@@ -14,12 +14,11 @@ import logging
 import shlex
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import torch
 
-from gom_graph.bench.mapping import MappingBenchConfig, run, write_results
+from gom_graph.bench.mapping import MappingBenchConfig, benchmark_mapper_config, run, write_results
 from gom_graph.data.generate import generate_dataset
 from gom_graph.prior.bundled import BundledPrior
 
@@ -31,7 +30,9 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--max-objects", type=int, default=None)
     parser.add_argument("--views", type=int, nargs="+", default=[1, 3, 10])
-    parser.add_argument("--no-ablation", action="store_true", help="main modes only")
+    parser.add_argument("--suite", choices=("all", "main", "ablation"), default="all",
+                        help="main: Table 1 modes at every number of views; ablation: the "
+                             "ablation, prompt and Recon (ground-truth pose) trials; all: both")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
@@ -46,9 +47,11 @@ def main() -> None:
     else:
         sequences = generate_dataset(args.data, args.scenes, "test", args.seed, "one-sided", args.frames)
     config = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects)
-    config.mapper = replace(config.mapper, iterations=args.iterations)
-    if args.no_ablation:
-        config.ablation_modes, config.prompt_variants, config.recon = ("joint", "no-prior"), ("precise",), False
+    config.mapper = benchmark_mapper_config(args.iterations)
+    if args.suite == "main":
+        config.ablation_modes, config.prompt_variants, config.recon = (), (), False
+    elif args.suite == "ablation":
+        config.modes = ()
     prior = BundledPrior.load()
     start = time.perf_counter()
     trials = run(sequences, prior, config, progress=lambda s: print(s, file=sys.stderr, flush=True))

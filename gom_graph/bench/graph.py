@@ -115,6 +115,34 @@ def get_prior_setup(name: str) -> PriorSetup:
     return PRIOR_SETUPS[name]()
 
 
+class FirstViewsMapper:
+    """A LatentRefiner that initialises each object from its first ``n_views`` observations
+    only (the back-end hands ``initialise`` all of a track's observations, placed with the
+    odometry cameras: under drift their union is smeared); refinement is delegated."""
+
+    def __init__(self, mapper: Any, n_views: int) -> None:
+        self.mapper = mapper
+        self.n_views = n_views
+
+    def initialise(self, observations: list, prompt: str) -> Any:
+        return self.mapper.initialise(list(observations)[:self.n_views], prompt)
+
+    def refine(self, state: Any, observations: list, prompt: str, iterations: int,
+               optimise_pose: bool = False) -> tuple[Any, list[float]]:
+        return self.mapper.refine(state, observations, prompt, iterations, optimise_pose)
+
+
+def with_init_views(setup: PriorSetup, n_views: int | None, backend: BackendConfig) -> PriorSetup:
+    """The setup with its mapper wrapped in ``FirstViewsMapper`` (None: unchanged)."""
+    if n_views is None:
+        return setup
+    from gom_graph.graph.backend import default_refiner
+    from gom_graph.viz.sink import NullSink
+
+    mapper = setup.mapper or default_refiner(setup.prior, NullSink(), backend.mapper_config)
+    return dataclasses.replace(setup, mapper=FirstViewsMapper(mapper, n_views))
+
+
 def fast_backend(**overrides: Any) -> BackendConfig:
     """Back-end settings sized for the shared CPU (fewer rounds and LM iterations)."""
     base = dict(rounds=2, refine_iterations=20, lm_max_iterations=30, compute_covariances=False,
@@ -229,6 +257,9 @@ class OdometryGraphConfig:
     """PRIOR_SETUPS name."""
     backend: BackendConfig = field(default_factory=fast_backend)
     """Back-end settings."""
+    init_views: int | None = None
+    """Initialise objects from their first n observations only (None: all, the back-end's
+    default)."""
     ground_truth_cameras: bool = True
     """Also map with ground-truth cameras (the IoU / CD reference)."""
     min_mask_pixels: int = 100
@@ -317,7 +348,7 @@ def run_sequence(path: Path, trajectory: str, config: OdometryGraphConfig,
 def run_odometry_vs_graph(config: OdometryGraphConfig = OdometryGraphConfig(),
                           progress: Callable[[str], None] = lambda s: None) -> list[dict]:
     """One row per (sequence, pose source); see the module docstring for the metrics."""
-    setup = get_prior_setup(config.prior)
+    setup = with_init_views(get_prior_setup(config.prior), config.init_views, config.backend)
     rows = []
     for trajectory in config.trajectories:
         for path in ensure_sequences(config, trajectory):
@@ -563,6 +594,8 @@ class TumCabinetGraphConfig:
     under metre-scale odometry drift."""
     max_frames: int | None = None
     """Use only the first n frames (None: all)."""
+    init_views: int | None = None
+    """Initialise the cabinet from its first n observations only (None: all)."""
 
 
 def cabinet_frames(frames: list[RGBDFrame], label: str, downscale: int) -> list[RGBDFrame]:
@@ -603,7 +636,7 @@ def run_tum_cabinet_graph(config: TumCabinetGraphConfig = TumCabinetGraphConfig(
     progress("masks")
     small = cabinet_frames(frames, config.label, 2)
     kf = list(range(0, n, config.frame_stride))
-    setup = get_prior_setup(config.prior)
+    setup = with_init_views(get_prior_setup(config.prior), config.init_views, config.backend)
     rows = []
     for source in config.pose_sources:
         progress(source)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import csv
 import logging
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Iterable
 
@@ -83,6 +83,25 @@ class Trial:
     error: str = ""
 
 
+def train_half_extents(n_per_category: int = 120) -> dict[str, tuple[float, float, float]]:
+    """Mean metric half-extents of each category's train-split shapes (the shapes the prior
+    was trained on): the "typical size" the ICP initialisation completes unseen depth with."""
+    from gom_graph.data.procedural import make_shape, split_seeds
+
+    return {c: tuple(float(v) for v in np.mean([make_shape(c, s).half_extents_m
+                                                for s in split_seeds("train", n_per_category)], 0))
+            for c in CATEGORIES}
+
+
+def benchmark_mapper_config(iterations: int) -> MapperConfig:
+    """The mapper settings of the benchmark: defaults, plus what a SLAM system knows about a
+    scene of upright objects: the floor plane (z = 0 in the synthetic scenes) and the
+    categories' typical sizes from the training split."""
+    config = MapperConfig(iterations=iterations)
+    icp = replace(config.icp, floor_z=0.0, category_half_extents=train_half_extents())
+    return replace(config, icp=icp)
+
+
 def wrong_category(category: str) -> str:
     """A fixed, different category (the next one in CATEGORIES)."""
     i = CATEGORIES.index(category) if category in CATEGORIES else -1
@@ -121,7 +140,7 @@ def _trial_specs(config: MappingBenchConfig) -> list[tuple[int, str, str, str]]:
     specs += [(config.ablation_views, m, "precise", "estimated") for m in config.ablation_modes]
     specs += [(config.ablation_views, "joint", k, "estimated") for k in config.prompt_variants]
     if config.recon:
-        specs += [(v, m, "precise", "ground-truth") for v in config.views for m in ("joint", "no-prior")]
+        specs += [(config.ablation_views, m, "precise", "ground-truth") for m in ("joint", "no-prior")]
     return list(dict.fromkeys(specs))
 
 

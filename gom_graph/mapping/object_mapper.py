@@ -228,9 +228,10 @@ class ObjectMapper:
 
     def map_object(self, observations: Observations, prompt: str, mode: str = "joint",
                    object_id: int = 0, category: str | None = None,
-                   init_pose: ObjectPose | None = None) -> MappedObject:
+                   init_pose: ObjectPose | None = None, optimise_pose: bool = True) -> MappedObject:
         """Initialise (unless ``init_pose`` is given), refine with the mode's schedule and
-        extract the world-frame mesh."""
+        extract the world-frame mesh. ``optimise_pose=False`` keeps the initial pose (e.g. a
+        ground-truth pose, to measure shape reconstruction alone)."""
         mode_spec = get_mode(mode)
         batch = self.prepare(observations)
         latent_init = mode_spec.latent_init or self.config.init_latent
@@ -238,8 +239,8 @@ class ObjectMapper:
             state = self.initialise(batch, prompt, latent_init, mode_spec.icp_template)
         else:
             state = ObjectState.from_pose(init_pose, self._initial_latent(prompt, latent_init))
-        state, history = self.refine(state, batch, prompt, self.config.iterations, True, mode,
-                                     object_id=object_id)
+        state, history = self.refine(state, batch, prompt, self.config.iterations, optimise_pose,
+                                     mode, object_id=object_id)
         if not state.is_finite():
             raise InputError(f"object {object_id}: refinement diverged (non-finite state)")
         cond = self.prior.encode_prompt(prompt)
