@@ -57,15 +57,17 @@ def decode_points(prior: BundledPrior, z: torch.Tensor, n: int, resolution: int)
     return np.stack(clouds), empty
 
 
-def chamfer_matrix(a: np.ndarray, b: np.ndarray, chunk: int = 16) -> np.ndarray:
+def chamfer_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """(len(a), len(b)) Chamfer distances between point clouds a (A, n, 3) and b (B, m, 3)."""
-    A, B = torch.as_tensor(a, dtype=torch.float32), torch.as_tensor(b, dtype=torch.float32)
-    out = torch.empty(len(A), len(B))
-    for i in range(len(A)):
-        for j in range(0, len(B), chunk):
-            d = torch.cdist(A[i].expand(len(B[j:j + chunk]), -1, -1), B[j:j + chunk])
-            out[i, j:j + chunk] = 0.5 * (d.min(2).values.mean(1) + d.min(1).values.mean(1))
-    return out.numpy()
+    from scipy.spatial import cKDTree
+
+    trees_a = [cKDTree(x) for x in a]
+    trees_b = [cKDTree(y) for y in b]
+    out = np.empty((len(a), len(b)))
+    for i, (x, tx) in enumerate(zip(a, trees_a)):
+        for j, (y, ty) in enumerate(zip(b, trees_b)):
+            out[i, j] = 0.5 * (ty.query(x, k=1)[0].mean() + tx.query(y, k=1)[0].mean())
+    return out
 
 
 def set_metrics(d_sr: np.ndarray, d_ss: np.ndarray, d_rr: np.ndarray) -> dict[str, float]:

@@ -58,7 +58,8 @@ def synthetic(args: argparse.Namespace) -> None:
 
 
 def scaling(args: argparse.Namespace) -> None:
-    config = gb.SolveScalingConfig(field=args.field, lm_iterations=args.lm_iterations)
+    config = gb.SolveScalingConfig(keyframes=tuple(args.keyframes), objects=tuple(args.objects),
+                                   field=args.field, lm_iterations=args.lm_iterations)
     gb.run_solve_scaling(gb.SolveScalingConfig(keyframes=(4,), objects=(1,), field=args.field))  # warm-up
     rows = gb.run_solve_scaling(config, progress)
     print(f"\nfield {args.field}, {config.lm_iterations} LM iterations per round, "
@@ -97,7 +98,9 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--refine-iterations", type=int, default=20)
     parser.add_argument("--lm-iterations", type=int, default=None)
-    parser.add_argument("--field", default="analytic")
+    parser.add_argument("--field", default="analytic", help="scaling: analytic or decoder")
+    parser.add_argument("--keyframes", type=int, nargs="+", default=[10, 20, 40, 80])
+    parser.add_argument("--objects", type=int, nargs="+", default=[1, 5, 10])
     parser.add_argument("--sources", nargs="+", default=None,
                         help="pose sources (default: kiss-icp open3d-rgbd; tum: open3d-rgbd kiss-icp)")
     parser.add_argument("--frame-stride", type=int, default=1)

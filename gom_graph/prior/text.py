@@ -107,6 +107,10 @@ class PromptEncoder:
         self.margin = margin
         self._encoder = encoder
         self.encoder_calls = 0
+        self._prompt_embeddings: dict[str, torch.Tensor] = {}
+        """Embeddings of free-text prompts: each distinct prompt is encoded once."""
+        self._reported: set[str] = set()
+        """Prompts already reported: each is logged once, not at every prior step."""
         """How often the sentence encoder ran (0: every prompt so far was a category name)."""
         self._embeddings: torch.Tensor | None = None
         if category_embeddings is not None:
@@ -157,7 +161,9 @@ class PromptEncoder:
         name = self._strip(text)
         if name in self._names:
             return PromptMatch(self._names[name], 1.0, "category name")
-        sims = (self.embed([prompt]) @ self.category_embeddings.T)[0]
+        if prompt not in self._prompt_embeddings:
+            self._prompt_embeddings[prompt] = self.embed([prompt])
+        sims = (self._prompt_embeddings[prompt] @ self.category_embeddings.T)[0]
         order = torch.argsort(sims, descending=True)
         best = float(sims[order[0]])
         second = float(sims[order[1]]) if len(order) > 1 else -1.0
@@ -175,10 +181,13 @@ class PromptEncoder:
         """The prior's condition for ``prompt``: the category prompt's embedding, or the
         unconditional condition (embedding None) with a warning."""
         m = self.match(prompt)
+        first_time = str(prompt) not in self._reported
+        self._reported.add(str(prompt))
         if m.category is None:
-            log.warning("prompt %r: %s; using the unconditional prior", prompt, m.reason)
+            if first_time:
+                log.warning("prompt %r: %s; using the unconditional prior", prompt, m.reason)
             return Condition(prompt=str(prompt), embedding=None, category=None)
-        if m.reason != "category name":
+        if m.reason != "category name" and first_time:
             log.info("prompt %r -> category '%s' (%s)", prompt, m.category, m.reason)
         return Condition(prompt=prompt, embedding=self.embedding_of(m.category).clone(),
                          category=m.category)
