@@ -27,41 +27,9 @@ from gom_graph.data.trajectory import make_trajectory
 from gom_graph.errors import PriorUnavailableError
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
-from gom_graph.prior.base import Condition, ShapePrior
+from gom_graph.bench.surrogate import SurrogatePrior
+from gom_graph.prior.base import ShapePrior
 from gom_graph.shape.renderer import RenderConfig
-
-
-class SurrogatePrior(ShapePrior):
-    """Bundled architecture, random weights: for timing only."""
-
-    def __init__(self) -> None:
-        from gom_graph.prior.bundled import Denoiser
-        from gom_graph.prior.schedule import CosineSchedule
-        from gom_graph.shape.field import ShapeDecoder
-
-        torch.manual_seed(0)
-        self.decoder = ShapeDecoder()
-        self.latent_spec = self.decoder.spec
-        self.denoiser = Denoiser(self.latent_spec.size).eval()
-        self.schedule = CosineSchedule(1000)
-        self.cond = torch.randn(384)
-
-    def encode_prompt(self, prompt: str) -> Condition:
-        return Condition(prompt, self.cond, "chair")
-
-    @torch.no_grad()
-    def predict_noise(self, z_t: torch.Tensor, cond: Condition, t: torch.Tensor) -> torch.Tensor:
-        import inspect
-
-        _, sigma = self.schedule.alpha_sigma(t)
-        emb = cond.embedding.expand(2 * len(z_t), -1)   # classifier-free guidance: 2 passes
-        args = [torch.cat([z_t, z_t]), torch.cat([t, t])]
-        if "sigma" in inspect.signature(self.denoiser.forward).parameters:
-            args.append(torch.cat([sigma, sigma]))
-        return self.denoiser(*args, emb)[len(z_t):]
-
-    def mean_latent(self, prompt: str) -> torch.Tensor:
-        return torch.zeros(self.latent_spec.size)
 
 
 def load_prior(name: str) -> tuple[ShapePrior, str]:

@@ -30,7 +30,7 @@ from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.mapping.result import MappedObject
 from gom_graph.prior.base import ShapePrior
-from gom_graph.types import GroundTruthObject
+from gom_graph.types import GroundTruthObject, ObjectPose
 
 log = logging.getLogger(__name__)
 
@@ -125,12 +125,15 @@ def select_views(sequence: SyntheticSequence, object_id: int, n_views: int,
     return [visible[p] for p in picks]
 
 
-def score(mapped: MappedObject, gt: GroundTruthObject, samples: int) -> dict[str, float]:
-    out = {"iou_aabb": metrics.box_iou_aabb(mapped.pose, gt.pose),
-           "iou_oriented": metrics.box_iou_oriented(mapped.pose, gt.pose)}
+def score(mapped: MappedObject, ref_box: ObjectPose, ref_geometry, samples: int = 5000,
+          tau: float = 0.05) -> dict[str, float]:
+    """World-frame scores of a mapped object against a reference box and a reference mesh or
+    point set: box IoUs, and (when the object has a mesh) Chamfer distance and F-score at tau."""
+    out = {"iou_aabb": metrics.box_iou_aabb(mapped.pose, ref_box),
+           "iou_oriented": metrics.box_iou_oriented(mapped.pose, ref_box)}
     if mapped.mesh_world is not None:
-        out["cd"] = metrics.chamfer_distance(mapped.mesh_world, gt.mesh_world, samples)
-        out["fscore"] = metrics.fscore(mapped.mesh_world, gt.mesh_world, num_samples=samples).fscore
+        out["cd"] = metrics.chamfer_distance(mapped.mesh_world, ref_geometry, samples)
+        out["fscore"] = metrics.fscore(mapped.mesh_world, ref_geometry, tau, samples).fscore
     return out
 
 
@@ -174,7 +177,7 @@ def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTrut
                         n_views, err)
             continue
         trial.seconds = time.perf_counter() - start
-        for key, value in score(mapped, gt, config.chamfer_samples).items():
+        for key, value in score(mapped, gt.pose, gt.mesh_world, config.chamfer_samples).items():
             setattr(trial, key, value)
     return trials
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from gom_graph import metrics
+from gom_graph.bench.mapping import score
 from gom_graph.data.render import DepthNoiseConfig, SceneRenderer, add_depth_noise
 from gom_graph.data.trajectory import TrajectoryConfig, make_trajectory
 from gom_graph.errors import GomGraphError, InputError
@@ -52,6 +52,7 @@ class OODTrial:
     prompt: str
     mode: str
     iou_aabb: float = float("nan")
+    iou_oriented: float = float("nan")
     cd: float = float("nan")
     fscore: float = float("nan")
     seconds: float = float("nan")
@@ -120,8 +121,6 @@ def run_ood(ycb_dir: Path, prior: ShapePrior, config: OODConfig, seed: int = 0) 
                     trial.error = str(err)
                     continue
                 trial.seconds = time.perf_counter() - start
-                trial.iou_aabb = metrics.box_iou_aabb(mapped.pose, pose)
-                if mapped.mesh_world is not None:
-                    trial.cd = metrics.chamfer_distance(mapped.mesh_world, mesh_world)
-                    trial.fscore = metrics.fscore(mapped.mesh_world, mesh_world, tau=0.01).fscore
+                for key, value in score(mapped, pose, mesh_world, tau=0.01).items():
+                    setattr(trial, key, value)
     return trials

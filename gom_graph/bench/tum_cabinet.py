@@ -187,7 +187,7 @@ def run_cabinet(sequence, prior, mapper_config, views=(1, 3, 10),
     """Map the cabinet from one-sided views in each mode and score against the TSDF reference."""
     import time
 
-    from gom_graph import metrics
+    from gom_graph.bench.mapping import score
     from gom_graph.errors import GomGraphError
     from gom_graph.mapping.object_mapper import ObjectMapper
     from gom_graph.mapping.observations import ObjectObservation
@@ -215,9 +215,6 @@ def run_cabinet(sequence, prior, mapper_config, views=(1, 3, 10),
                 trial.error = str(err)
                 continue
             trial.seconds = time.perf_counter() - start
-            trial.iou_aabb = metrics.box_iou_aabb(mapped.pose, ref_box)
-            trial.iou_oriented = metrics.box_iou_oriented(mapped.pose, ref_box)
-            if mapped.mesh_world is not None:
-                trial.cd = metrics.chamfer_distance(mapped.mesh_world, reference)
-                trial.fscore = metrics.fscore(mapped.mesh_world, reference).fscore
+            for key, value in score(mapped, ref_box, reference).items():
+                setattr(trial, key, value)
     return trials, ref_box

@@ -1,0 +1,59 @@
+"""The per-object mapping benchmark harness, end to end on a tiny generated scene."""
+
+from dataclasses import replace
+
+import numpy as np
+
+from gom_graph.bench.mapping import (MappingBenchConfig, prompt_for, run, select_views,
+                                     train_half_extents, write_results, wrong_category)
+from gom_graph.data.generate import generate_dataset
+from gom_graph.data.procedural import CATEGORIES
+from gom_graph.data.synthetic import SyntheticSequence
+from gom_graph.mapping.object_mapper import MapperConfig
+from gom_graph.shape.renderer import RenderConfig
+from test_initialisation import tiny_prior
+
+
+def test_prompts_and_wrong_categories() -> None:
+    assert prompt_for("chair", "precise") == "a chair"
+    assert prompt_for("chair", "an object") == "an object"
+    for category in CATEGORIES:
+        assert wrong_category(category) != category
+        assert prompt_for(category, "wrong") == f"a {wrong_category(category)}"
+
+
+def test_typical_sizes_come_from_the_train_split() -> None:
+    sizes = train_half_extents(n_per_category=3)
+    assert set(sizes) == set(CATEGORIES)
+    assert all(len(v) == 3 and min(v) > 0.05 for v in sizes.values())
+    assert sizes["bed"][0] > sizes["chair"][0]  # beds are longer than chairs
+
+
+def test_benchmark_runs_and_writes_tables(tmp_path) -> None:
+    [path] = generate_dataset(tmp_path / "data", 1, "test", 3, "one-sided", n_frames=4,
+                              width=80, height=60)
+    sequence = SyntheticSequence(path)
+    gt = sequence.ground_truth()[0]
+    views = select_views(sequence, gt.object_id, 2, min_pixels=20)
+    assert len(views) == 2 and views == sorted(views)
+    assert select_views(sequence, gt.object_id, 5, min_pixels=20) == []  # only 4 frames
+
+    mapper = MapperConfig(iterations=2, rays_per_iteration=32, points_per_iteration=16,
+                          mesh_resolution=12, render=RenderConfig(n_samples=8))
+    config = MappingBenchConfig(views=(1, 2), modes=("joint", "no-prior"),
+                                ablation_modes=("direct-diffuse",), ablation_views=2,
+                                prompt_variants=("an object",), recon=True, min_mask_pixels=20,
+                                max_objects=1, chamfer_samples=200, mapper=mapper)
+    trials = run([path], tiny_prior(), config)
+    kinds = {(t.views, t.mode, t.prompt_kind, t.pose_source) for t in trials}
+    assert (2, "joint", "precise", "ground-truth") in kinds and (1, "no-prior", "precise", "estimated") in kinds
+    assert len(trials) == len(kinds) == 2 * 2 + 1 + 1 + 2
+    done = [t for t in trials if not t.error]
+    assert done, [t.error for t in trials]
+    assert all(0.0 <= t.iou_aabb <= 1.0 and t.seconds > 0 for t in done)
+    recon = [t for t in done if t.pose_source == "ground-truth"]
+    assert all(t.iou_aabb > 0.999 for t in recon)  # the ground-truth pose is kept
+    md = write_results(trials, replace(config), tmp_path / "out", "test")
+    assert "Table 1" in md and "| joint |" in md
+    assert (tmp_path / "out" / "trials.csv").read_text().count("\n") == len(trials) + 1
+    assert np.isfinite([t.iou_aabb for t in done]).all()
