@@ -295,7 +295,8 @@ def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: 
     get_mode(config.mode)  # unknown modes fail before any work
     refiner = PromptModeRefiner(ObjectMapper(prior, config.mapper, sink), config.prior.prompts,
                                 config.mode)
-    backend = dataclasses.replace(config.backend, mapper_config=config.mapper)
+    backend = dataclasses.replace(config.backend, mapper_config=config.mapper,
+                                  mesh_resolution=config.mapper.mesh_resolution)
     with executor_from_config(config.executor) as executor:
         refinement = ExecutorRefinement(
             executor, refine_spec(prior, config.mapper),

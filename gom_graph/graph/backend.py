@@ -101,6 +101,8 @@ class BackendConfig:
     """Prior on the first camera (fixes the gauge), radians and metres."""
     compute_covariances: bool = True
     """Attach 9x9 marginal covariances to the mapped objects."""
+    mesh_resolution: int = 64
+    """Marching-cubes grid of the result's object meshes (0: no meshes)."""
     mapper_config: Any = None
     """Config handed to the default ObjectMapper (None: its defaults)."""
     isam_relinearize_threshold: float = 1e-3
@@ -185,14 +187,28 @@ def object_prior_factors(record: ObjectRecord, config: ObjectPriorConfig,
 
 
 def mapped_object(record: ObjectRecord, prior: Any, pose: gtsam.Pose3, log_scale: np.ndarray,
-                  covariance: np.ndarray | None) -> MappedObject:
+                  covariance: np.ndarray | None, mesh_resolution: int = 0) -> MappedObject:
+    """The object's estimate; with ``mesh_resolution`` > 0 also its world mesh (marching cubes
+    of the decoded field at that grid resolution)."""
+    object_pose = ObjectPose(pose.rotation().matrix(), pose.translation(), np.exp(log_scale))
+    latent = prior.denormalise(torch.as_tensor(record.state.z).detach())
     return MappedObject(
         object_id=record.object_id, category=record.label, prompt=record.label,
-        pose=ObjectPose(pose.rotation().matrix(), pose.translation(), np.exp(log_scale)),
-        latent=prior.denormalise(torch.as_tensor(record.state.z).detach()),
+        pose=object_pose, latent=latent,
+        mesh_world=world_mesh(prior, latent, object_pose, mesh_resolution),
         loss_history=list(record.losses),
         observed_frames=sorted({f for f, _ in record.observations}),
         pose_covariance=covariance)
+
+
+def world_mesh(prior: Any, latent: torch.Tensor, pose: ObjectPose, resolution: int) -> Any:
+    """World-frame mesh of ``latent`` (None when ``resolution`` is 0 or the field has no surface)."""
+    if resolution <= 0:
+        return None
+    from gom_graph.shape.mesh import extract_mesh, mesh_to_world
+
+    mesh = extract_mesh(prior.decoder, latent, resolution)
+    return None if mesh is None else mesh_to_world(mesh, pose)
 
 
 def joint_covariance(source: gtsam.Marginals | gtsam.ISAM2, pose_key: int, scale_key: int) -> np.ndarray:
@@ -402,7 +418,8 @@ def _batch_result(problem: BatchProblem, frames: list[RGBDFrame], config: Backen
     for record in problem.objects.values():
         pose, log_scale = state_pose(record.state)
         cov = joint_covariance(marginals, record.pose_key, record.scale_key) if marginals else None
-        objects.append(mapped_object(record, problem.prior, pose, log_scale, cov))
+        objects.append(mapped_object(record, problem.prior, pose, log_scale, cov,
+                                     config.mesh_resolution))
     return MapResult(objects=objects, T_world_cam=dict(problem.cameras),
                      timestamps={f.index: f.timestamp for f in frames})
 
