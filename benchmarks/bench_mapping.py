@@ -18,7 +18,8 @@ from pathlib import Path
 
 import torch
 
-from gom_graph.bench.mapping import MappingBenchConfig, benchmark_mapper_config, run, write_results
+from gom_graph.bench.mapping import (MappingBenchConfig, benchmark_mapper_config, read_trials,
+                                     run, write_results)
 from gom_graph.data.generate import generate_dataset
 from gom_graph.prior.bundled import BundledPrior
 
@@ -37,7 +38,17 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_mapping"))
+    parser.add_argument("--merge", type=Path, nargs="+", default=None, metavar="DIR",
+                        help="only re-tabulate the trials.csv of earlier runs (e.g. a main and "
+                             "an ablation run) into --out")
     args = parser.parse_args()
+    if args.merge:
+        trials = [t for d in args.merge for t in read_trials(d / "trials.csv")]
+        config = MappingBenchConfig(views=tuple(args.views))
+        config.mapper = benchmark_mapper_config(args.iterations)
+        print(write_results(trials, config, args.out, "python benchmarks/bench_mapping.py "
+                            + shlex.join(sys.argv[1:])))
+        return
     logging.basicConfig(level=logging.WARNING)
     torch.set_num_threads(args.threads)
 

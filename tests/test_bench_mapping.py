@@ -56,4 +56,5 @@ def test_benchmark_runs_and_writes_tables(tmp_path) -> None:
     md = write_results(trials, replace(config), tmp_path / "out", "test")
     assert "Table 1" in md and "| joint |" in md
     assert (tmp_path / "out" / "trials.csv").read_text().count("\n") == len(trials) + 1
+    assert (tmp_path / "out" / "cd_by_views.csv").read_text().startswith("method,n_views,chamfer")
     assert np.isfinite([t.iou_aabb for t in done]).all()

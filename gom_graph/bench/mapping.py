@@ -272,14 +272,30 @@ def table_time(trials: list[Trial], config: MappingBenchConfig) -> str:
     return _table(header, rows)
 
 
+def read_trials(path: Path) -> list[Trial]:
+    """Trials back from a ``trials.csv`` written by ``write_results``."""
+    types = {f.name: f.type for f in Trial.__dataclass_fields__.values()}
+    casts = {"int": int, "float": float, "str": str}
+    with open(path, newline="") as f:
+        return [Trial(**{k: casts[str(types[k])](v) for k, v in row.items()})
+                for row in csv.DictReader(f)]
+
+
 def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path,
                   command: str) -> str:
-    """Write trials.csv and tables.md into ``out_dir``; return the Markdown."""
+    """Write trials.csv, cd_by_views.csv (the input of ``gom-graph report --bench``) and
+    tables.md into ``out_dir``; return the Markdown."""
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / "trials.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(asdict(trials[0]).keys()))
         writer.writeheader()
         writer.writerows(asdict(t) for t in trials)
+    with open(out_dir / "cd_by_views.csv", "w", newline="") as f:  # for `gom-graph report --bench`
+        writer = csv.writer(f)
+        writer.writerow(["method", "n_views", "chamfer"])
+        writer.writerows([t.mode, t.views, t.cd] for t in trials
+                         if t.mode in config.modes and t.prompt_kind == "precise"
+                         and t.pose_source == "estimated" and not t.error and np.isfinite(t.cd))
     n_objects = len({(t.sequence, t.object_id) for t in trials})
     md = "\n\n".join([
         f"Command: `{command}`",
