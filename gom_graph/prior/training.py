@@ -46,8 +46,12 @@ class PriorTrainConfig:
 
     network: DenoiserConfig = DenoiserConfig()
     """Architecture of the denoiser."""
-    steps: int = 12_000
-    """Optimisation steps."""
+    steps: int = 4500
+    """Optimisation steps of the learning-rate schedule."""
+    stop_step: int | None = 4107
+    """Stop after this many steps (the schedule still runs over ``steps``). The shipped weights
+    were trained with steps=4500 and stopped by a wall-clock limit at step 4107; these defaults
+    repeat that run deterministically. None: run all ``steps``."""
     batch_size: int = 256
     """Latents per step (drawn with replacement)."""
     lr: float = 5e-4
@@ -161,6 +165,8 @@ def _fit_denoiser(z: torch.Tensor, cond: torch.Tensor, config: PriorTrainConfig)
             log.info("prior step %d/%d loss %.4f (%.0f s)", step + 1, config.steps, mean_loss,
                      time.perf_counter() - t0)
             recent = []
+        if config.stop_step is not None and step + 1 >= config.stop_step:
+            break
         if config.time_limit_s is not None and time.perf_counter() - t0 > config.time_limit_s:
             log.warning("prior training stopped at step %d by the %.0f s time limit", step + 1,
                         config.time_limit_s)
