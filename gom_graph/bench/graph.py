@@ -144,9 +144,10 @@ def with_init_views(setup: PriorSetup, n_views: int | None, backend: BackendConf
 
 
 def fast_backend(**overrides: Any) -> BackendConfig:
-    """Back-end settings sized for the shared CPU (fewer rounds and LM iterations)."""
+    """Back-end settings sized for the shared CPU (fewer rounds, no covariances, no meshes in
+    the result: ``world_mesh`` makes them from the prior setup when scoring)."""
     base = dict(rounds=2, refine_iterations=20, lm_max_iterations=30, compute_covariances=False,
-                association=AssociationConfig(min_frames=2))
+                mesh_resolution=0, association=AssociationConfig(min_frames=2))
     base.update(overrides)
     return BackendConfig(**base)
 
