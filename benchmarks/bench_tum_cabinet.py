@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from gom_graph.bench.mapping import benchmark_mapper_config
 from gom_graph.bench.tum_cabinet import run_cabinet
 from gom_graph.data.tum import TUMSequence
 from gom_graph.mapping.object_mapper import MapperConfig
@@ -28,13 +29,17 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--prompt", default="a cabinet")
+    parser.add_argument("--scene-priors", action="store_true",
+                        help="as the synthetic benchmark: the fitted floor plane and the "
+                             "categories' typical sizes (train split) for the ICP initialisation")
     args = parser.parse_args()
     if not args.data.is_dir():
         sys.exit(f"the TUM cabinet data is not at {args.data}")
     torch.set_num_threads(args.threads)
-    trials, ref_box = run_cabinet(TUMSequence(args.data), BundledPrior.load(),
-                                  replace(MapperConfig(), iterations=args.iterations),
-                                  prompt=args.prompt)
+    mapper_config = (benchmark_mapper_config(args.iterations) if args.scene_priors
+                     else replace(MapperConfig(), iterations=args.iterations))
+    trials, ref_box = run_cabinet(TUMSequence(args.data), BundledPrior.load(), mapper_config,
+                                  prompt=args.prompt, use_floor=args.scene_priors)
     print(f"Command: `python benchmarks/bench_tum_cabinet.py {shlex.join(sys.argv[1:])}`\n")
     print(f"reference box half-extents (m): {ref_box.scale.round(3).tolist()}\n")
     print("| views | mode | IoU (AABB) | IoU (oriented) | CD (cm) | F@5cm | s |")

@@ -237,26 +237,48 @@ def table_categories(trials: list[Trial], config: MappingBenchConfig) -> str:
     cats = sorted({t.category for t in trials})
     header = ["method", "setting"] + cats + ["mean"]
     rows = []
-    for source, setting in (("estimated", "Mapping"), ("ground-truth", "Recon")):
-        for mode in ("joint", "no-prior"):
-            sel = _select(trials, mode=mode, pose_source=source, prompt_kind="precise",
-                          views=config.ablation_views)
-            if not sel:
-                continue
+    settings = [(m, s, name) for s, name in (("estimated", "Mapping"), ("ground-truth", "Recon"))
+                for m in ("joint", "no-prior")]
+    selections = on_common_objects([
+        _select(trials, mode=m, pose_source=s, prompt_kind="precise", views=config.ablation_views)
+        for m, s, _ in settings])
+    for (mode, _, setting), sel in zip(settings, selections):
+        if sel:
             rows.append([mode, setting] + [_fmt(100 * _mean(_select(sel, category=c), "cd"), 2)
                                            for c in cats] + [_fmt(100 * _mean(sel, "cd"), 2)])
     return _table(header, rows)
 
 
+def _object(t: Trial) -> tuple[str, int]:
+    return (t.sequence, t.object_id)
+
+
+def on_common_objects(selections: list[list[Trial]]) -> list[list[Trial]]:
+    """The selections restricted to the objects present in every non-empty one, so that the
+    rows of a table compare the same objects."""
+    sets = [{_object(t) for t in sel} for sel in selections if sel]
+    common = set.intersection(*sets) if sets else set()
+    return [[t for t in sel if _object(t) in common] for sel in selections]
+
+
+def unique_trials(trials: list[Trial]) -> list[Trial]:
+    """Trials without repeats of the same (object, views, mode, prompt, pose source), e.g. from
+    merged runs (the mapper is deterministic, so repeats are identical)."""
+    keyed = {(_object(t), t.views, t.mode, t.prompt_kind, t.pose_source): t for t in trials}
+    return list(keyed.values())
+
+
 def table_ablation(trials: list[Trial], config: MappingBenchConfig) -> str:
-    """Ablation: modes and prompt variants at ``ablation_views`` views."""
+    """Ablation: modes and prompt variants at ``ablation_views`` views, on the objects every
+    variant ran on."""
     header = ["variant", "IoU", "oriented IoU", "CD (cm)", "F@5cm", "s / object", "failures"]
     rows = []
     variants = [(m, "precise") for m in config.ablation_modes]
     variants += [("joint", k) for k in config.prompt_variants if k != "precise"]
-    for mode, kind in variants:
-        sel = _select(trials, mode=mode, prompt_kind=kind, views=config.ablation_views,
-                      pose_source="estimated")
+    selections = on_common_objects([
+        _select(trials, mode=mode, prompt_kind=kind, views=config.ablation_views,
+                pose_source="estimated") for mode, kind in variants])
+    for (mode, kind), sel in zip(variants, selections):
         name = mode if kind == "precise" else f"{mode}, prompt '{kind}'"
         rows.append([name, _fmt(_mean(sel, "iou_aabb")), _fmt(_mean(sel, "iou_oriented")),
                      _fmt(100 * _mean(sel, "cd"), 2), _fmt(_mean(sel, "fscore")),
@@ -285,6 +307,7 @@ def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path
                   command: str) -> str:
     """Write trials.csv, cd_by_views.csv (the input of ``gom-graph report --bench``) and
     tables.md into ``out_dir``; return the Markdown."""
+    trials = unique_trials(trials)
     out_dir.mkdir(parents=True, exist_ok=True)
     with open(out_dir / "trials.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(asdict(trials[0]).keys()))

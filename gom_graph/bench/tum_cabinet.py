@@ -183,8 +183,13 @@ def one_sided_views(n_views: int, side_frames: int = 10) -> list[int]:
 
 def run_cabinet(sequence, prior, mapper_config, views=(1, 3, 10),
                 modes=("joint", "no-prior", "prior-icp"), prompt: str = "a cabinet",
-                config: CabinetConfig = CabinetConfig()) -> tuple[list[CabinetTrial], ObjectPose]:
-    """Map the cabinet from one-sided views in each mode and score against the TSDF reference."""
+                config: CabinetConfig = CabinetConfig(),
+                use_floor: bool = False) -> tuple[list[CabinetTrial], ObjectPose]:
+    """Map the cabinet from one-sided views in each mode and score against the TSDF reference.
+    ``use_floor`` gives the ICP initialisation the fitted floor plane's height (objects rest on
+    it), as the synthetic benchmark does."""
+    from dataclasses import replace
+
     import time
 
     from gom_graph.bench.mapping import score
@@ -198,6 +203,9 @@ def run_cabinet(sequence, prior, mapper_config, views=(1, 3, 10),
     reference = fuse_reference(frames, plane, config)
     ref_box = reference_box(reference, plane)
     rng = np.random.default_rng(0)
+    if use_floor:
+        floor_z = float(-plane[3] / plane[2])
+        mapper_config = replace(mapper_config, icp=replace(mapper_config.icp, floor_z=floor_z))
     mapper = ObjectMapper(prior, mapper_config)
     trials = []
     for n_views in views:

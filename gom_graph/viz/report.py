@@ -192,10 +192,10 @@ def cd_vs_views_figure(table: dict[str, dict[int, list[float]]]) -> Figure:
     for method, by_views in sorted(table.items()):
         views = sorted(by_views)
         means = [100 * np.mean(by_views[v]) for v in views]
-        stds = [100 * np.std(by_views[v]) for v in views]
-        ax.errorbar(views, means, yerr=stds, marker="o", capsize=3, label=method)
+        sems = [100 * np.std(by_views[v]) / np.sqrt(len(by_views[v])) for v in views]
+        ax.errorbar(views, means, yerr=sems, marker="o", capsize=3, label=method)
     ax.set_xlabel("number of views")
-    ax.set_ylabel("Chamfer distance (cm)")
+    ax.set_ylabel("mean Chamfer distance (cm), ± s.e.")
     ax.grid(alpha=0.3)
     ax.legend()
     figure.tight_layout()
