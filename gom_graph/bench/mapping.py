@@ -63,8 +63,22 @@ class MappingBenchConfig:
     """The mapper's settings (iterations, rays, ...)."""
 
 
+@dataclass(kw_only=True)
+class Scores:
+    """World-frame scores of one mapped object: NaN until scored, ``error`` when mapping failed."""
+
+    iou_aabb: float = float("nan")
+    iou_oriented: float = float("nan")
+    cd: float = float("nan")
+    """Chamfer distance, metres."""
+    fscore: float = float("nan")
+    seconds: float = float("nan")
+    """Wall time of the mapping call."""
+    error: str = ""
+
+
 @dataclass
-class Trial:
+class Trial(Scores):
     """One object mapped once."""
 
     sequence: str
@@ -75,12 +89,6 @@ class Trial:
     prompt_kind: str
     prompt: str
     pose_source: str
-    iou_aabb: float = float("nan")
-    iou_oriented: float = float("nan")
-    cd: float = float("nan")
-    fscore: float = float("nan")
-    seconds: float = float("nan")
-    error: str = ""
 
 
 def train_half_extents(n_per_category: int = 120) -> dict[str, tuple[float, float, float]]:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from gom_graph.bench.mapping import score
+from gom_graph.bench.mapping import Scores, score
 from gom_graph.data.render import DepthNoiseConfig, SceneRenderer, add_depth_noise
 from gom_graph.data.trajectory import TrajectoryConfig, make_trajectory
 from gom_graph.errors import GomGraphError, InputError
@@ -47,16 +47,10 @@ class OODConfig:
 
 
 @dataclass
-class OODTrial:
+class OODTrial(Scores):
     name: str
     prompt: str
     mode: str
-    iou_aabb: float = float("nan")
-    iou_oriented: float = float("nan")
-    cd: float = float("nan")
-    fscore: float = float("nan")
-    seconds: float = float("nan")
-    error: str = ""
 
 
 def place_mesh(mesh: trimesh.Trimesh, yaw: float) -> tuple[trimesh.Trimesh, ObjectPose]:

@@ -23,6 +23,7 @@ import open3d as o3d
 from scipy.spatial import ConvexHull, cKDTree
 
 from gom_graph.geometry import backproject, rot_z, transform_points
+from gom_graph.bench.mapping import Scores
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -161,16 +162,10 @@ def downscale_frame(frame: RGBDFrame, factor: int, mask: np.ndarray) -> tuple[RG
 
 
 @dataclass
-class CabinetTrial:
+class CabinetTrial(Scores):
     views: int
     mode: str
     frames: list[int]
-    iou_aabb: float = float("nan")
-    iou_oriented: float = float("nan")
-    cd: float = float("nan")
-    fscore: float = float("nan")
-    seconds: float = float("nan")
-    error: str = ""
 
 
 def one_sided_views(n_views: int, side_frames: int = 10) -> list[int]:
