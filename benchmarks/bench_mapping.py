@@ -29,7 +29,10 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=4)
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--iterations", type=int, default=200)
-    parser.add_argument("--max-objects", type=int, default=None)
+    parser.add_argument("--max-objects", type=int, default=None,
+                        help="map the first N object instances of the sequences")
+    parser.add_argument("--skip-objects", type=int, default=0,
+                        help="skip the first N of those (split a run over processes)")
     parser.add_argument("--views", type=int, nargs="+", default=[1, 3, 10])
     parser.add_argument("--suite", choices=("all", "main", "ablation"), default="all",
                         help="main: Table 1 modes at every number of views; ablation: the "
@@ -57,7 +60,8 @@ def main() -> None:
         sequences = sorted(p for p in args.data.iterdir() if p.is_dir())[: args.scenes]
     else:
         sequences = generate_dataset(args.data, args.scenes, "test", args.seed, "one-sided", args.frames)
-    config = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects)
+    config = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects,
+                                skip_objects=args.skip_objects)
     config.mapper = benchmark_mapper_config(args.iterations)
     if args.suite == "main":
         config.ablation_modes, config.prompt_variants, config.recon = (), (), False

@@ -169,15 +169,42 @@ def map_command(
     executor: Optional[str] = ExecutorOption,
     ray_address: Optional[str] = RayAddressOption,
 ) -> None:
-    """Map a sequence: odometry, object mapping with the shape prior, outputs and recording."""
+    """Map a sequence: odometry, object mapping with the shape prior, outputs and recording.
+
+    SEQUENCE may also be a dataset folder of `gom-graph generate` (with dataset.json): then
+    every sequence is mapped into OUTPUT/<name>, as Ray tasks with --executor ray."""
     from gom_graph import pipeline
     from gom_graph.config import load_config
 
     cfg = load_config(config, [*([f"dataset.format={format}"] if format else []),
                                *executor_overrides(executor, ray_address), *(set_ or [])])
     pipeline.load_plugins()
+    batch = pipeline.sequence_folders(sequence)
+    if batch is not None:
+        print_batch(pipeline.run_batch(batch, output, cfg, overwrite))
+        return
     summary = pipeline.run_map(sequence, output, cfg, overwrite, show_progress=_progress())
     print_summary(summary)
+
+
+def print_batch(results: list) -> None:
+    """One line per sequence of a batch run; exit code 1 when any sequence failed."""
+    from rich import box
+
+    table = Table(title="batch mapping", box=box.SIMPLE)
+    for name in ("sequence", "objects", "mean IoU", "seconds", "outputs / error"):
+        table.add_column(name)
+    for sequence, result in results:
+        if result.ok:
+            v = result.value
+            table.add_row(sequence.name, str(v["objects"]), f"{v.get('mean_iou_aabb', float('nan')):.3f}",
+                          f"{v['seconds']:.1f}", v["output_dir"])
+        else:
+            table.add_row(sequence.name, "-", "-", "-", f"failed: {result.error}")
+    console.print(table)
+    failed = [s.name for s, r in results if not r.ok]
+    if failed:
+        fail(f"{len(failed)} of {len(results)} sequences failed: {', '.join(failed)}")
 
 
 @app.command("demo")
@@ -277,6 +304,11 @@ BENCH_SUITES: dict[str, str] = {
     "odometry-tum": "bench_odometry_tum.py",
     "render-speed": "bench_render_speed.py",
     "tum-cabinet": "bench_tum_cabinet.py",
+    "graph": "bench_graph.py",
+    "ood": "bench_ood.py",
+    "ray": "bench_ray.py",
+    "generation-prior": "bench_generation_prior.py",
+    "pose-init": "bench_pose_init.py",
 }
 """Benchmark suite name -> script in benchmarks/ (each prints what it measured)."""
 

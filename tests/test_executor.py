@@ -242,3 +242,38 @@ def test_ray_maps_a_tiny_scene_like_local(ray_executor) -> None:
     assert (mesh_got is None) == (mesh_want is None)
     if mesh_got is not None:
         np.testing.assert_allclose(mesh_got.vertices, mesh_want.vertices, atol=1e-5)
+
+
+def test_ray_batch_maps_sequences_like_local(ray_executor, tmp_path) -> None:
+    """`gom-graph map DATASET --executor ray`: every sequence is a Ray task with its own atomic
+    output; the outputs equal those of a local run."""
+    import json
+
+    from gom_graph import pipeline
+    from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
+    from gom_graph.data.generate import generate_dataset
+    from gom_graph.errors import PriorUnavailableError
+    from gom_graph.prior.bundled import BundledPrior
+
+    try:
+        BundledPrior.load()
+    except PriorUnavailableError as err:
+        pytest.skip(str(err))
+    [sequence] = generate_dataset(tmp_path / "data", 1, "test", 5, "one-sided", n_frames=4,
+                                  width=80, height=60)
+    config = load_config(None, ["backend.rounds=1", "backend.refine_iterations=2",
+                                "mapper.iterations=2", "mapper.mesh_resolution=16",
+                                "evaluation.num_samples=300", "output.recording=false"],
+                         layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+    items = [pipeline.BatchItem(sequence, tmp_path / where / sequence.name, config, False)
+             for where in ("ray", "local")]
+    [remote] = ray_executor.map_sequences(pipeline.map_batch_item, items[:1])
+    with LocalExecutor() as local:
+        [expected] = local.map_sequences(pipeline.map_batch_item, items[1:])
+    assert remote.ok and expected.ok, (remote.error, expected.error)
+    got, want = (json.loads((tmp_path / w / sequence.name / "map.json").read_text())
+                 for w in ("ray", "local"))
+    assert len(got["objects"]) == len(want["objects"]) > 0
+    for a, b in zip(got["objects"], want["objects"]):
+        np.testing.assert_allclose(a["pose"]["t"], b["pose"]["t"], atol=1e-6)
+        np.testing.assert_allclose(a["pose"]["scale"], b["pose"]["scale"], rtol=1e-6)

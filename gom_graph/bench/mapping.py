@@ -57,6 +57,8 @@ class MappingBenchConfig:
     """A frame counts as a view of an object when its mask has at least this many pixels."""
     max_objects: int | None = None
     """Cap on object instances (None = all in the sequences)."""
+    skip_objects: int = 0
+    """Skip the first object instances (to split one benchmark over several processes)."""
     chamfer_samples: int = 5000
     """Surface samples per mesh for CD and F-score."""
     mapper: MapperConfig = field(default_factory=MapperConfig)
@@ -202,6 +204,8 @@ def run(sequences: Iterable[Path], prior: ShapePrior, config: MappingBenchConfig
             if config.max_objects is not None and n_objects >= config.max_objects:
                 return trials
             n_objects += 1
+            if n_objects <= config.skip_objects:
+                continue
             progress(f"{sequence.root.name} object {gt.object_id} ({gt.category})")
             trials += run_object(mapper, sequence, gt, config)
     return trials

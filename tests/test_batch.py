@@ -1,0 +1,53 @@
+"""Batch mapping: `gom-graph map` over a dataset folder, one atomic output per sequence, a
+failing sequence reported without losing the others."""
+
+import json
+
+import pytest
+
+from gom_graph import pipeline
+from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
+from gom_graph.data.generate import generate_dataset
+from gom_graph.errors import PriorUnavailableError
+
+TINY = ["backend.rounds=1", "backend.refine_iterations=2", "mapper.iterations=2",
+        "mapper.mesh_resolution=16", "evaluation.num_samples=300", "output.recording=false"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from gom_graph.prior.bundled import BundledPrior
+
+    try:
+        BundledPrior.load()
+    except PriorUnavailableError as err:
+        pytest.skip(str(err))
+    root = tmp_path_factory.mktemp("batch") / "data"
+    generate_dataset(root, 2, "test", 5, "one-sided", n_frames=4, width=80, height=60)
+    return root
+
+
+def test_sequence_folders_reads_the_dataset_index(dataset, tmp_path) -> None:
+    folders = pipeline.sequence_folders(dataset)
+    assert [f.name for f in folders] == ["test_0000", "test_0001"]
+    assert pipeline.sequence_folders(folders[0]) is None  # a single sequence
+    (tmp_path / "dataset.json").write_text("{}")
+    with pytest.raises(pipeline.InputError, match="not a dataset index"):
+        pipeline.sequence_folders(tmp_path)
+
+
+def test_batch_maps_each_sequence_and_reports_a_broken_one(dataset, tmp_path) -> None:
+    pipeline.load_plugins()
+    config = load_config(None, TINY, layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    sequences = [*pipeline.sequence_folders(dataset), broken]
+    results = pipeline.run_batch(sequences, tmp_path / "out", config)
+    assert [r.ok for _, r in results] == [True, True, False]
+    assert results[2][1].error.startswith("InputError")
+    for sequence, result in results[:2]:
+        out = tmp_path / "out" / sequence.name
+        assert result.value["output_dir"] == str(out)
+        doc = json.loads((out / "map.json").read_text())
+        assert len(doc["objects"]) == result.value["objects"]
+    assert not (tmp_path / "out" / "broken").exists()  # nothing half-written
