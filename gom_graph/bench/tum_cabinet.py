@@ -16,14 +16,19 @@ scored against the reference (CD in metres, IoU of world boxes).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import ConvexHull, cKDTree
 
 from gom_graph.geometry import backproject, rot_z, transform_points
-from gom_graph.bench.mapping import Scores
+from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
+from gom_graph.mapping.observations import ObjectObservation
+from gom_graph.bench.mapping import Scores, score
+from gom_graph.errors import GomGraphError
+from gom_graph.prior.base import ShapePrior
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -176,22 +181,14 @@ def one_sided_views(n_views: int, side_frames: int = 10) -> list[int]:
     return sorted({int(round(x)) for x in np.linspace(0, side_frames - 1, n_views)})
 
 
-def run_cabinet(sequence, prior, mapper_config, views=(1, 3, 10),
-                modes=("joint", "no-prior", "prior-icp"), prompt: str = "a cabinet",
+def run_cabinet(sequence, prior: ShapePrior, mapper_config: MapperConfig,
+                views: tuple[int, ...] = (1, 3, 10),
+                modes: tuple[str, ...] = ("joint", "no-prior", "prior-icp"), prompt: str = "a cabinet",
                 config: CabinetConfig = CabinetConfig(),
                 use_floor: bool = False) -> tuple[list[CabinetTrial], ObjectPose]:
     """Map the cabinet from one-sided views in each mode and score against the TSDF reference.
     ``use_floor`` gives the ICP initialisation the fitted floor plane's height (objects rest on
     it), as the synthetic benchmark does."""
-    from dataclasses import replace
-
-    import time
-
-    from gom_graph.bench.mapping import score
-    from gom_graph.errors import GomGraphError
-    from gom_graph.mapping.object_mapper import ObjectMapper
-    from gom_graph.mapping.observations import ObjectObservation
-
     frames = [sequence[i] for i in range(len(sequence))]
     sample = np.concatenate([frame_points_world(f, config.max_depth)[0][::97] for f in frames])
     plane = floor_plane(sample)
