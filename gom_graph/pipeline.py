@@ -274,14 +274,18 @@ class PromptModeRefiner:
         self.iterations_done = 0
         """Refinement calls follow one another on the recording's iteration timeline."""
 
+    def prompt_of(self, label: str) -> str:
+        """The text prompt of a category label (the label itself when none is configured)."""
+        return self.prompts.get(label, label)
+
     def initialise(self, observations: list, label: str) -> Any:
-        return self.mapper.initialise(observations, self.prompts.get(label, label))
+        return self.mapper.initialise(observations, self.prompt_of(label))
 
     def refine(self, state: Any, observations: list, label: str, iterations: int,
                optimise_pose: bool = False) -> tuple[Any, list[float]]:
         start = self.iterations_done
         self.iterations_done += int(iterations)
-        return self.mapper.refine(state, observations, self.prompts.get(label, label), iterations,
+        return self.mapper.refine(state, observations, self.prompt_of(label), iterations,
                                   optimise_pose, mode=self.mode, start_iteration=start)
 
 
@@ -301,7 +305,7 @@ def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: 
     with executor_from_config(config.executor) as executor:
         refinement = ExecutorRefinement(
             executor, refine_spec(prior, config.mapper),
-            prompt_of=lambda label: config.prior.prompts.get(label, label), mode=config.mode,
+            prompt_of=refiner.prompt_of, mode=config.mode,
             base_seed=config.seed, sink=sink)
         return map_sequence(frames, odometry_poses, odometry_noise, prior, backend, sink, refiner,
                             refinement)

@@ -123,16 +123,25 @@ def prompt_for(category: str, kind: str) -> str:
     return f"a {noun}" if noun else kind
 
 
-def select_views(sequence: SyntheticSequence, object_id: int, n_views: int,
-                 min_pixels: int) -> list[int]:
-    """Indices of ``n_views`` frames seeing the object, evenly spaced over the frames that see
-    it (empty when fewer frames see it)."""
-    counts = [(i, int((sequence[i].instance_mask == object_id).sum())) for i in range(len(sequence))]
-    visible = [i for i, c in counts if c >= min_pixels]
+def visible_frames(sequence: SyntheticSequence, object_id: int, min_pixels: int) -> list[int]:
+    """Indices of the frames whose mask of the object has at least ``min_pixels`` pixels."""
+    return [i for i in range(len(sequence))
+            if int((sequence[i].instance_mask == object_id).sum()) >= min_pixels]
+
+
+def spread_views(visible: list[int], n_views: int) -> list[int]:
+    """``n_views`` of the ``visible`` frames, evenly spaced (empty when fewer are visible)."""
     if len(visible) < n_views:
         return []
     picks = np.linspace(0, len(visible) - 1, n_views).round().astype(int)
     return [visible[p] for p in picks]
+
+
+def select_views(sequence: SyntheticSequence, object_id: int, n_views: int,
+                 min_pixels: int) -> list[int]:
+    """Indices of ``n_views`` frames seeing the object, evenly spaced over the frames that see
+    it (empty when fewer frames see it)."""
+    return spread_views(visible_frames(sequence, object_id, min_pixels), n_views)
 
 
 def score(mapped: MappedObject, ref_box: ObjectPose, ref_geometry, samples: int = 5000,
@@ -160,10 +169,9 @@ def _trial_specs(config: MappingBenchConfig) -> list[tuple[int, str, str, str]]:
 def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTruthObject,
                config: MappingBenchConfig) -> list[Trial]:
     trials = []
-    views_cache: dict[int, list[int]] = {}
+    visible = visible_frames(sequence, gt.object_id, config.min_mask_pixels)  # read once
     for n_views, mode, kind, pose_source in _trial_specs(config):
-        frames = views_cache.setdefault(n_views, select_views(sequence, gt.object_id, n_views,
-                                                              config.min_mask_pixels))
+        frames = spread_views(visible, n_views)
         prompt = prompt_for(gt.category, kind)
         trial = Trial(sequence.root.name, gt.object_id, gt.category, n_views, mode, kind, prompt,
                       pose_source)
