@@ -238,6 +238,22 @@ def test_icp_recovers_pose_with_the_exact_template() -> None:
     assert len(hyps) == 4 and hyps[0].cost <= min(h.cost for h in hyps)
 
 
+def test_icp_that_slides_too_far_keeps_the_box_pose() -> None:
+    # max_icp_shift = 0: any ICP motion counts as sliding, so every hypothesis keeps the
+    # unaligned box of its yaw, scored at that box
+    batch = prepare_observations(scene())
+    points_obj, normals_obj = chair_surface(2000, np.random.default_rng(1))
+    config = PoseInitConfig(max_icp_shift=0.0)
+    _, hyps = initialise_pose(batch, points_obj, normals_obj, np.ones(3), config)
+    for h in hyps:
+        box = box_from_points(batch.points_world, h.yaw, batch.camera_centres, np.ones(3), config)
+        np.testing.assert_allclose(h.pose.t_world_obj, box.t_world_obj)
+        np.testing.assert_allclose(h.pose.scale, box.scale)
+        assert 0.0 <= h.fitness <= 1.0 and np.isfinite(h.cost)
+    free, _ = initialise_pose(batch, points_obj, normals_obj, np.ones(3), PoseInitConfig())
+    assert np.linalg.norm(free.t_world_obj - TRUE_POSE.t_world_obj) < 0.05
+
+
 def test_mapper_initialise_recovers_pose_from_the_mean_shape() -> None:
     prior = tiny_prior()
     mapper = ObjectMapper(prior, MapperConfig(n_yaw_hypotheses=4))

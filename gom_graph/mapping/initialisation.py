@@ -81,6 +81,10 @@ class PoseInitConfig:
     default_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Typical half-extent ratios when neither the prior nor ``category_half_extents`` knows
     the prompt's category."""
+    max_icp_shift: float = 0.5
+    """ICP may move the box centre by at most this fraction of the box's largest half-extent;
+    a hypothesis whose ICP slides further (point-to-plane ICP slides freely along a large plane
+    such as a table top) keeps its unaligned box pose instead."""
     extent_percentile: float = 2.0
     """Robust extents: the [p, 100 - p] percentiles of the points along each axis."""
     floor_z: float | None = None
@@ -283,6 +287,18 @@ def icp_align(points_world: np.ndarray, pose: ObjectPose, points_obj: np.ndarray
     return ObjectPose(R, t, pose.scale), float(final.fitness), float(final.inlier_rmse), threshold
 
 
+def evaluate_alignment(points_world: np.ndarray, pose: ObjectPose, points_obj: np.ndarray,
+                       normals_obj: np.ndarray, threshold: float) -> tuple[float, float]:
+    """(fitness, inlier rmse) of the observed points against the template at ``pose``."""
+    import open3d as o3d
+
+    target_pts, _ = _posed_template(pose, points_obj, normals_obj)
+    source = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_world))
+    target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target_pts))
+    result = o3d.pipelines.registration.evaluate_registration(source, target, threshold, np.eye(4))
+    return float(result.fitness), float(result.inlier_rmse)
+
+
 def free_space_violation(points_world: np.ndarray, batch: ObservationBatch,
                          margin: float) -> float:
     """Fraction of the points (that land on a valid depth pixel of some view) lying more than
@@ -325,6 +341,11 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
         pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config,
                                                    eval_threshold)
+        if np.linalg.norm(pose.t_world_obj - box.t_world_obj) > config.max_icp_shift * box.scale.max():
+            log.debug("ICP slid %.2f m from the box at yaw %.2f; keeping the box pose",
+                      np.linalg.norm(pose.t_world_obj - box.t_world_obj), yaw)
+            pose = box
+            fitness, rmse = evaluate_alignment(points, box, points_obj, normals_obj, threshold)
         template_world, _ = _posed_template(pose, points_obj, normals_obj)
         violation = free_space_violation(template_world, batch, config.free_space_margin)
         hypotheses.append(PoseHypothesis(yaw, pose, fitness, rmse, violation)

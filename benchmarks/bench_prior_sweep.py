@@ -1,0 +1,134 @@
+"""Sweep of the prior-step settings of the per-object mapper, measured here.
+
+    python benchmarks/bench_prior_sweep.py --max-objects 14 --views 1 3 \
+        --setting base: --setting lr0.3:prior_lr=0.3 --setting t400-900:prior_t_range=[400,900]
+
+Each ``--setting NAME:KEY=VALUE,KEY=VALUE`` overrides fields of the benchmark's ``MapperConfig``
+(values are YAML). Every setting maps the same objects from the same views in the ``joint`` mode;
+``--baseline`` modes (default ``no-prior``) run once per distinct ``init_latent``. The table gives
+mean IoU and CD per number of views and the share of objects whose CD the setting lowers against
+the baseline with the same starting latent. Results go to ``--out``/sweep.csv and sweep.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import re
+import shlex
+import sys
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+from gom_graph.bench.mapping import MappingBenchConfig, Trial, benchmark_mapper_config, run
+from gom_graph.io.atomic import atomic_write_text
+from gom_graph.mapping.object_mapper import MapperConfig
+from gom_graph.prior.bundled import BundledPrior
+
+
+def parse_setting(text: str) -> tuple[str, dict]:
+    """``"name:key=value,key=value"`` -> (name, overrides)."""
+    name, _, body = text.partition(":")
+    overrides = {}
+    for item in filter(None, re.split(r",(?=\w+=)", body)):
+        key, _, raw = item.partition("=")
+        value = yaml.safe_load(raw)
+        overrides[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return name, overrides
+
+
+def run_setting(sequences: list[Path], prior: BundledPrior, base: MappingBenchConfig,
+                mapper: MapperConfig, modes: tuple[str, ...], recon: bool) -> list[Trial]:
+    config = replace(base, modes=modes, ablation_modes=(), prompt_variants=(), recon=recon,
+                     mapper=mapper)
+    return run(sequences, prior, config,
+               progress=lambda s: print(s, file=sys.stderr, flush=True))
+
+
+def _cd_table(rows: list[dict], views: list[int]) -> str:
+    def objects(r: dict) -> tuple:
+        return r["sequence"], r["object_id"], r["views"], r["pose_source"]
+
+    baseline = {(objects(r), r["init_latent"]): r["cd"] for r in rows if r["mode"] != "joint"}
+    header = ["setting", "mode", "pose"] + [f"IoU {v}v" for v in views] + \
+             [f"CD {v}v (cm)" for v in views] + [f"CD better {v}v" for v in views]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    keys = list(dict.fromkeys((r["setting"], r["mode"], r["pose_source"]) for r in rows))
+    for setting, mode, pose in keys:
+        sel = [r for r in rows if (r["setting"], r["mode"], r["pose_source"]) == (setting, mode, pose)
+               and not r["error"]]
+        ious, cds, wins = [], [], []
+        for v in views:
+            at = [r for r in sel if r["views"] == v]
+            ious.append(f"{np.mean([r['iou_aabb'] for r in at]):.3f}" if at else "-")
+            cds.append(f"{100 * np.mean([r['cd'] for r in at]):.2f}" if at else "-")
+            paired = [(r["cd"], baseline.get((objects(r), r["init_latent"]))) for r in at]
+            paired = [(a, b) for a, b in paired if b is not None]
+            wins.append(f"{np.mean([a < b for a, b in paired]):.0%}"
+                        if paired and mode == "joint" else "-")
+        lines.append("| " + " | ".join([setting, mode, pose] + ious + cds + wins) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--setting", action="append", required=True, metavar="NAME:K=V,...")
+    parser.add_argument("--baseline", nargs="*", default=["no-prior"])
+    parser.add_argument("--iterations", type=int, default=200)
+    parser.add_argument("--max-objects", type=int, default=14)
+    parser.add_argument("--skip-objects", type=int, default=0)
+    parser.add_argument("--views", type=int, nargs="+", default=[1, 3])
+    parser.add_argument("--recon", action="store_true",
+                        help="also run from the ground-truth pose at 3 views (pose fixed)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench_prior_sweep"))
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(args.threads)
+    if not (args.data / "dataset.json").is_file():
+        sys.exit(f"error: no generated dataset in {args.data}; run benchmarks/bench_mapping.py "
+                 "once to generate it")
+    sequences = sorted(p for p in args.data.iterdir() if p.is_dir())
+    base = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects,
+                              skip_objects=args.skip_objects)
+    default_mapper = benchmark_mapper_config(args.iterations)
+    prior = BundledPrior.load()
+    start = time.perf_counter()
+    rows: list[dict] = []
+    done_baselines: set[str] = set()
+    for name, overrides in map(parse_setting, args.setting):
+        mapper = replace(default_mapper, **overrides)
+        modes = ("joint",)
+        if mapper.init_latent not in done_baselines:
+            modes += tuple(args.baseline)
+            done_baselines.add(mapper.init_latent)
+        for trial in run_setting(sequences, prior, base, mapper, modes, args.recon):
+            setting = name if trial.mode == "joint" else f"init {mapper.init_latent}"
+            rows.append({**asdict(trial), "setting": setting, "init_latent": mapper.init_latent})
+    args.out.mkdir(parents=True, exist_ok=True)
+    with open(args.out / "sweep.csv.tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    (args.out / "sweep.csv.tmp").replace(args.out / "sweep.csv")
+    command = "python benchmarks/bench_prior_sweep.py " + shlex.join(sys.argv[1:])
+    settings = "\n".join(f"- `{n}`: {o or 'benchmark defaults'}"
+                         for n, o in map(parse_setting, args.setting))
+    n_objects = len({(r["sequence"], r["object_id"]) for r in rows})
+    md = (f"Command: `{command}`\n\n{n_objects} objects, {args.iterations} iterations.\n\n"
+          f"{settings}\n\n{_cd_table(rows, args.views)}\n")
+    atomic_write_text(args.out / "sweep.md", md)
+    print(md)
+    print(f"total wall time {time.perf_counter() - start:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
