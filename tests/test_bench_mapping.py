@@ -4,8 +4,9 @@ from dataclasses import replace
 
 import numpy as np
 
-from gom_graph.bench.mapping import (MappingBenchConfig, prompt_for, run, select_views,
-                                     train_half_extents, write_results, wrong_category)
+from gom_graph.bench.mapping import (MappingBenchConfig, Trial, prompt_for, run, select_views,
+                                     table_paired, train_half_extents, write_results,
+                                     wrong_category)
 from gom_graph.data.generate import generate_dataset
 from gom_graph.data.procedural import CATEGORIES
 from gom_graph.data.synthetic import SyntheticSequence
@@ -58,3 +59,21 @@ def test_benchmark_runs_and_writes_tables(tmp_path) -> None:
     assert (tmp_path / "out" / "trials.csv").read_text().count("\n") == len(trials) + 1
     assert (tmp_path / "out" / "cd_by_views.csv").read_text().startswith("method,n_views,chamfer")
     assert np.isfinite([t.iou_aabb for t in done]).all()
+
+
+def test_paired_table_compares_the_same_objects() -> None:
+    def trial(obj: int, mode: str, cd: float, error: str = "") -> Trial:
+        return Trial("s", obj, "chair", 3, mode, "precise", "a chair", "estimated", cd=cd,
+                     error=error)
+
+    trials = [trial(1, "joint", 0.01), trial(1, "no-prior", 0.02),
+              trial(2, "joint", 0.05), trial(2, "no-prior", 0.04),
+              trial(3, "joint", 0.01), trial(3, "no-prior", 0.03, error="diverged"),
+              trial(4, "joint", 0.02)]  # no baseline: not compared
+    md = table_paired(trials, MappingBenchConfig(views=(1, 3), recon=False))
+    rows = [line for line in md.splitlines() if line.startswith("| 3 ")]
+    assert len(rows) == 1 and "| 1v" not in md
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert cells[2] == "2" and cells[3] == "50%"  # objects 1 and 2 only
+    assert cells[4] == "3.00" and cells[5] == "3.00"  # medians of (1, 5) and (2, 4) cm
+    assert float(cells[6]) == 0.875  # median of 0.5 and 1.25

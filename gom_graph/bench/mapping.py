@@ -14,6 +14,7 @@ and meshes are scored in world coordinates against the ground truth:
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -26,6 +27,7 @@ from gom_graph import metrics
 from gom_graph.data.procedural import CATEGORIES
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.errors import GomGraphError
+from gom_graph.io.atomic import atomic_write_text
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.mapping.result import MappedObject
@@ -314,6 +316,33 @@ def table_time(trials: list[Trial], config: MappingBenchConfig) -> str:
     return _table(header, rows)
 
 
+def table_paired(trials: list[Trial], config: MappingBenchConfig, mode: str = "joint",
+                 baseline: str = "no-prior") -> str:
+    """Per-object comparison of ``mode`` with ``baseline`` (same object, views and pose
+    source): the share of objects whose CD ``mode`` lowers, and the median CDs. Means hide
+    whether a few failures or many small changes make a difference."""
+    header = ["views", "pose", "objects", f"{mode} lower CD", f"median CD {mode} (cm)",
+              f"median CD {baseline} (cm)", "median CD ratio"]
+    rows = []
+    settings = [(v, "estimated") for v in config.views]
+    if config.recon:
+        settings.append((config.ablation_views, "ground-truth"))
+    for views, pose in settings:
+        pick = lambda m: {_object(t): t.cd for t in _select(  # noqa: E731
+            trials, mode=m, views=views, prompt_kind="precise", pose_source=pose)
+            if not t.error and np.isfinite(t.cd)}
+        ours, theirs = pick(mode), pick(baseline)
+        common = sorted(set(ours) & set(theirs))
+        if not common:
+            continue
+        a = np.array([ours[k] for k in common])
+        b = np.array([theirs[k] for k in common])
+        rows.append([str(views), pose, str(len(common)), f"{np.mean(a < b):.0%}",
+                     _fmt(100 * np.median(a), 2), _fmt(100 * np.median(b), 2),
+                     _fmt(float(np.median(a / b)), 3)])
+    return _table(header, rows)
+
+
 def read_trials(path: Path) -> list[Trial]:
     """Trials back from a ``trials.csv`` written by ``write_results``."""
     types = {f.name: f.type for f in Trial.__dataclass_fields__.values()}
@@ -323,22 +352,28 @@ def read_trials(path: Path) -> list[Trial]:
                 for row in csv.DictReader(f)]
 
 
+def _csv_text(header: list[str], rows: Iterable[list]) -> str:
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(header)
+    writer.writerows(rows)
+    return buffer.getvalue()
+
+
 def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path,
                   command: str) -> str:
     """Write trials.csv, cd_by_views.csv (the input of ``gom-graph report --bench``) and
-    tables.md into ``out_dir``; return the Markdown."""
+    tables.md into ``out_dir``, each file atomically; return the Markdown."""
     trials = unique_trials(trials)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with open(out_dir / "trials.csv", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(asdict(trials[0]).keys()))
-        writer.writeheader()
-        writer.writerows(asdict(t) for t in trials)
-    with open(out_dir / "cd_by_views.csv", "w", newline="") as f:  # for `gom-graph report --bench`
-        writer = csv.writer(f)
-        writer.writerow(["method", "n_views", "chamfer"])
-        writer.writerows([t.mode, t.views, t.cd] for t in trials
-                         if t.mode in config.modes and t.prompt_kind == "precise"
-                         and t.pose_source == "estimated" and not t.error and np.isfinite(t.cd))
+    fields = list(asdict(trials[0]).keys())
+    atomic_write_text(out_dir / "trials.csv",
+                      _csv_text(fields, ([asdict(t)[k] for k in fields] for t in trials)))
+    atomic_write_text(out_dir / "cd_by_views.csv", _csv_text(
+        ["method", "n_views", "chamfer"],
+        ([t.mode, t.views, t.cd] for t in trials
+         if t.mode in config.modes and t.prompt_kind == "precise"
+         and t.pose_source == "estimated" and not t.error and np.isfinite(t.cd))))
     n_objects = len({(t.sequence, t.object_id) for t in trials})
     md = "\n\n".join([
         f"Command: `{command}`",
@@ -349,7 +384,8 @@ def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path
         f"### Table 2: CD (cm) per category at {config.ablation_views} views\n\n"
         + table_categories(trials, config),
         f"### Ablation at {config.ablation_views} views\n\n" + table_ablation(trials, config),
+        "### joint against no-prior, object by object\n\n" + table_paired(trials, config),
         "### Seconds per object\n\n" + table_time(trials, config),
     ]) + "\n"
-    (out_dir / "tables.md").write_text(md)
+    atomic_write_text(out_dir / "tables.md", md)
     return md
