@@ -26,7 +26,8 @@ import numpy as np
 import torch
 import yaml
 
-from gom_graph.bench.mapping import MappingBenchConfig, Trial, benchmark_mapper_config, run
+from gom_graph.bench.mapping import (MappingBenchConfig, Trial, benchmark_mapper_config,
+                                     read_trials, run)
 from gom_graph.io.atomic import atomic_write_text
 from gom_graph.mapping.object_mapper import MapperConfig
 from gom_graph.prior.bundled import BundledPrior
@@ -76,23 +77,29 @@ def _cd_table(rows: list[dict], views: list[int]) -> str:
     return "\n".join(lines)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--setting", action="append", required=True, metavar="NAME:K=V,...")
-    parser.add_argument("--baseline", nargs="*", default=["no-prior"])
-    parser.add_argument("--iterations", type=int, default=200)
-    parser.add_argument("--max-objects", type=int, default=14)
-    parser.add_argument("--skip-objects", type=int, default=0)
-    parser.add_argument("--views", type=int, nargs="+", default=[1, 3])
-    parser.add_argument("--recon", action="store_true",
-                        help="also run from the ground-truth pose at 3 views (pose fixed)")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
-    parser.add_argument("--out", type=Path, default=Path("outputs/bench_prior_sweep"))
-    args = parser.parse_args()
-    logging.basicConfig(level=logging.WARNING)
-    torch.set_num_threads(args.threads)
+def read_rows(path: Path) -> list[dict]:
+    """Rows of a ``sweep.csv`` written by this script, with numbers as numbers."""
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    for row in rows:
+        for key in ("object_id", "views"):
+            row[key] = int(row[key])
+        for key in ("iou_aabb", "iou_oriented", "cd", "fscore", "seconds"):
+            row[key] = float(row[key])
+    return rows
+
+
+def reference_rows(trials_csv: Path, objects: set[tuple[str, int]],
+                   views: list[int]) -> list[dict]:
+    """The joint and no-prior trials of a mapping-benchmark run (``bench_mapping.py``) on
+    ``objects``, as rows of settings "reference joint" / "reference no-prior"."""
+    return [{**asdict(t), "setting": f"reference {t.mode}", "init_latent": "mean"}
+            for t in read_trials(trials_csv)
+            if (t.sequence, t.object_id) in objects and t.views in views
+            and t.prompt_kind == "precise" and t.mode in ("joint", "no-prior")]
+
+
+def run_sweep(args: argparse.Namespace) -> list[dict]:
     if not (args.data / "dataset.json").is_file():
         sys.exit(f"error: no generated dataset in {args.data}; run benchmarks/bench_mapping.py "
                  "once to generate it")
@@ -101,7 +108,6 @@ def main() -> None:
                               skip_objects=args.skip_objects)
     default_mapper = benchmark_mapper_config(args.iterations)
     prior = BundledPrior.load()
-    start = time.perf_counter()
     rows: list[dict] = []
     done_baselines: set[str] = set()
     for name, overrides in map(parse_setting, args.setting):
@@ -113,6 +119,41 @@ def main() -> None:
         for trial in run_setting(sequences, prior, base, mapper, modes, args.recon):
             setting = name if trial.mode == "joint" else f"init {mapper.init_latent}"
             rows.append({**asdict(trial), "setting": setting, "init_latent": mapper.init_latent})
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--setting", action="append", default=[], metavar="NAME:K=V,...")
+    parser.add_argument("--baseline", nargs="*", default=["no-prior"])
+    parser.add_argument("--iterations", type=int, default=200)
+    parser.add_argument("--max-objects", type=int, default=14)
+    parser.add_argument("--skip-objects", type=int, default=0)
+    parser.add_argument("--views", type=int, nargs="+", default=[1, 3])
+    parser.add_argument("--recon", action="store_true",
+                        help="also run from the ground-truth pose at 3 views (pose fixed)")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
+    parser.add_argument("--out", type=Path, default=Path("outputs/bench_prior_sweep"))
+    parser.add_argument("--merge", type=Path, nargs="+", default=None, metavar="DIR",
+                        help="only re-tabulate the sweep.csv of earlier runs into --out")
+    parser.add_argument("--reference", type=Path, nargs="+", default=[], metavar="DIR",
+                        help="add the joint / no-prior trials of bench_mapping.py runs (their "
+                             "trials.csv) on the same objects; no-prior is then the baseline")
+    args = parser.parse_args()
+    if not args.setting and not args.merge:
+        parser.error("give at least one --setting, or --merge")
+    logging.basicConfig(level=logging.WARNING)
+    torch.set_num_threads(args.threads)
+    start = time.perf_counter()
+    if args.merge:
+        rows = [row for d in args.merge for row in read_rows(d / "sweep.csv")]
+    else:
+        rows = run_sweep(args)
+    objects = {(r["sequence"], r["object_id"]) for r in rows}
+    rows += [row for d in args.reference
+             for row in reference_rows(d / "trials.csv", objects, args.views)]
     args.out.mkdir(parents=True, exist_ok=True)
     with open(args.out / "sweep.csv.tmp", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -122,8 +163,7 @@ def main() -> None:
     command = "python benchmarks/bench_prior_sweep.py " + shlex.join(sys.argv[1:])
     settings = "\n".join(f"- `{n}`: {o or 'benchmark defaults'}"
                          for n, o in map(parse_setting, args.setting))
-    n_objects = len({(r["sequence"], r["object_id"]) for r in rows})
-    md = (f"Command: `{command}`\n\n{n_objects} objects, {args.iterations} iterations.\n\n"
+    md = (f"Command: `{command}`\n\n{len(objects)} objects, {args.iterations} iterations.\n\n"
           f"{settings}\n\n{_cd_table(rows, args.views)}\n")
     atomic_write_text(args.out / "sweep.md", md)
     print(md)
