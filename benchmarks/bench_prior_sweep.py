@@ -27,7 +27,7 @@ import torch
 import yaml
 
 from gom_graph.bench.mapping import (MappingBenchConfig, Trial, benchmark_mapper_config,
-                                     read_trials, run)
+                                     csv_text, read_trials, run)
 from gom_graph.io.atomic import atomic_write_text
 from gom_graph.mapping.object_mapper import MapperConfig
 from gom_graph.prior.bundled import BundledPrior
@@ -155,11 +155,9 @@ def main() -> None:
     rows += [row for d in args.reference
              for row in reference_rows(d / "trials.csv", objects, args.views)]
     args.out.mkdir(parents=True, exist_ok=True)
-    with open(args.out / "sweep.csv.tmp", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    (args.out / "sweep.csv.tmp").replace(args.out / "sweep.csv")
+    fields = list(rows[0])
+    atomic_write_text(args.out / "sweep.csv",
+                      csv_text(fields, ([row[k] for k in fields] for row in rows)))
     command = "python benchmarks/bench_prior_sweep.py " + shlex.join(sys.argv[1:])
     settings = "\n".join(f"- `{n}`: {o or 'benchmark defaults'}"
                          for n, o in map(parse_setting, args.setting))

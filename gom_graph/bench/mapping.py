@@ -352,7 +352,8 @@ def read_trials(path: Path) -> list[Trial]:
                 for row in csv.DictReader(f)]
 
 
-def _csv_text(header: list[str], rows: Iterable[list]) -> str:
+def csv_text(header: list[str], rows: Iterable[list]) -> str:
+    """CSV text of a header and rows (to write with ``atomic_write_text``)."""
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(header)
@@ -368,8 +369,8 @@ def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path
     out_dir.mkdir(parents=True, exist_ok=True)
     fields = list(asdict(trials[0]).keys())
     atomic_write_text(out_dir / "trials.csv",
-                      _csv_text(fields, ([asdict(t)[k] for k in fields] for t in trials)))
-    atomic_write_text(out_dir / "cd_by_views.csv", _csv_text(
+                      csv_text(fields, (list(asdict(t).values()) for t in trials)))
+    atomic_write_text(out_dir / "cd_by_views.csv", csv_text(
         ["method", "n_views", "chamfer"],
         ([t.mode, t.views, t.cd] for t in trials
          if t.mode in config.modes and t.prompt_kind == "precise"

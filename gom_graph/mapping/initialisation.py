@@ -341,9 +341,10 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
         pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config,
                                                    eval_threshold)
-        if np.linalg.norm(pose.t_world_obj - box.t_world_obj) > config.max_icp_shift * box.scale.max():
+        shift = float(np.linalg.norm(pose.t_world_obj - box.t_world_obj))
+        if shift > config.max_icp_shift * box.scale.max():
             log.debug("ICP slid %.2f m from the box at yaw %.2f; keeping the box pose",
-                      np.linalg.norm(pose.t_world_obj - box.t_world_obj), yaw)
+                      shift, yaw)
             pose = box
             fitness, rmse = evaluate_alignment(points, box, points_obj, normals_obj, threshold)
         template_world, _ = _posed_template(pose, points_obj, normals_obj)
