@@ -258,3 +258,14 @@ def test_shipped_weights_if_present():
     z = prior.sample(category_prompt(cat), n=8, steps=20, generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(z).all() and 0.3 < float(z.std()) < 3.0
     assert math.isfinite(float(prior.decoder(prior.denormalise(z[0]), torch.zeros(4, 3))[0].sum()))
+
+
+def test_energy_is_lower_near_the_data_and_deterministic(toy):
+    cond = toy.encode_prompt("")
+    offsets = torch.linspace(0.0, 3.0, 4)[:, None] * torch.ones(8)
+    zs = toy.mu + offsets
+    e = toy.energy(zs, cond, t_range=(100, 900), n_steps=8, n_noise=4, seed=3)
+    assert e.shape == (4,)
+    assert bool((e[1:] > e[:-1]).all()), e  # grows with the distance from the mode
+    torch.testing.assert_close(toy.energy(zs[2], cond, (100, 900), 8, 4, seed=3), e[2])
+    assert float(toy.energy(zs[2], cond, (100, 900), 8, 4, seed=4)) != float(e[2])

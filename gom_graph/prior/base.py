@@ -106,6 +106,29 @@ class ShapePrior(ABC):
         return (self.predict_noise(z_t, cond, t) - eps).mean(0)
 
     @torch.no_grad()
+    def energy(self, z: torch.Tensor, cond: Condition, t_range: tuple[int, int] | None = None,
+               n_steps: int = 8, n_noise: int = 2, seed: int = 0) -> torch.Tensor:
+        """The prior's energy of latents ``z`` ((D,) or (B, D)) under ``cond``: the denoising
+        loss ``mean ||eps_hat(z_t, c, t) - eps||^2 / D`` averaged over ``n_steps`` steps spread
+        evenly over ``t_range`` and ``n_noise`` noise draws, an ELBO proxy (lower = more
+        probable). The steps and noise come from ``seed`` alone (common random numbers), so
+        energies of different latents or conditions are compared on the same draws.
+        Returns a scalar for (D,) input, else (B,)."""
+        lo, hi = t_range if t_range is not None else (0, self.schedule.num_train_steps)
+        single = z.dim() == 1
+        zb = z.detach().reshape(-1, z.shape[-1]).to(torch.float32)
+        B, D = zb.shape
+        steps = torch.linspace(lo, hi - 1, max(int(n_steps), 1)).round().long()
+        n = len(steps) * max(int(n_noise), 1)
+        t = steps.repeat_interleave(max(int(n_noise), 1))
+        eps = torch.randn((n, D), generator=torch.Generator().manual_seed(int(seed)))
+        out = torch.empty(B)
+        for b in range(B):
+            z_t = self.add_noise(zb[b].expand(n, -1), eps, t)
+            out[b] = ((self.predict_noise(z_t, cond, t) - eps) ** 2).mean()
+        return out[0] if single else out
+
+    @torch.no_grad()
     def direct_diffuse_target(self, z: torch.Tensor, cond: Condition, t: int,
                               generator: torch.Generator | None = None) -> torch.Tensor:
         """DirectDiffuse (the ablation): noise ``z`` to step ``t`` and denoise in one step,
