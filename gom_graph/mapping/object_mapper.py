@@ -23,6 +23,7 @@ from gom_graph.mapping.initialisation import (LATENT_INITS, PoseInitConfig, init
                                               latent_surface_points, typical_aspect,
                                               typical_half_extents)
 from gom_graph.mapping.modes import Mode, get_mode
+from gom_graph.mapping.prior_weighting import annealed_t_range, coverage_weights
 from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
                                             ObservationConfig, prepare_observations, sample_rays)
 from gom_graph.mapping.result import MappedObject
@@ -60,6 +61,13 @@ class MapperConfig:
     """Diffusion steps t of the prior gradient are drawn from U[lo, hi)."""
     prior_k: int = 1
     """Noise draws averaged per prior step."""
+    prior_t_anneal: float = 0.0
+    """In [0, 1): 0 draws t from the whole ``prior_t_range`` at every step; otherwise from a
+    window ``(1 - prior_t_anneal)`` of the range wide that slides from its top to its bottom
+    over a refinement (``prior_weighting.annealed_t_range``)."""
+    prior_observed_weight: float = 1.0
+    """Prior step weight on latent cells that the observed surface points cover well (cells
+    nothing observed keep weight 1; ``prior_weighting.coverage_weights``). 1 = uniform."""
     rays_per_iteration: int = 256
     """Rays per observation step, in total over all views (so the cost does not grow with
     the number of views)."""
@@ -109,6 +117,11 @@ class MapperConfig:
         lo, hi = self.prior_t_range
         if not 0 <= lo < hi:
             raise InputError(f"prior_t_range must satisfy 0 <= lo < hi, got {self.prior_t_range}")
+        if not 0.0 <= self.prior_t_anneal < 1.0:
+            raise InputError(f"prior_t_anneal must be in [0, 1), got {self.prior_t_anneal}")
+        if not 0.0 <= self.prior_observed_weight <= 1.0:
+            raise InputError("prior_observed_weight must be in [0, 1], "
+                             f"got {self.prior_observed_weight}")
         if self.rays_per_iteration < 1 or self.iterations < 0:
             raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
 
@@ -217,13 +230,15 @@ class ObjectMapper:
         optimiser = self._optimiser(state, mode_spec, optimise_pose)
         points = torch.as_tensor(batch.points_world, dtype=torch.float32)
         history: list[float] = []
-        for i, step in enumerate(mode_spec.schedule.plan(iterations, self.config.prior_every)):
+        plan = mode_spec.schedule.plan(iterations, self.config.prior_every)
+        for i, step in enumerate(plan):
             iteration = start_iteration + i
             if step.observe and optimiser is not None:
                 history.append(self._observation_step(state, batch, points, optimiser,
                                                       generator, object_id, iteration))
             if step.prior and mode_spec.prior_step is not None:
-                self._prior_step(state, mode_spec, cond, generator, object_id, iteration)
+                self._prior_step(state, mode_spec, cond, generator, object_id, iteration,
+                                 points, (i + 0.5) / len(plan))
         return state.detached(), history
 
     def map_object(self, observations: Observations, prompt: str, mode: str = "joint",
@@ -326,10 +341,18 @@ class ObjectMapper:
         return float(total.detach())
 
     def _prior_step(self, state: ObjectState, mode: Mode, cond: Condition,
-                    generator: torch.Generator, object_id: int, iteration: int) -> None:
+                    generator: torch.Generator, object_id: int, iteration: int,
+                    points_world: torch.Tensor, progress: float) -> None:
         cfg = self.config
+        t_range = annealed_t_range(cfg.prior_t_range, cfg.prior_t_anneal, progress)
         delta = mode.prior_step.delta(self.prior, state.z.detach(), cond, cfg.prior_k,
-                                      cfg.prior_t_range, generator)
+                                      t_range, generator)
+        if cfg.prior_observed_weight < 1.0:
+            with torch.no_grad():
+                points_obj = ((points_world - state.t) @ so3_exp_t(state.rotvec)
+                              ) / torch.exp(state.log_scale)
+            delta = delta * coverage_weights(points_obj, self.prior.latent_spec,
+                                             cfg.prior_observed_weight)
         with torch.no_grad():
             state.z -= cfg.prior_lr * delta.to(state.z.dtype)
         self.sink.log_scalar(f"objects/{object_id}/prior/delta_norm", float(delta.norm()),
