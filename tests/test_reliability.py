@@ -1,0 +1,107 @@
+"""Reliability: output permissions, cleanup after killed runs, interrupted runs that give the
+same map when repeated, and the user-facing details (version, help, progress)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from fakes_io import fake_components
+from gom_graph import cli, pipeline
+from gom_graph.io.atomic import (STAGING_PREFIX, atomic_output_dir, atomic_write_text,
+                                 remove_stale_staging)
+
+runner = CliRunner()
+DEAD_PID = 4194305
+"""Above Linux's largest process id (2**22): never a running process."""
+
+
+def invoke(*args):
+    return runner.invoke(cli.app, [str(a) for a in args])
+
+
+def _mode(path: Path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+@pytest.fixture
+def umask_022():
+    old = os.umask(0o022)
+    yield
+    os.umask(old)
+
+
+# ----------------------------------------------------------------------------- permissions
+def test_atomic_files_and_folders_honour_the_umask(tmp_path, umask_022):
+    with atomic_output_dir(tmp_path / "out") as staging:
+        atomic_write_text(staging / "a.txt", "x")
+    assert _mode(tmp_path / "out") == 0o755
+    assert _mode(tmp_path / "out" / "a.txt") == 0o644
+
+
+def test_a_stricter_umask_is_honoured(tmp_path):
+    old = os.umask(0o077)
+    try:
+        with atomic_output_dir(tmp_path / "out") as staging:
+            atomic_write_text(staging / "a.txt", "x")
+    finally:
+        os.umask(old)
+    assert _mode(tmp_path / "out") == 0o700 and _mode(tmp_path / "out" / "a.txt") == 0o600
+
+
+def test_map_outputs_are_readable_by_others(tmp_path, monkeypatch, umask_022):
+    monkeypatch.setattr(pipeline, "default_components", lambda: fake_components())
+    assert invoke("map", tmp_path, "-o", tmp_path / "out").exit_code == 0
+    out = tmp_path / "out"
+    assert _mode(out) == 0o755
+    for path in out.rglob("*"):
+        assert _mode(path) == (0o755 if path.is_dir() else 0o644), path
+
+
+def test_generate_output_folder_is_readable_by_others(tmp_path, umask_022):
+    result = invoke("generate", "-o", tmp_path / "data", "--frames", "2", "--width", "16",
+                    "--height", "12")
+    assert result.exit_code == 0, result.output
+    assert _mode(tmp_path / "data") == 0o755
+    assert _mode(tmp_path / "data" / "dataset.json") == 0o644
+
+
+# ----------------------------------------------------------------------------- killed runs
+def _fake_stale(parent: Path, pid: int = DEAD_PID) -> Path:
+    stale = parent / f"{STAGING_PREFIX}{pid}-out-abcd1234"
+    (stale / "objects").mkdir(parents=True)
+    (stale / "recording.rrd").write_bytes(b"RRF2partial")
+    return stale
+
+
+def test_stale_staging_folder_is_removed_and_logged(tmp_path, caplog):
+    stale = _fake_stale(tmp_path)
+    with caplog.at_level(logging.WARNING, logger="gom_graph"):
+        with atomic_output_dir(tmp_path / "other") as staging:
+            atomic_write_text(staging / "a.txt", "x")
+    assert not stale.exists()
+    assert f"removed {stale}" in caplog.text and "interrupted run" in caplog.text
+    assert sorted(os.listdir(tmp_path)) == ["other"]
+
+
+def test_staging_folder_of_a_running_process_is_kept(tmp_path):
+    live = _fake_stale(tmp_path, pid=os.getpid())
+    assert remove_stale_staging(tmp_path) == []
+    assert live.exists()
+
+
+def test_map_after_a_killed_run_leaves_no_staging_folder(tmp_path, monkeypatch):
+    monkeypatch.setattr(pipeline, "default_components", lambda: fake_components())
+    _fake_stale(tmp_path)
+    assert invoke("map", tmp_path, "-o", tmp_path / "out").exit_code == 0
+    assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
