@@ -37,6 +37,20 @@ def load_plugins() -> None:
     importlib.import_module("gom_graph.plugins")
 
 
+def check_names(config: GomConfig) -> None:
+    """Every loader, pose source, prior, mode and executor the config names exists (and the Ray
+    address is well formed): an InputError before any frame is read."""
+    from gom_graph.executor import check_executor_config
+    from gom_graph.mapping.modes import get_mode
+
+    load_plugins()
+    DATASETS.get(config.dataset.format)
+    POSE_SOURCES.get(config.odometry.source)
+    PRIORS.get(config.prior.name)
+    get_mode(config.mode)
+    check_executor_config(config.executor)
+
+
 # ----------------------------------------------------------------------------- progress
 def track(items: Iterable[T], description: str, total: int | None = None,
           enabled: bool = True) -> Iterator[T]:
@@ -83,6 +97,9 @@ def open_sequence(path: Path, config: GomConfig) -> Any:
     path = Path(path)
     if not path.exists():
         raise InputError(f"sequence {path} does not exist")
+    if not path.is_dir():
+        raise InputError(f"sequence {path} is a file, not a folder; expected a sequence folder "
+                         f"of the '{config.dataset.format}' format (see docs/formats.md)")
     factory = DATASETS.get(config.dataset.format)
     try:
         return factory(path, **config.dataset.options)
@@ -279,7 +296,7 @@ class PromptModeRefiner:
         return self.prompts.get(label, label)
 
     def initialise(self, observations: list, label: str) -> Any:
-        return self.mapper.initialise(observations, self.prompt_of(label))
+        return self.mapper.initialise(observations, self.prompt_of(label), mode=self.mode)
 
     def refine(self, state: Any, observations: list, label: str, iterations: int,
                optimise_pose: bool = False) -> tuple[Any, list[float]]:
@@ -502,7 +519,7 @@ def map_into(staging: Path, sequence_path: Path, config: GomConfig,
              components: Components | None = None, show_progress: bool = True) -> RunSummary:
     """Map ``sequence_path`` and write every output into the (staging) folder ``staging``."""
     components = components or default_components()
-    load_plugins()
+    check_names(config)
     start = time.perf_counter()
     np.random.seed(config.seed)
     sequence = components.load_sequence(sequence_path, config, show_progress)
@@ -574,6 +591,7 @@ def run_batch(sequences: list[Path], output_root: Path, config: GomConfig,
     error; the others' outputs are still written. Returns (sequence, TaskResult) pairs."""
     from gom_graph.executor import executor_from_config
 
+    check_names(config)
     items = [BatchItem(s, Path(output_root) / s.name, config, overwrite) for s in sequences]
     with executor_from_config(config.executor) as executor:
         results = executor.map_sequences(map_batch_item, items)

@@ -19,15 +19,18 @@ from torch.func import functional_call
 from gom_graph.errors import InputError
 from gom_graph.geometry import so3_exp_t, so3_log, world_to_object_rays_t
 from gom_graph.mapping import losses
-from gom_graph.mapping.initialisation import (LATENT_INITS, PoseInitConfig, initialise_pose,
-                                              latent_surface_points, typical_aspect,
-                                              typical_half_extents)
+from gom_graph.mapping.hypotheses import HypothesisConfig, candidate_poses, score_hypotheses
+from gom_graph.mapping.initialisation import (LATENT_INITS, PoseHypothesis, PoseInitConfig,
+                                              initialise_pose, latent_surface_points,
+                                              typical_aspect, typical_half_extents)
 from gom_graph.mapping.modes import Mode, get_mode
-from gom_graph.mapping.prior_weighting import annealed_t_range, coverage_weights
 from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
                                             ObservationConfig, prepare_observations, sample_rays)
+from gom_graph.mapping.prior_weighting import annealed_t_range, coverage_weights
 from gom_graph.mapping.result import MappedObject
 from gom_graph.prior.base import Condition, ShapePrior
+from gom_graph.shape.detail import (DetailConfig, DetailField, detail_regulariser, object_code,
+                                    split_detail, zero_detail)
 from gom_graph.shape.renderer import RenderConfig, RenderOutput, render_rays
 from gom_graph.types import ObjectPose
 from gom_graph.viz.sink import NullSink, Sink
@@ -105,10 +108,15 @@ class MapperConfig:
     """Seed of ray / point / noise sampling: a refinement is deterministic."""
     mesh_resolution: int = 64
     """Marching-cubes resolution of the output mesh."""
+    hypotheses: HypothesisConfig = field(default_factory=HypothesisConfig)
+    """Posterior scoring of several ICP pose hypotheses (``gom_graph.mapping.hypotheses``)."""
     icp: PoseInitConfig = field(default_factory=PoseInitConfig)
     """The ICP initialisation (``n_yaw_hypotheses`` above overrides its own)."""
     observations: ObservationConfig = field(default_factory=ObservationConfig)
     """Ray / point pools (``band_pixels`` above overrides its own)."""
+    detail: DetailConfig = field(default_factory=DetailConfig)
+    """Per-object sdf and colour residual grids over the decoded field (see
+    docs/shape_model.md); the ``scratch`` mode fits them whatever ``detail.enabled`` says."""
 
     def __post_init__(self) -> None:
         if self.init_latent not in LATENT_INITS:
@@ -138,6 +146,12 @@ class ObjectState:
     """(3,) rotation vector of R_world_obj."""
     log_scale: torch.Tensor
     """(3,) log half-extents."""
+    detail_sdf: torch.Tensor | None = None
+    """(R_s^3,) sdf residual grid, flat (None: zero, filled in by ``refine``)."""
+    detail_rgb: torch.Tensor | None = None
+    """(3 R_c^3,) colour residual grid, flat (None: zero)."""
+    base: str = "decoder"
+    """Base field under the residuals: "decoder" or "sphere" (``shape.detail.BASES``)."""
 
     @staticmethod
     def from_pose(pose: ObjectPose, z: torch.Tensor) -> "ObjectState":
@@ -151,13 +165,24 @@ class ObjectState:
             return ObjectPose(R, self.t.detach().double().numpy(),
                               np.exp(self.log_scale.detach().double().numpy()))
 
+    def tensors(self) -> list[torch.Tensor]:
+        """Every tensor of the state (the detail grids when present)."""
+        return [v for v in (self.z, self.t, self.rotvec, self.log_scale, self.detail_sdf,
+                            self.detail_rgb) if v is not None]
+
     def detached(self) -> "ObjectState":
-        return ObjectState(*(v.detach().clone() for v in
-                             (self.z, self.t, self.rotvec, self.log_scale)))
+        copy = lambda v: None if v is None else v.detach().clone()  # noqa: E731
+        return ObjectState(copy(self.z), copy(self.t), copy(self.rotvec), copy(self.log_scale),
+                           copy(self.detail_sdf), copy(self.detail_rgb), self.base)
+
+    def detail(self) -> torch.Tensor | None:
+        """The flat detail vector [sdf residual | colour residual], None without grids."""
+        if self.detail_sdf is None or self.detail_rgb is None:
+            return None
+        return torch.cat([self.detail_sdf, self.detail_rgb])
 
     def is_finite(self) -> bool:
-        return all(bool(torch.isfinite(v).all()) for v in
-                   (self.z, self.t, self.rotvec, self.log_scale))
+        return all(bool(torch.isfinite(v).all()) for v in self.tensors())
 
 
 class ObjectMapper:
@@ -176,6 +201,11 @@ class ObjectMapper:
         decoder = prior.decoder
         self._decoder_weights = {**{k: v.detach() for k, v in decoder.named_parameters()},
                                  **dict(decoder.named_buffers())}
+        weights = self._decoder_weights
+        self.code_field = DetailField(
+            lambda latent, points: functional_call(decoder, weights, (latent, points)),
+            prior.latent_spec.shape, config.detail.spec)
+        """The combined field ``(object code, points) -> (sdf, rgb)`` (``shape.detail``)."""
 
     # ------------------------------------------------------------------ public API
     def prepare(self, observations: Observations) -> ObservationBatch:
@@ -186,20 +216,33 @@ class ObjectMapper:
         return prepare_observations(observations, self._obs_config)
 
     def initialise(self, observations: Observations, prompt: str,
-                   latent_init: str | None = None, template: str = "mean") -> ObjectState:
+                   latent_init: str | None = None, template: str = "mean",
+                   mode: str = "joint") -> ObjectState:
         """ICP pose against a template shape, and the starting latent.
 
         ``latent_init`` defaults to ``config.init_latent``; ``template`` is "mean" (align the
-        prompt's mean shape, the default) or "initial" (align the starting latent's shape)."""
+        prompt's mean shape, the default) or "initial" (align the starting latent's shape).
+        With ``config.hypotheses`` asking for more than one candidate, the best ICP hypotheses
+        are refined briefly in ``mode`` and scored by the posterior
+        (``gom_graph.mapping.hypotheses``); the winner's refined state is returned."""
         batch = self.prepare(observations)
         z0 = self._initial_latent(prompt, latent_init or self.config.init_latent)
         template_z = z0 if template == "initial" else self.prior.mean_latent(prompt)
-        pose = self.initial_pose(batch, prompt, template_z)
-        return ObjectState.from_pose(pose, z0)
+        hyp = self.config.hypotheses
+        poses = [h.pose for h in self.pose_hypotheses(batch, prompt, template_z)]
+        candidates = candidate_poses(poses, batch.camera_centres, hyp)
+        if len(candidates) == 1:
+            return ObjectState.from_pose(candidates[0], z0)
+        return score_hypotheses(self, batch, prompt, mode, candidates, z0, hyp)[0].state
 
     def initial_pose(self, observations: Observations, prompt: str,
                      template_z: torch.Tensor) -> ObjectPose:
         """The best ICP pose of the shape of ``template_z`` (normalised latent)."""
+        return self.pose_hypotheses(observations, prompt, template_z)[0].pose
+
+    def pose_hypotheses(self, observations: Observations, prompt: str,
+                        template_z: torch.Tensor) -> list[PoseHypothesis]:
+        """ICP's yaw hypotheses for the shape of ``template_z``, best ICP score first."""
         batch = self.prepare(observations)
         latent = self.prior.denormalise(template_z.to(torch.float32))
         points_obj, normals_obj = latent_surface_points(
@@ -207,12 +250,12 @@ class ObjectMapper:
             self._icp_config.template_resolution, seed=self.config.seed)
         typical = typical_half_extents(self.prior, prompt, self._icp_config)
         aspect = typical_aspect(self.prior, prompt, self._icp_config)
-        pose, hypotheses = initialise_pose(batch, points_obj, normals_obj, aspect,
-                                           self._icp_config, typical)
+        _, hypotheses = initialise_pose(batch, points_obj, normals_obj, aspect,
+                                        self._icp_config, typical)
         best = hypotheses[0]
         log.debug("ICP init: yaw %.2f fitness %.2f rmse %.3f violation %.2f (of %d)",
                   best.yaw, best.fitness, best.rmse, best.violation, len(hypotheses))
-        return pose
+        return hypotheses
 
     def refine(self, state: ObjectState, observations: Observations, prompt: str,
                iterations: int | None = None, optimise_pose: bool = True, mode: str = "joint",
@@ -226,7 +269,7 @@ class ObjectMapper:
         iterations = self.config.iterations if iterations is None else int(iterations)
         cond = self.prior.encode_prompt(prompt)
         generator = torch.Generator().manual_seed(self.config.seed + start_iteration)
-        state = state.detached()
+        state = self.with_detail(state.detached(), mode_spec.base)
         optimiser = self._optimiser(state, mode_spec, optimise_pose)
         points = torch.as_tensor(batch.points_world, dtype=torch.float32)
         history: list[float] = []
@@ -251,29 +294,63 @@ class ObjectMapper:
         batch = self.prepare(observations)
         latent_init = mode_spec.latent_init or self.config.init_latent
         if init_pose is None:
-            state = self.initialise(batch, prompt, latent_init, mode_spec.icp_template)
+            state = self.initialise(batch, prompt, latent_init, mode_spec.icp_template, mode)
         else:
             state = ObjectState.from_pose(init_pose, self._initial_latent(prompt, latent_init))
-        state, history = self.refine(state, batch, prompt, self.config.iterations, optimise_pose,
+        iterations = round(mode_spec.iteration_scale * self.config.iterations)
+        state, history = self.refine(state, batch, prompt, iterations, optimise_pose,
                                      mode, object_id=object_id)
         if not state.is_finite():
             raise InputError(f"object {object_id}: refinement diverged (non-finite state)")
         cond = self.prior.encode_prompt(prompt)
         latent = self.prior.denormalise(state.z).detach()
         pose = state.pose()
+        detail = state.detail()
         mapped = MappedObject(
             object_id=object_id, category=category or cond.category or "object", prompt=prompt,
-            pose=pose, latent=latent, mesh_world=self._world_mesh(latent, pose),
-            loss_history=history, observed_frames=list(batch.frame_indices))
+            pose=pose, latent=latent,
+            mesh_world=self._world_mesh(latent, pose, detail, state.base),
+            loss_history=history, observed_frames=list(batch.frame_indices),
+            detail=detail, base=state.base)
         self.sink.log_object(mapped)
         return mapped
 
     # ------------------------------------------------------------------ steps
     def field(self, z: torch.Tensor):
-        """The neural field of normalised latent ``z``: canonical points -> (sdf, rgb)."""
+        """The decoded neural field of normalised latent ``z`` alone (no detail grids):
+        canonical points -> (sdf, rgb)."""
         latent = self.prior.denormalise(z)
         decoder, weights = self.prior.decoder, self._decoder_weights
         return lambda points: functional_call(decoder, weights, (latent, points))
+
+    def state_field(self, state: ObjectState):
+        """The object's combined field (base + detail grids): canonical points -> (sdf, rgb).
+        A state without grids reads the decoded field alone."""
+        detail = state.detail()
+        if detail is None and state.base == "decoder":
+            return self.field(state.z)
+        detail = zero_detail(self.config.detail.spec) if detail is None else detail
+        code = object_code(self.prior.denormalise(state.z), detail, state.base)
+        return lambda points: self.code_field(code, points)
+
+    def with_detail(self, state: ObjectState, base: str = "decoder") -> ObjectState:
+        """The state with zero detail grids where it has none, on ``base``."""
+        sdf, rgb = state.detail_sdf, state.detail_rgb
+        if sdf is None or rgb is None:
+            sdf, rgb = (g.reshape(-1) for g in split_detail(zero_detail(self.config.detail.spec),
+                                                             self.config.detail.spec))
+        return replace(state, detail_sdf=sdf.clone(), detail_rgb=rgb.clone(), base=base)
+
+    def fits_detail(self, mode: Mode) -> bool:
+        """Observation steps of ``mode`` move the detail grids."""
+        return mode.shape_from_observations and (self.config.detail.enabled or mode.base != "decoder")
+
+    def detail_penalty(self, state: ObjectState) -> torch.Tensor:
+        """Decay + smoothness of the state's detail grids (0 without grids)."""
+        detail = state.detail()
+        if detail is None:
+            return torch.zeros(())
+        return detail_regulariser(detail, self.config.detail.spec, self.config.detail.regulariser)
 
     def observation_losses(self, state: ObjectState, batch: ObservationBatch,
                            points_world: torch.Tensor,
@@ -287,7 +364,7 @@ class ObjectMapper:
         scale = torch.exp(state.log_scale)
         rays_o, rays_d = world_to_object_rays_t(batch.rays_o[idx], batch.rays_d[idx], R,
                                                 state.t, scale)
-        field = self.field(state.z)
+        field = self.state_field(state)
         render: RenderOutput = render_rays(field, rays_o, rays_d, cfg.render)
         pick = torch.randint(len(points_world), (cfg.points_per_iteration,), generator=generator)
         points_obj = ((points_world[pick] - state.t) @ R) / scale
@@ -312,8 +389,11 @@ class ObjectMapper:
                    optimise_pose: bool) -> torch.optim.Optimizer | None:
         cfg = self.config
         groups = []
-        if mode.shape_from_observations:
+        if mode.shape_from_observations and mode.base == "decoder":
             groups.append({"params": [state.z], "lr": cfg.lr})
+        if self.fits_detail(mode):
+            groups += [{"params": [state.detail_sdf], "lr": cfg.detail.sdf_lr},
+                       {"params": [state.detail_rgb], "lr": cfg.detail.colour_lr}]
         if optimise_pose:
             groups += [{"params": [state.t], "lr": cfg.translation_lr},
                        {"params": [state.rotvec], "lr": cfg.rotation_lr},
@@ -329,6 +409,9 @@ class ObjectMapper:
                           generator: torch.Generator, object_id: int, iteration: int) -> float:
         terms = self.observation_losses(state, batch, points_world, generator)
         total = self.total_loss(terms)
+        if state.detail_sdf is not None and state.detail_sdf.requires_grad:
+            terms["detail"] = self.detail_penalty(state)
+            total = total + terms["detail"]
         optimiser.zero_grad(set_to_none=True)
         total.backward()
         if self.config.upright and state.rotvec.grad is not None:
@@ -369,11 +452,17 @@ class ObjectMapper:
                              f"expected ({self.prior.latent_spec.size},)")
         return z
 
-    def _world_mesh(self, latent: torch.Tensor, pose: ObjectPose):
+    def _world_mesh(self, latent: torch.Tensor, pose: ObjectPose,
+                    detail: torch.Tensor | None = None, base: str = "decoder"):
         try:
             from gom_graph.shape.mesh import extract_mesh, mesh_to_world
         except ImportError:
             log.warning("gom_graph.shape.mesh is unavailable; the object gets no mesh")
             return None
-        mesh = extract_mesh(self.prior.decoder, latent, self.config.mesh_resolution)
+        if detail is None and base == "decoder":
+            mesh = extract_mesh(self.prior.decoder, latent, self.config.mesh_resolution)
+        else:
+            detail = zero_detail(self.config.detail.spec) if detail is None else detail
+            mesh = extract_mesh(self.code_field, object_code(latent, detail, base),
+                                self.config.mesh_resolution)
         return None if mesh is None else mesh_to_world(mesh, pose)
