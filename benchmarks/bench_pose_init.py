@@ -18,7 +18,6 @@ the floor (``PoseInitConfig.floor_z = 0``).
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 import trimesh
@@ -29,7 +28,7 @@ from gom_graph.data.scene import make_scene
 from gom_graph.data.trajectory import make_trajectory
 from gom_graph.mapping.initialisation import PoseInitConfig, initialise_pose
 from gom_graph.mapping.observations import ObjectObservation, prepare_observations
-from gom_graph.metrics import box_iou_oriented
+from gom_graph.metrics import box_iou_oriented, yaw_error_deg
 
 VARIANTS = {
     "single": PoseInitConfig(n_yaw_hypotheses=1, free_space_weight=0.0),
@@ -52,11 +51,6 @@ def template(category: str, seed: int, n: int = 2000) -> tuple[np.ndarray, np.nd
     mesh: trimesh.Trimesh = make_shape(category, seed).mesh()
     points, faces = trimesh.sample.sample_surface(mesh, n, seed=0)
     return np.asarray(points), np.asarray(mesh.face_normals[faces])
-
-
-def yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
-    R = R_est.T @ R_true
-    return abs(math.degrees(math.atan2(R[1, 0], R[0, 0])))
 
 
 def main() -> None:

@@ -119,6 +119,13 @@ def box_iou_aabb(a: ObjectPose, b: ObjectPose) -> float:
     return _aabb_iou(*world_aabb(a), *world_aabb(b))
 
 
+def yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
+    """Absolute difference (degrees, 0..180) of the headings about the world z axis of two
+    rotations: the yaw error of an upright object, no symmetry taken into account."""
+    R = np.asarray(R_est).T @ np.asarray(R_true)
+    return abs(float(np.degrees(np.arctan2(R[1, 0], R[0, 0]))))
+
+
 def _is_yaw_only(box: ObjectPose, tol: float = 1e-6) -> bool:
     return abs(abs(box.R_world_obj[2, 2]) - 1.0) < tol
 

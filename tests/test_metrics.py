@@ -133,3 +133,13 @@ def test_rpe_detects_constant_drift():
     assert r.rot_mean_deg < 1e-6
     with pytest.raises(InputError):
         metrics.rpe(est, ref[:-1])
+
+
+def test_yaw_error_is_the_heading_difference():
+    from gom_graph.geometry import rot_z
+    from gom_graph.metrics import yaw_error_deg
+
+    assert yaw_error_deg(rot_z(0.1), rot_z(0.1)) == pytest.approx(0.0, abs=1e-9)
+    assert yaw_error_deg(rot_z(np.radians(10)), rot_z(np.radians(-20))) == pytest.approx(30.0)
+    assert yaw_error_deg(rot_z(np.radians(170)), rot_z(np.radians(-170))) == pytest.approx(20.0)
+    assert yaw_error_deg(rot_z(0.0), rot_z(np.pi)) == pytest.approx(180.0)
