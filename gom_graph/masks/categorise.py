@@ -1,0 +1,89 @@
+"""Choosing an object's category with the shape prior itself (``--prompt auto``).
+
+For each candidate category the object is fitted briefly (ICP initialisation with the
+category's mean shape, then ``iterations`` observation + prior steps of the joint mode) and
+scored by the posterior: the final observation loss plus ``energy_weight`` times the prior's
+energy of the fitted latent under the category (``ShapePrior.energy``, lower = more probable).
+Every candidate is scored on the same ray batches and the same diffusion noise, so the scores
+differ only by the fit. The lowest score wins.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from gom_graph.errors import GomGraphError, InputError
+from gom_graph.masks.base import CategoriseConfig
+from gom_graph.mapping.observations import ObjectObservation
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CandidateScore:
+    """One candidate category's fit."""
+
+    category: str
+    observation_loss: float
+    energy: float
+    score: float
+    """observation_loss + energy_weight * energy (inf when the fit failed)."""
+
+
+def candidates_of(prior, config: CategoriseConfig) -> list[str]:
+    """The configured candidates, else every category the prior knows."""
+    candidates = list(config.candidates) or list(getattr(prior, "categories", []))
+    if not candidates:
+        raise InputError("prompt auto needs candidate categories: the prior lists none, set "
+                         "masks.categorise.candidates")
+    return candidates
+
+
+def final_observation_loss(mapper, state, batch, config: CategoriseConfig) -> float:
+    """Mean total observation loss over ``loss_batches`` ray batches drawn from ``seed``."""
+    points = torch.as_tensor(batch.points_world, dtype=torch.float32)
+    generator = torch.Generator().manual_seed(config.seed)
+    with torch.no_grad():
+        values = [float(mapper.total_loss(mapper.observation_losses(state, batch, points, generator)))
+                  for _ in range(max(config.loss_batches, 1))]
+    return float(np.mean(values))
+
+
+def score_candidate(mapper, batch, category: str, config: CategoriseConfig) -> CandidateScore:
+    """The short fit of one candidate and its posterior score."""
+    try:
+        state = mapper.initialise(batch, category)
+        state, _ = mapper.refine(state, batch, category, config.iterations, optimise_pose=True,
+                                 mode="joint")
+    except GomGraphError as err:
+        log.debug("category %s: fit failed (%s)", category, err)
+        return CandidateScore(category, float("inf"), float("inf"), float("inf"))
+    loss = final_observation_loss(mapper, state, batch, config)
+    energy = float(mapper.prior.energy(state.z, mapper.prior.encode_prompt(category),
+                                       t_range=tuple(config.energy_t_range),
+                                       n_steps=config.energy_steps, n_noise=config.energy_noise,
+                                       seed=config.seed))
+    score = loss + config.energy_weight * energy
+    return CandidateScore(category, loss, energy, score if np.isfinite(score) else float("inf"))
+
+
+def choose_category(mapper, observations: list[ObjectObservation], config: CategoriseConfig
+                    ) -> tuple[str, list[CandidateScore]]:
+    """The best candidate category of one object's observations, and every candidate's score."""
+    batch = mapper.prepare(observations)
+    scores = [score_candidate(mapper, batch, c, config) for c in candidates_of(mapper.prior, config)]
+    best = min(scores, key=lambda s: s.score)
+    log.info("prompt auto: %s (%s)", best.category,
+             ", ".join(f"{s.category} {s.score:.3f}" for s in sorted(scores, key=lambda s: s.score)))
+    return best.category, scores
+
+
+def spread(items: list, n: int) -> list:
+    """``n`` of ``items`` evenly spaced (all of them when there are fewer)."""
+    if len(items) <= n:
+        return list(items)
+    return [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]

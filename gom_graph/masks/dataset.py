@@ -1,0 +1,16 @@
+"""The ``dataset`` mask source: the instance masks the sequence's format provides."""
+
+from __future__ import annotations
+
+from gom_graph.errors import InputError
+from gom_graph.masks.base import MASK_SOURCES, MaskConfig, has_masks
+from gom_graph.types import RGBDFrame
+
+
+@MASK_SOURCES.register("dataset")
+def dataset_masks(frames: list[RGBDFrame], config: MaskConfig) -> list[RGBDFrame]:
+    """The frames as loaded; an error when the format gave no mask at all."""
+    if not has_masks(frames):
+        raise InputError("masks.source = dataset, but no frame of the sequence has instance masks "
+                         "(TUM has none): use --masks geometric, --masks auto or --masks DIR")
+    return frames

@@ -1,0 +1,284 @@
+"""The ``geometric`` mask source: class-agnostic instances from depth and camera poses alone.
+
+1. The keyframes' depth points are accumulated in one world-frame voxel map.
+2. Support planes are removed (RANSAC, open3d): room structure (planes larger than any object
+   along both in-plane axes: floor, walls, ceiling), everything at or below the floor, and
+   horizontal planes that hold something inside their footprint (table tops with objects).
+3. The remaining voxels are clustered by 26-connectivity; clusters too small, too flat or too
+   large to be objects are dropped. A cluster is one instance in every keyframe.
+4. Each keyframe's mask: a pixel takes the instance of the voxel its own depth point falls in,
+   so a cluster only claims the pixels where it is the visible surface (depth-tested).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from gom_graph.errors import InputError
+from gom_graph.geometry import backproject, transform_points
+from gom_graph.masks.base import MASK_SOURCES, UNLABELLED, GeometricMaskConfig, MaskConfig, with_masks
+from gom_graph.types import RGBDFrame
+
+log = logging.getLogger(__name__)
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+
+
+@dataclass
+class VoxelMap:
+    """Occupied world voxels of the keyframes, sorted by code."""
+
+    codes: np.ndarray
+    """(V,) sorted unique int64 voxel codes."""
+    centres: np.ndarray
+    """(V, 3) voxel centres, metres."""
+    size: float
+
+
+def encode(points: np.ndarray, size: float) -> np.ndarray:
+    """int64 code of the voxel of each point (21 bits per axis)."""
+    ijk = np.clip(np.floor(points / size).astype(np.int64) + _OFFSET, 0, (1 << _BITS) - 1)
+    return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
+
+
+def decode_centres(codes: np.ndarray, size: float) -> np.ndarray:
+    mask = (1 << _BITS) - 1
+    ijk = np.stack([(codes >> (2 * _BITS)) & mask, (codes >> _BITS) & mask, codes & mask], 1)
+    return (ijk - _OFFSET + 0.5) * size
+
+
+def frame_points(frame: RGBDFrame, max_depth: float, step: int = 1
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """World points of every ``step``-th valid pixel within ``max_depth``, and their flat pixel
+    indices."""
+    if frame.T_world_cam is None:
+        raise InputError(f"frame {frame.index}: geometric masks need a camera pose")
+    valid = frame.valid_depth & (np.nan_to_num(frame.depth) < max_depth)
+    if step > 1:
+        grid = np.zeros_like(valid)
+        grid[::step, ::step] = True
+        valid &= grid
+    return transform_points(frame.T_world_cam, backproject(frame.depth, frame.intrinsics, valid)), \
+        np.flatnonzero(valid.ravel())
+
+
+def pixel_step(frame: RGBDFrame, config: GeometricMaskConfig) -> int:
+    """The smallest pixel step giving at most ``max_points_per_frame`` pixels."""
+    pixels = frame.intrinsics.width * frame.intrinsics.height
+    return max(1, int(np.ceil(np.sqrt(pixels / max(config.max_points_per_frame, 1)))))
+
+
+def build_voxel_map(frames: list[RGBDFrame], config: GeometricMaskConfig) -> VoxelMap:
+    """The voxels holding at least ``min_voxel_points`` points of all keyframes."""
+    codes = np.concatenate([encode(frame_points(f, config.max_depth, pixel_step(f, config))[0],
+                                   config.voxel_size) for f in frames])
+    unique, counts = np.unique(codes, return_counts=True)
+    unique = unique[counts >= config.min_voxel_points]
+    return VoxelMap(unique, decode_centres(unique, config.voxel_size), config.voxel_size)
+
+
+# ----------------------------------------------------------------------------- support planes
+@dataclass
+class Plane:
+    """A RANSAC plane of the voxel map."""
+
+    coefficients: np.ndarray
+    """(a, b, c, d) with a unit normal, a*x + b*y + c*z + d = 0, normal's z >= 0."""
+    inliers: np.ndarray
+    """Indices of its inlier voxels."""
+
+
+def fit_planes(centres: np.ndarray, config: GeometricMaskConfig) -> list[Plane]:
+    """Up to ``max_planes`` planes, largest first; each plane's inliers leave the pool."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(0)
+    remaining, planes = np.arange(len(centres)), []
+    for _ in range(config.max_planes):
+        if len(remaining) < config.min_plane_voxels:
+            break
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres[remaining]))
+        coefficients, inliers = cloud.segment_plane(config.plane_distance, 3,
+                                                    config.plane_iterations)
+        inliers = np.asarray(inliers, dtype=np.int64)
+        if len(inliers) < config.min_plane_voxels:
+            break
+        coefficients = np.asarray(coefficients, dtype=np.float64)
+        coefficients /= np.linalg.norm(coefficients[:3])
+        planes.append(Plane(coefficients if coefficients[2] >= 0 else -coefficients,
+                            remaining[inliers]))
+        remaining = np.delete(remaining, inliers)
+    return planes
+
+
+def principal_extents(points: np.ndarray) -> np.ndarray:
+    """Extents (2nd to 98th percentile) along the principal axes, largest first."""
+    centred = points - points.mean(0)
+    _, _, axes = np.linalg.svd(centred, full_matrices=False)
+    projected = centred @ axes.T
+    return np.percentile(projected, 98, axis=0) - np.percentile(projected, 2, axis=0)
+
+
+def is_horizontal(plane: Plane, config: GeometricMaskConfig) -> bool:
+    return abs(plane.coefficients[2]) >= np.cos(np.deg2rad(config.horizontal_deg))
+
+
+def is_room_structure(plane: Plane, centres: np.ndarray, config: GeometricMaskConfig) -> bool:
+    """Larger than any object along both in-plane axes (floor, wall, ceiling)."""
+    extents = principal_extents(centres[plane.inliers])
+    return extents[1] >= config.support_min_side and extents[0] >= config.support_min_length
+
+
+def holds_objects(plane: Plane, centres: np.ndarray, free: np.ndarray,
+                  config: GeometricMaskConfig) -> bool:
+    """Whether something stands on the horizontal ``plane``: a connected part of the voxels
+    ``free`` (the plane's own left out) that lies wholly above the plane, inside its footprint
+    (holes filled, where the held objects hide the top) and away from its rim. Parts that also
+    reach below the plane, or rise from its rim, belong to the plane's own object: a chair's
+    back, a sofa's backrest, a headboard with its pillows."""
+    size = config.voxel_size
+    top = centres[plane.inliers]
+    height = float(np.median(top[:, 2]))
+    lo = top[:, :2].min(0)
+    cells = np.floor((top[:, :2] - lo) / size).astype(int)
+    footprint = np.zeros(cells.max(0) + 1, bool)
+    footprint[cells[:, 0], cells[:, 1]] = True
+    footprint = ndimage.binary_fill_holes(ndimage.binary_closing(footprint, iterations=2))
+    interior = ndimage.binary_erosion(footprint, iterations=3)
+    others = centres[free]
+    near = np.all((others[:, :2] >= lo - 0.3) & (others[:, :2] <= top[:, :2].max(0) + 0.3), axis=1)
+    others = others[near]
+    labels = connected_clusters(others, size)
+    for label in np.unique(labels):
+        part = others[labels == label]
+        if (len(part) < config.holding_min_voxels or part[:, 2].min() < height - config.plane_distance
+                or part[:, 2].min() > height + config.holding_height):
+            continue
+        cells = np.floor((part[:, :2] - lo) / size).astype(int)
+        inside = np.all((cells >= 0) & (cells < footprint.shape), axis=1)
+        if inside.mean() > 0.8 and interior[cells[inside, 0], cells[inside, 1]].mean() > 0.8:
+            return True
+    return False
+
+
+def plane_pieces(planes: list[Plane], centres: np.ndarray, size: float) -> list[Plane]:
+    """Each plane split into its connected pieces (coplanar tops of separate objects are
+    separate pieces), pieces with fewer than 10 voxels left out."""
+    pieces = []
+    for plane in planes:
+        labels = connected_clusters(centres[plane.inliers], 2.0 * size)
+        for label in np.unique(labels):
+            members = plane.inliers[labels == label]
+            if len(members) >= 10:
+                pieces.append(Plane(plane.coefficients, members))
+    return pieces
+
+
+def support_mask(centres: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
+    """(V,) True for the voxels of support planes, and of everything at or below the floor."""
+    planes = plane_pieces(fit_planes(centres, config), centres, config.voxel_size)
+    support = np.zeros(len(centres), bool)
+    floors = []
+    for plane in planes:
+        if is_room_structure(plane, centres, config):
+            support[plane.inliers] = True
+            if is_horizontal(plane, config):
+                floors.append(plane)
+    if floors:
+        floor = min(floors, key=lambda p: float(np.median(centres[p.inliers, 2])))
+        support |= centres @ floor.coefficients[:3] + floor.coefficients[3] < config.floor_margin
+    for plane in planes:
+        if (len(plane.inliers) >= config.holding_min_voxels and is_horizontal(plane, config)
+                and not support[plane.inliers].all()):
+            others = np.setdiff1d(np.flatnonzero(~support), plane.inliers)
+            if holds_objects(plane, centres, others, config):
+                support[plane.inliers] = True
+    return support
+
+
+# ----------------------------------------------------------------------------- clusters
+@dataclass
+class VoxelInstances:
+    """The instance id of each kept voxel."""
+
+    codes: np.ndarray
+    """(K,) sorted voxel codes."""
+    ids: np.ndarray
+    """(K,) instance ids (1, 2, ... by decreasing cluster size)."""
+
+
+def connected_clusters(centres: np.ndarray, size: float) -> np.ndarray:
+    """Component label of each voxel under 26-connectivity."""
+    if len(centres) == 0:
+        return np.zeros(0, np.int64)
+    pairs = cKDTree(centres).query_pairs(1.75 * size, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(centres), len(centres)))
+    return connected_components(graph, directed=False)[1]
+
+
+def rejection(points: np.ndarray, config: GeometricMaskConfig) -> str | None:
+    """Why a cluster is not an object (None when it may be one)."""
+    if len(points) < config.min_cluster_voxels:
+        return "too small"
+    extents = principal_extents(points)
+    if extents[0] < config.min_extent:
+        return "too small"
+    if extents[0] > config.max_extent:
+        return "too large"
+    if extents[2] < config.min_thickness:
+        return "too flat"
+    return None
+
+
+def segment(frames: list[RGBDFrame], config: GeometricMaskConfig) -> VoxelInstances:
+    """World-frame instances of the keyframes: voxel map, support planes out, clusters."""
+    vmap = build_voxel_map(frames, config)
+    free = np.flatnonzero(~support_mask(vmap.centres, config))
+    labels = connected_clusters(vmap.centres[free], config.voxel_size)
+    order = np.argsort(-np.bincount(labels), kind="stable") if len(labels) else []
+    codes, ids = [], []
+    for cluster in order:
+        members = free[labels == cluster]
+        why = rejection(vmap.centres[members], config)
+        if why is not None:
+            log.debug("geometric masks: dropped a cluster of %d voxels (%s)", len(members), why)
+            continue
+        codes.append(vmap.codes[members])
+        ids.append(np.full(len(members), len(codes), np.int32))
+    if not codes:
+        return VoxelInstances(np.zeros(0, np.int64), np.zeros(0, np.int32))
+    codes, ids = np.concatenate(codes), np.concatenate(ids)
+    order = np.argsort(codes)
+    return VoxelInstances(codes[order], ids[order])
+
+
+def project(frame: RGBDFrame, instances: VoxelInstances, config: GeometricMaskConfig) -> np.ndarray:
+    """H x W instance ids: each pixel takes the instance of the voxel of its own depth point."""
+    mask = np.zeros(frame.depth.shape, np.int32)
+    if len(instances.codes) == 0:
+        return mask
+    points, pixels = frame_points(frame, config.max_depth)
+    codes = encode(points, config.voxel_size)
+    pos = np.minimum(np.searchsorted(instances.codes, codes), len(instances.codes) - 1)
+    hit = instances.codes[pos] == codes
+    mask.ravel()[pixels[hit]] = instances.ids[pos[hit]]
+    return mask
+
+
+@MASK_SOURCES.register("geometric")
+def geometric_masks(frames: list[RGBDFrame], config: MaskConfig) -> list[RGBDFrame]:
+    """Frames with class-agnostic instance masks (their own masks are replaced)."""
+    if not frames:
+        return frames
+    instances = segment(frames, config.geometric)
+    labels = {int(i): UNLABELLED for i in np.unique(instances.ids)}
+    log.info("geometric masks: %d instance(s) from %d keyframes", len(labels), len(frames))
+    return [with_masks(f, project(f, instances, config.geometric), labels) for f in frames]
