@@ -44,6 +44,20 @@ def parse_setting(text: str) -> tuple[str, dict]:
     return name, overrides
 
 
+def apply_overrides(config, overrides: dict):
+    """``config`` with ``overrides`` applied; a dotted key (``hypotheses.n_candidates``) sets a
+    field of a nested config dataclass."""
+    flat = {k: v for k, v in overrides.items() if "." not in k}
+    nested: dict[str, dict] = {}
+    for key, value in overrides.items():
+        if "." in key:
+            head, _, rest = key.partition(".")
+            nested.setdefault(head, {})[rest] = value
+    for head, sub in nested.items():
+        flat[head] = apply_overrides(getattr(config, head), sub)
+    return replace(config, **flat)
+
+
 def run_setting(sequences: list[Path], prior: BundledPrior, base: MappingBenchConfig,
                 mapper: MapperConfig, modes: tuple[str, ...], recon: bool) -> list[Trial]:
     config = replace(base, modes=modes, ablation_modes=(), prompt_variants=(), recon=recon,
@@ -56,7 +70,10 @@ def _cd_table(rows: list[dict], views: list[int]) -> str:
     def objects(r: dict) -> tuple:
         return r["sequence"], r["object_id"], r["views"], r["pose_source"]
 
-    baseline = {(objects(r), r["init_latent"]): r["cd"] for r in rows if r["mode"] != "joint"}
+    def is_baseline(setting: str) -> bool:
+        return setting.startswith(("init ", "reference no-prior"))
+
+    baseline = {(objects(r), r["init_latent"]): r["cd"] for r in rows if is_baseline(r["setting"])}
     header = ["setting", "mode", "pose"] + [f"IoU {v}v" for v in views] + \
              [f"CD {v}v (cm)" for v in views] + [f"CD better {v}v" for v in views]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -72,7 +89,7 @@ def _cd_table(rows: list[dict], views: list[int]) -> str:
             paired = [(r["cd"], baseline.get((objects(r), r["init_latent"]))) for r in at]
             paired = [(a, b) for a, b in paired if b is not None]
             wins.append(f"{np.mean([a < b for a, b in paired]):.0%}"
-                        if paired and mode == "joint" else "-")
+                        if paired and not setting.startswith(("init ", "reference")) else "-")
         lines.append("| " + " | ".join([setting, mode, pose] + ious + cds + wins) + " |")
     return "\n".join(lines)
 
@@ -111,13 +128,13 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
     rows: list[dict] = []
     done_baselines: set[str] = set()
     for name, overrides in map(parse_setting, args.setting):
-        mapper = replace(default_mapper, **overrides)
-        modes = ("joint",)
+        mapper = apply_overrides(default_mapper, overrides)
+        modes = tuple(args.modes)
         if mapper.init_latent not in done_baselines:
             modes += tuple(args.baseline)
             done_baselines.add(mapper.init_latent)
         for trial in run_setting(sequences, prior, base, mapper, modes, args.recon):
-            setting = name if trial.mode == "joint" else f"init {mapper.init_latent}"
+            setting = name if trial.mode in args.modes else f"init {mapper.init_latent}"
             rows.append({**asdict(trial), "setting": setting, "init_latent": mapper.init_latent})
     return rows
 
@@ -127,6 +144,8 @@ def main() -> None:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--setting", action="append", default=[], metavar="NAME:K=V,...")
     parser.add_argument("--baseline", nargs="*", default=["no-prior"])
+    parser.add_argument("--modes", nargs="+", default=["joint"],
+                        help="modes every setting runs (the baseline runs once per start)")
     parser.add_argument("--iterations", type=int, default=200)
     parser.add_argument("--max-objects", type=int, default=14)
     parser.add_argument("--skip-objects", type=int, default=0)
