@@ -14,6 +14,7 @@ import logging
 import shlex
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -37,6 +38,10 @@ def main() -> None:
     parser.add_argument("--suite", choices=("all", "main", "ablation"), default="all",
                         help="main: Table 1 modes at every number of views; ablation: the "
                              "ablation, prompt and Recon (ground-truth pose) trials; all: both")
+    parser.add_argument("--modes", nargs="+", default=None,
+                        help="Table 1 modes (default: joint no-prior prior-icp scratch)")
+    parser.add_argument("--detail", choices=("on", "off"), default="on",
+                        help="fit the per-object detail grids (off: the decoded latent alone)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
@@ -48,6 +53,7 @@ def main() -> None:
     if args.merge:
         trials = [t for d in args.merge for t in read_trials(d / "trials.csv")]
         config = MappingBenchConfig(views=tuple(args.views))
+        config.modes = tuple(args.modes) if args.modes else config.modes
         config.mapper = benchmark_mapper_config(args.iterations)
         print(write_results(trials, config, args.out, "python benchmarks/bench_mapping.py "
                             + shlex.join(sys.argv[1:])))
@@ -62,7 +68,10 @@ def main() -> None:
         sequences = generate_dataset(args.data, args.scenes, "test", args.seed, "one-sided", args.frames)
     config = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects,
                                 skip_objects=args.skip_objects)
+    if args.modes:
+        config.modes = tuple(args.modes)
     config.mapper = benchmark_mapper_config(args.iterations)
+    config.mapper.detail = replace(config.mapper.detail, enabled=args.detail == "on")
     if args.suite == "main":
         config.ablation_modes, config.prompt_variants, config.recon = (), (), False
     elif args.suite == "ablation":

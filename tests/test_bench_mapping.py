@@ -41,21 +41,26 @@ def test_benchmark_runs_and_writes_tables(tmp_path) -> None:
 
     mapper = MapperConfig(iterations=2, rays_per_iteration=32, points_per_iteration=16,
                           mesh_resolution=12, render=RenderConfig(n_samples=8))
-    config = MappingBenchConfig(views=(1, 2), modes=("joint", "no-prior"),
+    config = MappingBenchConfig(views=(1, 2), modes=("joint", "no-prior", "scratch"),
                                 ablation_modes=("direct-diffuse",), ablation_views=2,
                                 prompt_variants=("an object",), recon=True, min_mask_pixels=20,
                                 max_objects=1, chamfer_samples=200, mapper=mapper)
     trials = run([path], tiny_prior(), config)
     kinds = {(t.views, t.mode, t.prompt_kind, t.pose_source) for t in trials}
     assert (2, "joint", "precise", "ground-truth") in kinds and (1, "no-prior", "precise", "estimated") in kinds
-    assert len(trials) == len(kinds) == 2 * 2 + 1 + 1 + 2
+    assert len(trials) == len(kinds) == 2 * 3 + 1 + 1 + 2
     done = [t for t in trials if not t.error]
     assert done, [t.error for t in trials]
     assert all(0.0 <= t.iou_aabb <= 1.0 and t.seconds > 0 for t in done)
+    # F at 2 cm is never above F at 5 cm; 2 of the 4 frames are held out of 2-view fits
+    assert all(t.fscore_2cm <= t.fscore + 1e-9 for t in done if np.isfinite(t.fscore))
+    two = [t for t in done if t.views == 2 and t.pose_source == "estimated"]
+    assert two and all(0.0 <= t.colour_error <= 1.0 for t in two)
     recon = [t for t in done if t.pose_source == "ground-truth"]
     assert all(t.iou_aabb > 0.999 for t in recon)  # the ground-truth pose is kept
     md = write_results(trials, replace(config), tmp_path / "out", "test")
-    assert "Table 1" in md and "| joint |" in md
+    assert "Table 1" in md and "| GOM (joint) |" in md and "| vMAP-like (scratch) |" in md
+    assert "F@2cm 2v" in md and "colour err 2v" in md and "CD 2v / 2v" in md
     assert (tmp_path / "out" / "trials.csv").read_text().count("\n") == len(trials) + 1
     assert (tmp_path / "out" / "cd_by_views.csv").read_text().startswith("method,n_views,chamfer")
     assert np.isfinite([t.iou_aabb for t in done]).all()

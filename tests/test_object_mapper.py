@@ -72,19 +72,20 @@ def test_every_mode_runs_and_reduces_the_loss(mode: str) -> None:
     assert np.all(np.isfinite(mapped.pose.t_world_obj)) and np.all(mapped.pose.scale > 0)
     assert np.allclose(mapped.pose.R_world_obj.T @ mapped.pose.R_world_obj, np.eye(3), atol=1e-6)
     assert mapped.observed_frames == [0, 1, 2]
-    assert len(mapped.loss_history) == FAST["iterations"]
+    iterations = round(MODES[mode].iteration_scale * FAST["iterations"])
+    assert len(mapped.loss_history) == iterations
     assert all(np.isfinite(mapped.loss_history))
     assert sink.objects == [mapped]
-    assert len(sink.scalars["objects/3/loss/total"]) == FAST["iterations"]
+    assert len(sink.scalars["objects/3/loss/total"]) == iterations
     if MODES[mode].prior_step is not None:
         assert len(sink.scalars["objects/3/prior/delta_norm"]) == FAST["iterations"] // 2
 
-    start = ObjectState.from_pose(START, mapper._initial_latent("a chair",
-                                                                MODES[mode].latent_init or "mean"))
-    end = ObjectState.from_pose(mapped.pose, prior.normalise(mapped.latent))
+    start = mapper.with_detail(ObjectState.from_pose(
+        START, mapper._initial_latent("a chair", MODES[mode].latent_init or "mean")), MODES[mode].base)
+    end = mapper.state_of(mapped)
     assert fixed_loss(mapper, end, batch) < 0.9 * fixed_loss(mapper, start, batch)
-    # the pose moved toward the truth
-    assert (np.linalg.norm(mapped.pose.t_world_obj - TRUE_POSE.t_world_obj)
+    # the pose moved toward the truth (modes that refine it)
+    assert not MODES[mode].optimise_pose or (np.linalg.norm(mapped.pose.t_world_obj - TRUE_POSE.t_world_obj)
             < np.linalg.norm(START.t_world_obj - TRUE_POSE.t_world_obj))
 
 

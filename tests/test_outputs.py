@@ -159,7 +159,7 @@ def test_prompt_mode_refiner_passes_prompts_mode_and_iteration_offsets():
     calls = []
 
     class Mapper:
-        def initialise(self, observations, prompt):
+        def initialise(self, observations, prompt, mode=None):
             calls.append(("init", prompt))
             return "state"
 
@@ -204,3 +204,25 @@ def test_view_crops_without_instance_masks_use_the_projected_box():
     assert len(crops) == 1
     h, w = crops[0].shape[:2]
     assert 4 < w < 32 and 4 < h < 24  # a crop around the box, not the whole frame
+
+
+def test_object_code_round_trip(tmp_path):
+    from gom_graph.shape.detail import DetailSpec
+
+    result = _result()
+    spec = DetailSpec(sdf_resolution=4, colour_resolution=3)
+    chair, table = result.objects
+    chair.detail = torch.linspace(-0.2, 0.3, spec.size)
+    chair.base = "sphere"
+    outputs.write_outputs(tmp_path, result)
+    doc = json.loads((tmp_path / "map.json").read_text())
+    latent, detail, base = outputs.load_object_code(tmp_path, doc["objects"][0])
+    assert torch.equal(latent, chair.latent) and torch.equal(detail, chair.detail)
+    assert base == "sphere"
+    assert torch.equal(outputs.load_object_code(tmp_path, doc["objects"][0])[0].reshape(-1),
+                       chair.code()[:chair.latent.numel()])
+    latent, detail, base = outputs.load_object_code(tmp_path, doc["objects"][1])
+    assert detail is None and base == "decoder" and "detail" not in doc["objects"][1]["files"]
+    (tmp_path / doc["objects"][0]["files"]["detail"]).unlink()
+    with pytest.raises(InputError):
+        outputs.load_object_code(tmp_path, doc["objects"][0])

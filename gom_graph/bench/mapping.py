@@ -6,7 +6,13 @@ and meshes are scored in world coordinates against the ground truth:
 
 - IoU: 3D IoU of the world axis-aligned boxes (as the paper) and of the oriented boxes;
 - CD: Chamfer distance in metres (mean of the two directed mean nearest-neighbour distances);
-- F: F-score at 5 cm.
+- F: F-score at 5 cm and at 2 cm (2 cm sees holes and thin parts);
+- colour: mean absolute RGB error (0..1) of renders at up to ``colour_views`` held-out views
+  (frames that see the object but were not used to fit it), on the object's mask.
+
+Rows carry the paper's names (``PAPER_NAMES``): GOM (joint), DSP-like (no-prior, a learned
+latent space without the diffusion prior), Shap-E+ICP-like (prior-icp) and vMAP-like (scratch,
+no learned shape space).
 
 "Recon" rows start from, and keep, the ground-truth pose: they isolate shape quality.
 """
@@ -43,7 +49,7 @@ class MappingBenchConfig:
 
     views: tuple[int, ...] = (1, 3, 10)
     """Numbers of views per object (Table 1 columns)."""
-    modes: tuple[str, ...] = ("joint", "no-prior", "prior-icp")
+    modes: tuple[str, ...] = ("joint", "no-prior", "prior-icp", "scratch")
     """Modes compared at every number of views."""
     ablation_modes: tuple[str, ...] = ("joint", "optimize-then-diffuse", "diffuse-then-optimize",
                                        "direct-diffuse", "no-prior")
@@ -63,6 +69,9 @@ class MappingBenchConfig:
     """Skip the first object instances (to split one benchmark over several processes)."""
     chamfer_samples: int = 5000
     """Surface samples per mesh for CD and F-score."""
+    colour_views: int = 3
+    """Held-out views (evenly spaced over the frames not used for fitting) of the colour
+    error; 0 skips it."""
     mapper: MapperConfig = field(default_factory=MapperConfig)
     """The mapper's settings (iterations, rays, ...)."""
 
@@ -76,6 +85,11 @@ class Scores:
     cd: float = float("nan")
     """Chamfer distance, metres."""
     fscore: float = float("nan")
+    """F-score at 5 cm."""
+    fscore_2cm: float = float("nan")
+    """F-score at 2 cm."""
+    colour_error: float = float("nan")
+    """Mean absolute RGB error (0..1) of renders at held-out views, on the object's mask."""
     seconds: float = float("nan")
     """Wall time of the mapping call."""
     error: str = ""
@@ -93,6 +107,19 @@ class Trial(Scores):
     prompt_kind: str
     prompt: str
     pose_source: str
+
+
+PAPER_NAMES: dict[str, str] = {
+    "joint": "GOM (joint)",
+    "no-prior": "DSP-like (no-prior)",
+    "prior-icp": "Shap-E+ICP-like (prior-icp)",
+    "scratch": "vMAP-like (scratch)",
+}
+"""Row names of the printed tables, as the paper names its methods."""
+
+
+def paper_name(mode: str) -> str:
+    return PAPER_NAMES.get(mode, mode)
 
 
 def train_half_extents(n_per_category: int = 120) -> dict[str, tuple[float, float, float]]:
@@ -155,7 +182,23 @@ def score(mapped: MappedObject, ref_box: ObjectPose, ref_geometry, samples: int 
     if mapped.mesh_world is not None:
         out["cd"] = metrics.chamfer_distance(mapped.mesh_world, ref_geometry, samples)
         out["fscore"] = metrics.fscore(mapped.mesh_world, ref_geometry, tau, samples).fscore
+        out["fscore_2cm"] = metrics.fscore(mapped.mesh_world, ref_geometry, 0.02, samples).fscore
     return out
+
+
+def held_out_views(visible: list[int], used: list[int], n_views: int) -> list[int]:
+    """Up to ``n_views`` of the ``visible`` frames not in ``used``, evenly spaced."""
+    rest = [i for i in visible if i not in set(used)]
+    return spread_views(rest, min(n_views, len(rest))) if rest and n_views > 0 else []
+
+
+def held_out_colour_error(mapper: ObjectMapper, mapped: MappedObject, sequence: SyntheticSequence,
+                          object_id: int, frames: list[int]) -> float:
+    """Colour error of ``mapped`` at the held-out ``frames`` (NaN without any)."""
+    if not frames:
+        return float("nan")
+    return mapper.colour_error(mapped, [ObjectObservation.from_instance(sequence[i], object_id)
+                                        for i in frames])
 
 
 def _trial_specs(config: MappingBenchConfig) -> list[tuple[int, str, str, str]]:
@@ -199,6 +242,9 @@ def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTrut
         trial.seconds = time.perf_counter() - start
         for key, value in score(mapped, gt.pose, gt.mesh_world, config.chamfer_samples).items():
             setattr(trial, key, value)
+        trial.colour_error = held_out_colour_error(
+            mapper, mapped, sequence, gt.object_id,
+            held_out_views(visible, frames, config.colour_views))
     return trials
 
 
@@ -249,8 +295,29 @@ def table_views(trials: list[Trial], config: MappingBenchConfig) -> str:
     for mode in config.modes:
         sel = [_select(trials, mode=mode, views=v, prompt_kind="precise", pose_source="estimated")
                for v in config.views]
-        rows.append([mode] + [_fmt(_mean(s, "iou_aabb")) for s in sel]
+        rows.append([paper_name(mode)] + [_fmt(_mean(s, "iou_aabb")) for s in sel]
                     + [_fmt(100 * _mean(s, "cd"), 2) for s in sel])
+    return _table(header, rows)
+
+
+def table_detail(trials: list[Trial], config: MappingBenchConfig) -> str:
+    """F-score at 2 cm and held-out colour error by number of views, per mode, and how CD
+    falls from ``ablation_views`` to the most views."""
+    header = (["mode"] + [f"F@2cm {v}v" for v in config.views]
+              + [f"colour err {v}v" for v in config.views])
+    ratio = len(config.views) > 1 and config.ablation_views in config.views
+    if ratio:
+        header.append(f"CD {max(config.views)}v / {config.ablation_views}v")
+    rows = []
+    for mode in config.modes:
+        sel = {v: _select(trials, mode=mode, views=v, prompt_kind="precise",
+                          pose_source="estimated") for v in config.views}
+        row = ([paper_name(mode)] + [_fmt(_mean(sel[v], "fscore_2cm")) for v in config.views]
+               + [_fmt(_mean(sel[v], "colour_error")) for v in config.views])
+        if ratio:
+            row.append(_fmt(_mean(sel[max(config.views)], "cd")
+                            / _mean(sel[config.ablation_views], "cd"), 2))
+        rows.append(row)
     return _table(header, rows)
 
 
@@ -266,7 +333,7 @@ def table_categories(trials: list[Trial], config: MappingBenchConfig) -> str:
         for m, s, _ in settings])
     for (mode, _, setting), sel in zip(settings, selections):
         if sel:
-            rows.append([mode, setting] + [_fmt(100 * _mean(_select(sel, category=c), "cd"), 2)
+            rows.append([paper_name(mode), setting] + [_fmt(100 * _mean(_select(sel, category=c), "cd"), 2)
                                            for c in cats] + [_fmt(100 * _mean(sel, "cd"), 2)])
     return _table(header, rows)
 
@@ -301,7 +368,7 @@ def table_ablation(trials: list[Trial], config: MappingBenchConfig) -> str:
         _select(trials, mode=mode, prompt_kind=kind, views=config.ablation_views,
                 pose_source="estimated") for mode, kind in variants])
     for (mode, kind), sel in zip(variants, selections):
-        name = mode if kind == "precise" else f"{mode}, prompt '{kind}'"
+        name = paper_name(mode) if kind == "precise" else f"{paper_name(mode)}, prompt '{kind}'"
         rows.append([name, _fmt(_mean(sel, "iou_aabb")), _fmt(_mean(sel, "iou_oriented")),
                      _fmt(100 * _mean(sel, "cd"), 2), _fmt(_mean(sel, "fscore")),
                      _fmt(_mean(sel, "seconds"), 1), str(sum(bool(t.error) for t in sel))])
@@ -310,7 +377,7 @@ def table_ablation(trials: list[Trial], config: MappingBenchConfig) -> str:
 
 def table_time(trials: list[Trial], config: MappingBenchConfig) -> str:
     header = ["mode"] + [f"s / object, {v} views" for v in config.views]
-    rows = [[m] + [_fmt(_mean(_select(trials, mode=m, views=v, prompt_kind="precise",
+    rows = [[paper_name(m)] + [_fmt(_mean(_select(trials, mode=m, views=v, prompt_kind="precise",
                                       pose_source="estimated"), "seconds"), 1)
                    for v in config.views] for m in config.modes]
     return _table(header, rows)
@@ -382,6 +449,8 @@ def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path
         f"{config.mapper.rays_per_iteration} rays per iteration.",
         "### Table 1: IoU (world axis-aligned boxes) and CD by number of views\n\n"
         + table_views(trials, config),
+        "### F-score at 2 cm, held-out colour error and CD with more views\n\n"
+        + table_detail(trials, config),
         f"### Table 2: CD (cm) per category at {config.ablation_views} views\n\n"
         + table_categories(trials, config),
         f"### Ablation at {config.ablation_views} views\n\n" + table_ablation(trials, config),

@@ -27,6 +27,7 @@ from gom_graph.geometry import make_T, so3_exp, so3_log
 from gom_graph.graph import keys
 from gom_graph.graph.association import AssociationConfig, ObjectTrack, associate
 from gom_graph.mapping.result import MappedObject, MapResult
+from gom_graph.shape.detail import DetailConfig, DetailField, DetailSpec, object_code, zero_detail
 from gom_graph.types import ObjectPose, RGBDFrame
 from gom_graph.viz.sink import NullSink, Sink
 
@@ -159,9 +160,39 @@ def with_pose(state: Any, pose: gtsam.Pose3, log_scale: np.ndarray) -> Any:
     return new
 
 
-def object_latent(prior: Any, state: Any) -> torch.Tensor:
-    """Raw latent of the decoder for a state's normalised latent, detached (held fixed)."""
-    return prior.denormalise(torch.as_tensor(state.z).detach()).detach().double()
+def detail_spec(prior: Any, mapper_config: Any = None) -> DetailSpec | None:
+    """Detail grid sizes of the objects' codes: the mapper config's (or the default), or None
+    when the prior's decoder is not a network (analytic stand-ins read their raw latents)."""
+    if not isinstance(getattr(prior, "decoder", None), torch.nn.Module):
+        return None
+    return getattr(mapper_config, "detail", DetailConfig()).spec
+
+
+def object_field(prior: Any, spec: DetailSpec | None) -> Any:
+    """The float64 field model of the rendering factors: the combined field
+    (``shape.detail.DetailField``) over object codes, or the decoder alone without a spec."""
+    decoder = float64_field(prior.decoder)
+    return decoder if spec is None else DetailField(decoder, prior.latent_spec.shape, spec)
+
+
+def state_detail(state: Any) -> torch.Tensor | None:
+    """The state's flat detail vector [sdf residual | colour residual], None without grids."""
+    sdf, rgb = getattr(state, "detail_sdf", None), getattr(state, "detail_rgb", None)
+    if sdf is None or rgb is None:
+        return None
+    return torch.cat([torch.as_tensor(sdf).reshape(-1), torch.as_tensor(rgb).reshape(-1)]).detach()
+
+
+def object_latent(prior: Any, state: Any, spec: DetailSpec | None = None) -> torch.Tensor:
+    """What the factors' field reads for a state, float64 and detached (held fixed): with a
+    detail ``spec`` the code [latent | base | detail] (zero detail for a state without grids),
+    else the raw latent of the decoder."""
+    latent = prior.denormalise(torch.as_tensor(state.z).detach()).detach().double()
+    if spec is None:
+        return latent
+    detail = state_detail(state)
+    detail = zero_detail(spec, torch.float64) if detail is None else detail.double()
+    return object_code(latent, detail, getattr(state, "base", "decoder"))
 
 
 def object_values(record: ObjectRecord) -> gtsam.Values:
@@ -187,28 +218,38 @@ def object_prior_factors(record: ObjectRecord, config: ObjectPriorConfig,
 
 
 def mapped_object(record: ObjectRecord, prior: Any, pose: gtsam.Pose3, log_scale: np.ndarray,
-                  covariance: np.ndarray | None, mesh_resolution: int = 0) -> MappedObject:
-    """The object's estimate; with ``mesh_resolution`` > 0 also its world mesh (marching cubes
-    of the decoded field at that grid resolution)."""
+                  covariance: np.ndarray | None, mesh_resolution: int = 0,
+                  spec: DetailSpec | None = None) -> MappedObject:
+    """The object's estimate, its detail grids included; with ``mesh_resolution`` > 0 also
+    its world mesh (marching cubes of the combined field at that grid resolution)."""
     object_pose = ObjectPose(pose.rotation().matrix(), pose.translation(), np.exp(log_scale))
     latent = prior.denormalise(torch.as_tensor(record.state.z).detach())
-    return MappedObject(
+    detail = state_detail(record.state)
+    mapped = MappedObject(
         object_id=record.object_id, category=record.label, prompt=record.label,
-        pose=object_pose, latent=latent,
-        mesh_world=world_mesh(prior, latent, object_pose, mesh_resolution),
-        loss_history=list(record.losses),
+        pose=object_pose, latent=latent, loss_history=list(record.losses),
         observed_frames=sorted({f for f, _ in record.observations}),
-        pose_covariance=covariance)
+        pose_covariance=covariance, detail=None if detail is None else detail.float(),
+        base=getattr(record.state, "base", "decoder"))
+    mapped.mesh_world = world_mesh(prior, mapped, mesh_resolution, spec)
+    return mapped
 
 
-def world_mesh(prior: Any, latent: torch.Tensor, pose: ObjectPose, resolution: int) -> Any:
-    """World-frame mesh of ``latent`` (None when ``resolution`` is 0 or the field has no surface)."""
+def world_mesh(prior: Any, mapped: MappedObject, resolution: int,
+               spec: DetailSpec | None = None) -> Any:
+    """World-frame mesh of a mapped object's field: the combined field when it has detail
+    grids (``spec``: their sizes, default the mapper's), else the decoded latent alone (None
+    when ``resolution`` is 0 or the field has no surface)."""
     if resolution <= 0:
         return None
     from gom_graph.shape.mesh import extract_mesh, mesh_to_world
 
-    mesh = extract_mesh(prior.decoder, latent, resolution)
-    return None if mesh is None else mesh_to_world(mesh, pose)
+    if mapped.detail is None:
+        mesh = extract_mesh(prior.decoder, mapped.latent, resolution)
+    else:
+        field = DetailField(prior.decoder, prior.latent_spec.shape, spec or DetailConfig().spec)
+        mesh = extract_mesh(field, mapped.code(), resolution)
+    return None if mesh is None else mesh_to_world(mesh, mapped.pose)
 
 
 def joint_covariance(source: gtsam.Marginals | gtsam.ISAM2, pose_key: int, scale_key: int) -> np.ndarray:
@@ -235,7 +276,8 @@ class BatchProblem:
         self.odometry_noise = as_pose_noise(odometry_noise)
         self.prior = prior
         self.config = config
-        self.field_model = float64_field(prior.decoder)
+        self.detail_spec = detail_spec(prior, config.mapper_config)
+        self.field_model = object_field(prior, self.detail_spec)
         self.cameras: dict[int, np.ndarray] = dict(self.odometry)
         self.objects: dict[int, ObjectRecord] = {}
         self.last_graph: gtsam.NonlinearFactorGraph | None = None
@@ -259,7 +301,7 @@ class BatchProblem:
         for record in self.objects.values():
             values.insert(object_values(record))
             graph.push_back(object_prior_factors(record, self.config.object_priors))
-            latent = object_latent(self.prior, record.state)
+            latent = object_latent(self.prior, record.state, self.detail_spec)
             for f, mask in record.observations:
                 sample = sample_pixels(with_camera(self.frames[f], self.cameras[f]), mask, self.config.factor)
                 if sample is not None:
@@ -419,7 +461,7 @@ def _batch_result(problem: BatchProblem, frames: list[RGBDFrame], config: Backen
         pose, log_scale = state_pose(record.state)
         cov = joint_covariance(marginals, record.pose_key, record.scale_key) if marginals else None
         objects.append(mapped_object(record, problem.prior, pose, log_scale, cov,
-                                     config.mesh_resolution))
+                                     config.mesh_resolution, problem.detail_spec))
     return MapResult(objects=objects, T_world_cam=dict(problem.cameras),
                      timestamps={f.index: f.timestamp for f in frames})
 

@@ -22,13 +22,13 @@ from typing import Any, Callable
 import gtsam
 import numpy as np
 
-from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, float64_field, sample_pixels
+from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, sample_pixels
 from gom_graph.graph import keys
 from gom_graph.graph.association import AssociationConfig, Associator
 from gom_graph.graph.backend import (LatentRefiner, ObjectPriorConfig, ObjectRecord,
-                                     default_refiner, joint_covariance, make_observation,
-                                     mapped_object, object_latent, object_prior_factors,
-                                     object_values, with_camera, with_pose)
+                                     default_refiner, detail_spec, joint_covariance,
+                                     make_observation, mapped_object, object_field, object_latent,
+                                     object_prior_factors, object_values, with_camera, with_pose)
 from gom_graph.mapping.result import MappedObject
 from gom_graph.types import RGBDFrame
 from gom_graph.viz.sink import NullSink, Sink
@@ -87,7 +87,9 @@ class ObjectLayer:
         self.sink = sink
         self._mapper = mapper
         self._mapper_config = mapper_config
-        self.batch = FactorBatch(float64_field(prior.decoder), config.factor)
+        self.detail_spec = detail_spec(prior, mapper_config)
+        """Detail grid sizes of the objects' codes (None: raw latents)."""
+        self.batch = FactorBatch(object_field(prior, self.detail_spec), config.factor)
         self.associator = Associator(config.association)
         self.objects: dict[int, _LayerObject] = {}
         self.frames: dict[int, RGBDFrame] = {}
@@ -157,7 +159,7 @@ class ObjectLayer:
         pose_key, scale_key = self.keys_of(obj.record.object_id)
         entry_id = len(self.batch)
         factor = self.batch.add(pose_key, scale_key, camera_key, sample,
-                                object_latent(self.prior, obj.record.state))
+                                object_latent(self.prior, obj.record.state, self.detail_spec))
         update.factors.add(factor)
         update.owners.append((obj.record.object_id, entry_id))
 
@@ -203,5 +205,5 @@ class ObjectLayer:
             pose_key, scale_key = self.keys_of(object_id)
             cov = self.covariance(covariance_source, object_id) if covariance_source is not None else None
             out.append(mapped_object(obj.record, self.prior, estimate.atPose3(pose_key),
-                                     estimate.atVector(scale_key), cov))
+                                     estimate.atVector(scale_key), cov, spec=self.detail_spec))
         return out

@@ -8,6 +8,7 @@
       config.yaml         the fully resolved configuration of the run
       recording.rrd       rerun recording (when visualisation is on)
       objects/<stem>.ply  world-frame mesh with vertex colours (and .glb), latent in <stem>.pt
+      objects/<stem>_detail.pt     the detail grids and base field of the object's code
       objects/<stem>_view<k>.png   crops of the input views that observe the object
       ground_truth/<stem>.ply      ground-truth mesh (when the sequence has ground truth)
 
@@ -88,6 +89,11 @@ def write_object_files(out_dir: Path, obj: MappedObject,
     torch.save(obj.latent.detach().cpu(), buffer)
     atomic_write_bytes(objects_dir / f"{stem}.pt", buffer.getvalue())
     files["latent"] = f"{OBJECTS_DIR}/{stem}.pt"
+    if obj.detail is not None:
+        buffer = io.BytesIO()
+        torch.save({"detail": obj.detail.detach().cpu(), "base": obj.base}, buffer)
+        atomic_write_bytes(objects_dir / f"{stem}_detail.pt", buffer.getvalue())
+        files["detail"] = f"{OBJECTS_DIR}/{stem}_detail.pt"
     if obj.mesh_world is not None and len(getattr(obj.mesh_world, "faces", [])) > 0:
         for file_type in ("ply", "glb"):
             atomic_write_bytes(objects_dir / f"{stem}.{file_type}", _export_mesh(obj.mesh_world, file_type))
@@ -203,6 +209,26 @@ def dumps_compact(document: dict) -> str:
     """Indented JSON with lists of numbers kept on one line (vectors, matrix rows)."""
     text = json.dumps(document, indent=2)
     return _NUMBER_LIST.sub(lambda m: "[" + " ".join(m.group(1).split()) + "]", text) + "\n"
+
+
+def load_object_code(out_dir: Path, record: dict) -> tuple[torch.Tensor, torch.Tensor | None, str]:
+    """(raw latent, detail vector or None, base field) of one map.json object record: what
+    ``MappedObject(latent=..., detail=..., base=...).code()`` needs to rebuild its field."""
+    files = record.get("files", {})
+    if "latent" not in files:
+        raise InputError(f"object {record.get('id')} has no saved latent")
+
+    def read(name: str):
+        path = Path(out_dir) / files[name]
+        if not path.is_file():
+            raise InputError(f"object {record.get('id')}: {path} is missing")
+        return torch.load(path, map_location="cpu", weights_only=True)
+
+    latent = read("latent")
+    if "detail" not in files:
+        return latent, None, "decoder"
+    blob = read("detail")
+    return latent, blob["detail"], str(blob["base"])
 
 
 def load_map(out_dir: Path) -> dict:

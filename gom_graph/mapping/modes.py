@@ -18,6 +18,8 @@ optimize-then-diffuse      all observation steps, then all prior steps.
 diffuse-then-optimize      all prior steps, then all observation steps.
 direct-diffuse             the joint schedule with DirectDiffuse (move toward the one-step
                            denoised x0 estimate) instead of NoisePredict.
+scratch                    vMAP-like: no learned shape space; the detail grids over an analytic
+                           sphere, observations only, ``SCRATCH_ITERATION_SCALE`` x the iterations.
 =========================  ======================================================================
 
 The sequential modes take the same numbers of observation steps (``iterations``) and prior steps
@@ -118,7 +120,21 @@ class Mode:
     icp_template: str = "mean"
     """Shape the ICP initialisation aligns: "mean" (the prompt's mean shape) or "initial"
     (the mode's initial latent)."""
+    base: str = "decoder"
+    """Field under the detail grids: "decoder" (the shared decoder of the latent) or "sphere"
+    (an analytic sphere, no learned shape space; the latent is not optimised)."""
+    optimise_pose: bool = True
+    """``map_object`` refines the pose (False: the initial box is kept, as vMAP keeps the
+    object's initial bound; a field from scratch can move inside its box, so box and field
+    would drift together)."""
+    iteration_scale: float = 1.0
+    """``map_object`` runs ``round(iteration_scale * MapperConfig.iterations)`` observation
+    iterations (a field from scratch needs more steps than a latent to converge)."""
 
+
+SCRATCH_ITERATION_SCALE = 2.0
+"""The ``scratch`` mode runs this many times ``MapperConfig.iterations`` (400 at the default
+200; docs/mapping.md has the loss curve it comes from)."""
 
 MODES: dict[str, Mode] = {
     "joint": Mode("joint", Interleaved(), NoisePredict()),
@@ -130,6 +146,8 @@ MODES: dict[str, Mode] = {
     "diffuse-then-optimize": Mode("diffuse-then-optimize", Sequential(prior_first=True),
                                   NoisePredict()),
     "direct-diffuse": Mode("direct-diffuse", Interleaved(), DirectDiffuse()),
+    "scratch": Mode("scratch", ObservationsOnly(), None, base="sphere",
+                    optimise_pose=False, iteration_scale=SCRATCH_ITERATION_SCALE),
 }
 """Modes by name, for ``ObjectMapper.map_object(..., mode=name)``."""
 

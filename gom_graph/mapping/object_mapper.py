@@ -298,8 +298,9 @@ class ObjectMapper:
         else:
             state = ObjectState.from_pose(init_pose, self._initial_latent(prompt, latent_init))
         iterations = round(mode_spec.iteration_scale * self.config.iterations)
-        state, history = self.refine(state, batch, prompt, iterations, optimise_pose,
-                                     mode, object_id=object_id)
+        state, history = self.refine(state, batch, prompt, iterations,
+                                     optimise_pose and mode_spec.optimise_pose, mode,
+                                     object_id=object_id)
         if not state.is_finite():
             raise InputError(f"object {object_id}: refinement diverged (non-finite state)")
         cond = self.prior.encode_prompt(prompt)
@@ -314,6 +315,26 @@ class ObjectMapper:
             detail=detail, base=state.base)
         self.sink.log_object(mapped)
         return mapped
+
+    @torch.no_grad()
+    def colour_error(self, mapped: MappedObject, observations: Observations,
+                     max_rays: int = 2048) -> float:
+        """Mean absolute RGB error (0..1) of the object's rendered colour against the observed
+        colour on the mask pixels of ``observations`` (views not used for fitting, to score
+        the colour field); a ray that misses the object renders black and counts as error."""
+        batch = self.prepare(observations)
+        idx = batch.mask_indices
+        if len(idx) == 0:
+            raise InputError("colour_error needs observations with mask pixels")
+        if len(idx) > max_rays:
+            generator = torch.Generator().manual_seed(self.config.seed)
+            idx = idx[torch.randperm(len(idx), generator=generator)[:max_rays]]
+        state = self.state_of(mapped)
+        rays_o, rays_d = world_to_object_rays_t(batch.rays_o[idx], batch.rays_d[idx],
+                                                so3_exp_t(state.rotvec), state.t,
+                                                torch.exp(state.log_scale))
+        render = render_rays(self.state_field(state), rays_o, rays_d, self.config.render)
+        return float((render.colour - batch.colour[idx]).abs().mean())
 
     # ------------------------------------------------------------------ steps
     def field(self, z: torch.Tensor):
@@ -340,6 +361,15 @@ class ObjectMapper:
             sdf, rgb = (g.reshape(-1) for g in split_detail(zero_detail(self.config.detail.spec),
                                                              self.config.detail.spec))
         return replace(state, detail_sdf=sdf.clone(), detail_rgb=rgb.clone(), base=base)
+
+    def state_of(self, mapped: MappedObject) -> ObjectState:
+        """The state of a mapped object (pose, normalised latent, detail grids, base)."""
+        state = ObjectState.from_pose(mapped.pose, self.prior.normalise(mapped.latent))
+        if mapped.detail is None:
+            return replace(state, base=mapped.base)
+        sdf, rgb = split_detail(mapped.detail.to(torch.float32), self.config.detail.spec)
+        return replace(state, detail_sdf=sdf.reshape(-1).clone(), detail_rgb=rgb.reshape(-1).clone(),
+                       base=mapped.base)
 
     def fits_detail(self, mode: Mode) -> bool:
         """Observation steps of ``mode`` move the detail grids."""

@@ -29,6 +29,20 @@ class MappedObject:
     """Indices of the frames (keyframes) that observe the object."""
     pose_covariance: np.ndarray | None = None
     """9 x 9 marginal covariance [rot, trans, log-scale] when a graph solve provided it."""
+    detail: torch.Tensor | None = None
+    """Flat detail vector [sdf residual | colour residual] (``shape.detail``); None: the
+    decoded latent alone."""
+    base: str = "decoder"
+    """Base field under the detail grids ("decoder" or "sphere")."""
+
+    def code(self) -> torch.Tensor:
+        """What the object's field reads: the code ``[latent | base | detail]`` of
+        ``shape.detail.DetailField`` when the object has detail grids, else the raw latent."""
+        if self.detail is None:
+            return self.latent
+        from gom_graph.shape.detail import object_code
+
+        return object_code(self.latent, self.detail, self.base)
 
 
 @dataclass

@@ -1,28 +1,33 @@
 """Mesh extraction from a shape latent: marching cubes on the decoded sdf grid.
 
 The mesh lives in the canonical frame (the object's box is [-1, 1]^3); ``mesh_to_world`` applies
-a 9-DoF pose. Vertex colours come from the decoder at the vertices.
+a 9-DoF pose. Vertex colours come from the field at the vertices. The "decoder" is any field
+model ``(latent, points) -> (sdf, rgb)``: the shared ``ShapeDecoder`` with a raw latent, or
+``shape.detail.DetailField`` with an object code (decoded latent + detail grids).
 """
 
 from __future__ import annotations
 
 import logging
+from typing import Callable
 
 import numpy as np
 import torch
 import trimesh
 
-from gom_graph.shape.field import ShapeDecoder
 from gom_graph.types import ObjectPose
 
 log = logging.getLogger(__name__)
+
+FieldModel = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+"""(latent or code, canonical points (..., 3)) -> (sdf (...), rgb (..., 3))."""
 
 EXTENT = 1.1
 """The sdf grid covers [-EXTENT, EXTENT]^3: the object box plus a margin for closing faces."""
 
 
 @torch.no_grad()
-def decode_grid(decoder: ShapeDecoder, latent: torch.Tensor, resolution: int = 64,
+def decode_grid(decoder: FieldModel, latent: torch.Tensor, resolution: int = 64,
                 extent: float = EXTENT, chunk: int = 65536) -> np.ndarray:
     """sdf on a ``resolution``^3 grid over [-extent, extent]^3, indexed [x, y, z]."""
     axis = torch.linspace(-extent, extent, resolution)
@@ -33,7 +38,7 @@ def decode_grid(decoder: ShapeDecoder, latent: torch.Tensor, resolution: int = 6
 
 
 @torch.no_grad()
-def vertex_colours(decoder: ShapeDecoder, latent: torch.Tensor, vertices: np.ndarray) -> np.ndarray:
+def vertex_colours(decoder: FieldModel, latent: torch.Tensor, vertices: np.ndarray) -> np.ndarray:
     """(V, 4) uint8 RGBA colours decoded at canonical ``vertices``."""
     _, rgb = decoder(latent.detach().to(torch.float32), torch.as_tensor(vertices, dtype=torch.float32))
     rgba = np.concatenate([rgb.numpy(), np.ones((len(vertices), 1))], 1)
@@ -58,7 +63,7 @@ def mesh_from_sdf_grid(sdf: np.ndarray, extent: float = EXTENT) -> trimesh.Trime
     return trimesh.Trimesh(verts, faces, process=False)
 
 
-def extract_mesh(decoder: ShapeDecoder, latent: torch.Tensor,
+def extract_mesh(decoder: FieldModel, latent: torch.Tensor,
                  resolution: int = 64) -> trimesh.Trimesh | None:
     """Coloured canonical-frame mesh of ``latent`` (C, R, R, R); None (with a warning) when
     the decoded field has no surface."""
