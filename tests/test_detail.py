@@ -100,3 +100,56 @@ def test_bad_sizes_and_bases_raise_input_errors() -> None:
         object_code(torch.zeros(LATENT.shape), zero_detail(SPEC), "cube")
     with pytest.raises(InputError):
         DetailSpec(sdf_resolution=1)
+
+
+# ----------------------------------------------------------------------------- propagation
+def test_the_back_end_reads_and_returns_the_detail_of_a_state() -> None:
+    import gtsam
+    import numpy as np
+
+    from gom_graph.graph.backend import (ObjectRecord, detail_spec, mapped_object, object_field,
+                                         object_latent, with_pose)
+    from gom_graph.mapping.object_mapper import MapperConfig, ObjectState
+    from gom_graph.shape.detail import DetailConfig
+    from test_initialisation import tiny_prior
+
+    prior = tiny_prior()
+    spec = detail_spec(prior, MapperConfig(detail=DetailConfig(spec=SPEC)))
+    assert spec == SPEC
+    gen = torch.Generator().manual_seed(6)
+    state = ObjectState(torch.zeros(prior.latent_spec.size), torch.zeros(3), torch.zeros(3),
+                        torch.log(torch.full((3,), 0.3)), torch.randn(SPEC.sdf_size, generator=gen),
+                        torch.randn(SPEC.colour_size, generator=gen), base="sphere")
+    code = object_latent(prior, state, spec)
+    assert code.dtype == torch.float64 and code.shape == (prior.latent_spec.size + 1 + SPEC.size,)
+    assert float(code[prior.latent_spec.size]) == 0.0  # the sphere base
+    sdf, _ = object_field(prior, spec)(code, torch.zeros(4, 3, dtype=torch.float64))
+    assert sdf.shape == (4,)
+    moved = with_pose(state, gtsam.Pose3(), np.zeros(3))
+    assert torch.equal(moved.detail_sdf, state.detail_sdf) and moved.base == "sphere"
+    record = ObjectRecord(1, "chair", moved, observations=[(0, np.zeros((2, 2), bool))])
+    mapped = mapped_object(record, prior, gtsam.Pose3(), np.zeros(3), None, 0, spec)
+    assert mapped.base == "sphere" and torch.equal(mapped.detail, state.detail())
+    assert torch.equal(mapped.code().double(), code)
+
+
+def test_a_refinement_on_an_executor_returns_fitted_detail() -> None:
+    from gom_graph.executor import ObjectTask
+    from gom_graph.mapping.distributed import RefineJob, build_mapper_worker, refine_object
+    from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
+    from gom_graph.shape.detail import DetailConfig
+    from gom_graph.shape.renderer import RenderConfig
+    from test_initialisation import TRUE_POSE, scene, tiny_prior
+
+    config = MapperConfig(iterations=6, rays_per_iteration=64, points_per_iteration=32,
+                          render=RenderConfig(n_samples=12), detail=DetailConfig(spec=SPEC))
+    prior = tiny_prior()
+    mapper = ObjectMapper(prior, config)
+    state = mapper.with_detail(mapper.state_of(mapper.map_object(
+        list(scene()), "a chair", mode="no-prior", init_pose=TRUE_POSE, optimise_pose=False)))
+    assert float(state.detail().abs().max()) > 0  # fitted by map_object
+    worker = build_mapper_worker(prior, config)
+    job = RefineJob(state, list(scene()), "a chair", 4, mode="no-prior")
+    refined, losses = refine_object(worker, ObjectTask(1, job, 0))
+    assert len(losses) == 4 and refined.base == "decoder"
+    assert not torch.equal(refined.detail_sdf, state.detail_sdf)  # carried and refined further

@@ -212,3 +212,34 @@ def test_odometry_and_simple_priors():
     assert log_scale_prior(S(1), np.log([0.3, 0.2, 0.1]), 0.5).error(values) < 1e-12
     with pytest.raises(ValueError):
         odometry_factor(X(0), X(1), T_a.matrix(), T_b.matrix(), (0.01, -1.0))
+
+
+@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2)])
+def test_combined_field_jacobians(scene, model, tolerance):
+    """The factor on the detail field (decoder + sphere base + residual grids, as the mapper
+    fits it) still has Jacobians equal to central differences (but at kinks)."""
+    from gom_graph.shape.detail import DetailField, DetailSpec, object_code
+    from gom_graph.shape.field import LatentSpec, ShapeDecoder
+
+    torch.manual_seed(0)
+    latent_spec, spec = LatentSpec(channels=2, resolution=4), DetailSpec(6, 4)
+    field = DetailField(ShapeDecoder(latent_spec, hidden=16, n_layers=2).double().eval(),
+                        latent_spec.shape, spec)
+    gen = torch.Generator().manual_seed(5)
+    code = object_code(0.1 * torch.randn(latent_spec.shape, generator=gen, dtype=torch.float64),
+                       0.05 * torch.randn(spec.size, generator=gen, dtype=torch.float64), "sphere")
+    code[latent_spec.size] = 0.3  # a little of the decoder too, so its path is differentiated
+    config = RenderFactorConfig(weights=ResidualWeights(use_colour=True), max_mask_pixels=30,
+                                max_band_pixels=20, residual_model=model)
+    frames, objects = scene
+    batch, _ = _batch(frames[:1], objects[:1], config, field=field, latent=code)
+    values = _perturbed_values(frames, objects)
+    r, blocks = batch.linearize_entry(0, values)
+    assert np.abs(r).max() > 0.1
+    numeric = numerical_blocks(lambda v: batch.error_entry(0, v), values, list(batch._entries[0].keys))
+    for analytic, num in zip(blocks, numeric):
+        assert np.abs(num).max() > 1e-2
+        # the trilinear residual grids are piecewise linear: a central difference that straddles
+        # a cell face (a kink) may differ; allow a handful of the entries
+        bad = np.abs(analytic - num) > tolerance * max(1.0, np.abs(num).max())
+        assert bad.sum() <= 0.005 * bad.size, (int(bad.sum()), bad.size)
