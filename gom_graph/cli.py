@@ -155,6 +155,31 @@ def executor_overrides(executor: str | None, ray_address: str | None) -> list[st
     return overrides + ([f"executor.ray_address={ray_address}"] if ray_address else [])
 
 
+MASK_SOURCE_NAMES = ("auto", "dataset", "geometric")
+"""``--masks`` values naming a source; anything else is a mask folder."""
+EMPTY_MAP_EXIT_CODE = 2
+"""Exit code of a map run that mapped no object (without --allow-empty)."""
+
+
+def mask_overrides(masks: str | None, prompt: str | None) -> list[str]:
+    """Config overrides of the --masks / --prompt options."""
+    import json
+
+    overrides = []
+    if masks in MASK_SOURCE_NAMES:
+        overrides.append(f"masks.source={masks}")
+    elif masks is not None:
+        if not Path(masks).is_dir():
+            raise InputError(f"--masks {masks}: neither a source ({', '.join(MASK_SOURCE_NAMES)}) "
+                             "nor an existing mask folder")
+        overrides += ["masks.source=folder", f"masks.folder={json.dumps(str(masks))}"]
+    if prompt is not None:
+        if not prompt.strip():
+            raise InputError("--prompt is empty; give a text prompt or auto")
+        overrides.append(f"masks.prompt={json.dumps(prompt)}")
+    return overrides
+
+
 @app.command("map")
 @handles_errors
 def map_command(
@@ -168,6 +193,16 @@ def map_command(
     overwrite: bool = OverwriteOption,
     executor: Optional[str] = ExecutorOption,
     ray_address: Optional[str] = RayAddressOption,
+    masks: Optional[str] = typer.Option(None, "--masks",
+                                        help="Instance masks: auto (dataset masks, else "
+                                             "geometric), dataset, geometric, or a mask folder "
+                                             "DIR (docs/formats.md) [default: masks.source]."),
+    prompt: Optional[str] = typer.Option(None, "--prompt",
+                                         help="One text prompt for every object, or auto: the "
+                                              "prior chooses each object's category [default: "
+                                              "the labels, else auto]."),
+    allow_empty: bool = typer.Option(False, "--allow-empty",
+                                     help="Accept a map without objects (exit code 0)."),
 ) -> None:
     """Map a sequence: odometry, object mapping with the shape prior, outputs and recording.
 
@@ -177,7 +212,8 @@ def map_command(
     from gom_graph.config import load_config
 
     cfg = load_config(config, [*([f"dataset.format={format}"] if format else []),
-                               *executor_overrides(executor, ray_address), *(set_ or [])])
+                               *executor_overrides(executor, ray_address),
+                               *mask_overrides(masks, prompt), *(set_ or [])])
     pipeline.load_plugins()
     batch = pipeline.sequence_folders(sequence)
     if batch is not None:
@@ -185,6 +221,8 @@ def map_command(
         return
     summary = pipeline.run_map(sequence, output, cfg, overwrite, show_progress=_progress())
     print_summary(summary)
+    if not summary.result.objects and not allow_empty:
+        fail(pipeline.empty_map_reason(summary), EMPTY_MAP_EXIT_CODE)
 
 
 def print_batch(results: list) -> None:

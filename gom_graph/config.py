@@ -29,6 +29,7 @@ from gom_graph.errors import InputError
 from gom_graph.graph.backend import BackendConfig
 from gom_graph.graph.frontend import KeyframeConfig, KissICPConfig, Open3DRGBDConfig, StepNoiseConfig
 from gom_graph.mapping.object_mapper import MapperConfig
+from gom_graph.masks.base import MaskConfig
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "default.yaml"
 DEMO_CONFIG = Path(__file__).parent / "configs" / "demo.yaml"
@@ -121,6 +122,9 @@ class EvaluationConfig:
     """F-score distance threshold, metres."""
     max_match_distance: float = 0.5
     """Mapped and ground-truth objects farther apart (box centres, metres) are not matched."""
+    match_category: bool = True
+    """Only objects of the same category are matched (false: any category, to score the
+    masks alone)."""
 
 
 @dataclass
@@ -129,6 +133,9 @@ class GomConfig:
 
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     input: InputConfig = field(default_factory=InputConfig)
+    masks: MaskConfig = field(default_factory=MaskConfig)
+    """Where the keyframes' instance masks come from (gom_graph.masks): dataset masks, a mask
+    folder, or the geometric segmenter; and how unlabelled objects get their prompt."""
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
     mapper: MapperConfig = field(default_factory=MapperConfig)

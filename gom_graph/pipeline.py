@@ -86,6 +86,8 @@ class LoadedSequence:
     ground_truth: list[GroundTruthObject] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     """Human-readable reasons for every frame or object dropped on the way."""
+    masks: str = ""
+    """What the mask stage gave (source and objects), for the reason of an empty map."""
 
     @property
     def T_world_cam_true(self) -> dict[int, np.ndarray]:
@@ -209,8 +211,7 @@ def filter_frames(frames: list[RGBDFrame], config: GomConfig) -> tuple[list[RGBD
     if not kept:
         raise InputError("no frame has usable depth (all depth missing, NaN or non-positive)")
     if not any(f.instance_labels for f in kept):
-        log.warning("no frame has instance masks: no object will be mapped (only the camera "
-                    "trajectory); TUM has none, see examples/map_tum_cabinet.py for masks")
+        log.info("no frame has instance masks; the mask stage makes them (masks.source)")
     rare = {k for k, n in _views_per_object(kept).items() if n < config.input.min_views}
     _drop_objects(kept, rare)
     dropped += [f"object {k}: seen in fewer than input.min_views = {config.input.min_views} "
@@ -330,7 +331,8 @@ def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: 
 
 # ----------------------------------------------------------------------------- evaluation
 def match_ground_truth(objects: list[MappedObject], truth: list[GroundTruthObject],
-                       max_distance: float) -> dict[int, GroundTruthObject]:
+                       max_distance: float, same_category: bool = True
+                       ) -> dict[int, GroundTruthObject]:
     """Mapped object id -> ground-truth object: a one-to-one assignment minimising the box-centre
     distance (different categories cost an extra ``max_distance``); pairs farther apart than
     ``max_distance`` stay unmatched. Mapped ids are the back-end's track ids, not instance ids."""
@@ -341,7 +343,8 @@ def match_ground_truth(objects: list[MappedObject], truth: list[GroundTruthObjec
     centres = np.array([o.pose.t_world_obj for o in objects])
     true_centres = np.array([gt.pose.t_world_obj for gt in truth])
     cost = np.linalg.norm(centres[:, None] - true_centres[None], axis=-1)
-    cost += max_distance * np.array([[o.category != gt.category for gt in truth] for o in objects])
+    if same_category:
+        cost += max_distance * np.array([[o.category != gt.category for gt in truth] for o in objects])
     rows, cols = linear_sum_assignment(cost)
     return {objects[r].object_id: truth[c] for r, c in zip(rows, cols) if cost[r, c] <= max_distance}
 
@@ -352,7 +355,8 @@ def evaluate(result: MapResult, sequence: LoadedSequence, config: GomConfig
     from gom_graph import metrics
 
     ev = config.evaluation
-    matches = match_ground_truth(result.objects, sequence.ground_truth, ev.max_match_distance)
+    matches = match_ground_truth(result.objects, sequence.ground_truth, ev.max_match_distance,
+                                 ev.match_category)
     per_object: dict[int, dict[str, float]] = {}
     for obj in result.objects:
         gt = matches.get(obj.object_id)
@@ -385,6 +389,50 @@ def _map_metrics(per_object: dict[int, dict[str, float]], result: MapResult,
         reference = np.array([truth[i] for i in common])
         summary["ate_rmse"] = float(metrics.ate(estimate, reference).rmse)
     return summary
+
+
+# ----------------------------------------------------------------------------- masks
+def run_masks(frames: list[RGBDFrame], prior: Any, mapper_config: Any, config: Any) -> Any:
+    """The mask stage of ``gom_graph.masks`` (its source and the category choice)."""
+    from gom_graph.masks import run_mask_stage
+
+    return run_mask_stage(frames, prior, mapper_config, config)
+
+
+def filter_masks(frames: list[RGBDFrame], config: GomConfig) -> list[str]:
+    """The input filters on the mask stage's masks: tiny masks and rarely seen objects."""
+    dropped = [note for frame in frames for note in _drop_small_masks(frame, config.input.min_mask_pixels)]
+    rare = {k for k, n in _views_per_object(frames).items() if n < config.input.min_views}
+    _drop_objects(frames, rare)
+    return dropped + [f"object {k}: its masks are in fewer than input.min_views = "
+                      f"{config.input.min_views} keyframes; skipped" for k in sorted(rare)]
+
+
+def apply_masks(frames: list[RGBDFrame], prior: Any, config: GomConfig, sequence: LoadedSequence,
+                components: "Components", show_progress: bool) -> tuple[list[RGBDFrame], GomConfig]:
+    """The keyframes with the mask stage's masks (filtered), and the run's config with the
+    prompts the stage set (``masks.prompt``)."""
+    with status(f"instance masks ({config.masks.source}) for {len(frames)} keyframes",
+                show_progress):
+        stage = components.make_masks(frames, prior, config.mapper, config.masks)
+    frames = [dataclasses.replace(f, instance_mask=None if f.instance_mask is None
+                                  else f.instance_mask.copy()) for f in stage.frames]
+    found = len({i for f in frames for i in f.instance_labels})
+    dropped = filter_masks(frames, config)
+    kept = len({i for f in frames for i in f.instance_labels})
+    sequence.masks = (f"the {stage.source} masks have {found} object(s)"
+                      + (f", {found - kept} dropped by the input filters" if found > kept else ""))
+    sequence.skipped += stage.notes + dropped
+    config = dataclasses.replace(config, prior=dataclasses.replace(
+        config.prior, prompts={**config.prior.prompts, **stage.prompts}))
+    sequence.skipped += check_prompts(frames, prior, config)
+    return frames, config
+
+
+def empty_map_reason(summary: "RunSummary") -> str:
+    """Why a run mapped no object, in one line."""
+    return (f"no object was mapped from {summary.num_frames} frames: {summary.masks or 'no masks'}"
+            "; -v lists what was dropped (--allow-empty accepts an empty map)")
 
 
 # ----------------------------------------------------------------------------- outputs
@@ -455,6 +503,8 @@ class Components:
     map_sequence: Callable[..., MapResult] = default_map_sequence
     make_sink: Callable[[Path], Sink] | None = None
     """Sink factory given the recording path; None = RerunSink (or NullSink when off)."""
+    make_masks: Callable[..., Any] = run_masks
+    """(keyframes, prior, mapper config, MaskConfig) -> gom_graph.masks.MaskStageResult."""
 
 
 def default_components() -> Components:
@@ -474,6 +524,8 @@ class RunSummary:
     map_metrics: dict[str, float]
     skipped: list[str]
     seconds: float
+    masks: str = ""
+    """What the mask stage gave (LoadedSequence.masks)."""
 
 
 def _make_sink(staging: Path, config: GomConfig, components: Components) -> tuple[Sink, str | None]:
@@ -499,10 +551,10 @@ def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Co
         odometry = components.estimate_odometry(sequence.frames, config)
     with status(f"loading the shape prior '{config.prior.name}'", show_progress):
         prior = components.load_prior(config)
-    sequence.skipped += check_prompts(sequence.frames, prior, config)
     keep = odometry.keyframes if odometry.keyframes is not None else range(len(sequence.frames))
     poses = [odometry.T_world_cam[k] for k in keep]
     frames = _with_poses([sequence.frames[k] for k in keep], poses)
+    frames, config = apply_masks(frames, prior, config, sequence, components, show_progress)
     with status(f"mapping {len(frames)} keyframes of {len(sequence.frames)} frames "
                 f"(mode {config.mode})", show_progress):
         result = components.map_sequence(frames, poses, odometry.noise, prior, config, sink)
@@ -535,7 +587,7 @@ def map_into(staging: Path, sequence_path: Path, config: GomConfig,
         extras = build_extras(result, sequence, config, per_object, per_map, recording)
         outputs.write_outputs(staging, result, extras)
     return RunSummary(staging, sequence.name, len(sequence.frames), result, per_object, per_map,
-                      sequence.skipped, time.perf_counter() - start)
+                      sequence.skipped, time.perf_counter() - start, sequence.masks)
 
 
 def run_map(sequence_path: Path, output_dir: Path, config: GomConfig, overwrite: bool = False,

@@ -25,6 +25,10 @@ evaluation:
   num_samples: 5000
   fscore_tau: 0.05         # metres
   max_match_distance: 0.5  # metres between box centres for a ground-truth match
+masks:                     # gom_graph.masks: the keyframes' instance masks
+  source: auto             # auto (dataset masks where they exist, else geometric), dataset, geometric, folder
+  folder: null             # the folder source: instance PNGs + labels.json (docs/formats.md)
+  prompt: null             # null: labels, else the prior's choice; auto: the prior's choice; or one text prompt
 input:
   min_mask_pixels: 50      # smaller instance masks are dropped (logged)
   min_views: 2             # objects seen in fewer frames are skipped (logged)

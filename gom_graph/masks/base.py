@@ -47,6 +47,9 @@ class GeometricMaskConfig:
     """A plane whose normal is this close to world z is horizontal (floor, table top)."""
     floor_margin: float = 0.03
     """Voxels less than this above the floor plane (or below it) are floor."""
+    floor_band: float = 0.12
+    """Horizontal plane pieces this close (metres) to the floor's height are floor too (a
+    real floor is not quite flat in the depth: distortion at range, pose errors)."""
     support_min_side: float = 1.5
     """A plane spanning at least this (metres) along its shorter in-plane axis and
     ``support_min_length`` along the longer one is room structure (floor, ceiling, wall)."""
@@ -55,8 +58,21 @@ class GeometricMaskConfig:
     holding_height: float = 0.3
     """A horizontal plane above the floor holds objects when at least ``min_cluster_voxels``
     voxels lie up to this far above its own footprint (a table top)."""
+    side_gap: float = 0.2
+    side_depth: float = 0.15
+    """A table top's rim has free space from ``side_gap`` to ``side_gap + side_depth`` below
+    it (an apron may hang higher); a solid body's top face has its sides there."""
+    max_side_fraction: float = 0.3
+    """A horizontal plane whose rim has sides below it for more than this fraction is the top
+    of a solid body (a mattress, a cabinet), which holds nothing."""
+    min_held_height: float = 0.08
+    """What a plane holds rises at least this far above it (a thinner layer is the plane's
+    own depth noise)."""
     holding_min_voxels: int = 30
     """Voxels above a table top's footprint that make it a support."""
+    stack_gap: float = 0.1
+    """Clusters stacked closer than this (metres), one's footprint within the other's, are one
+    object (a table top over its legs)."""
     min_cluster_voxels: int = 120
     """Clusters with fewer voxels are dropped."""
     min_extent: float = 0.15

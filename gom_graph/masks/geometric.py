@@ -152,6 +152,8 @@ def holds_objects(plane: Plane, centres: np.ndarray, free: np.ndarray,
     footprint[cells[:, 0], cells[:, 1]] = True
     footprint = ndimage.binary_fill_holes(ndimage.binary_closing(footprint, iterations=2))
     interior = ndimage.binary_erosion(footprint, iterations=3)
+    if not is_thin_top(footprint, interior, lo, height, centres[free], config):
+        return False
     others = centres[free]
     near = np.all((others[:, :2] >= lo - 0.3) & (others[:, :2] <= top[:, :2].max(0) + 0.3), axis=1)
     others = others[near]
@@ -159,13 +161,31 @@ def holds_objects(plane: Plane, centres: np.ndarray, free: np.ndarray,
     for label in np.unique(labels):
         part = others[labels == label]
         if (len(part) < config.holding_min_voxels or part[:, 2].min() < height - config.plane_distance
-                or part[:, 2].min() > height + config.holding_height):
+                or part[:, 2].min() > height + config.holding_height
+                or part[:, 2].max() < height + config.min_held_height):
             continue
         cells = np.floor((part[:, :2] - lo) / size).astype(int)
         inside = np.all((cells >= 0) & (cells < footprint.shape), axis=1)
         if inside.mean() > 0.8 and interior[cells[inside, 0], cells[inside, 1]].mean() > 0.8:
             return True
     return False
+
+
+def is_thin_top(footprint: np.ndarray, interior: np.ndarray, lo: np.ndarray, height: float,
+                others: np.ndarray, config: GeometricMaskConfig) -> bool:
+    """Whether a horizontal plane is a slab with free space beneath its rim (a table top), not
+    the top face of a solid body (a mattress, a cabinet), whose sides go down from the rim."""
+    size = config.voxel_size
+    below = others[(others[:, 2] < height - config.side_gap)
+                   & (others[:, 2] > height - config.side_gap - config.side_depth)]
+    cells = np.floor((below[:, :2] - lo) / size).astype(int)
+    inside = np.all((cells >= 0) & (cells < footprint.shape), axis=1)
+    sides = np.zeros(footprint.shape, bool)
+    sides[cells[inside, 0], cells[inside, 1]] = True
+    rim = footprint & ~interior
+    if not rim.any():
+        return False
+    return float(ndimage.binary_dilation(sides, iterations=1)[rim].mean()) < config.max_side_fraction
 
 
 def plane_pieces(planes: list[Plane], centres: np.ndarray, size: float) -> list[Plane]:
@@ -194,6 +214,11 @@ def support_mask(centres: np.ndarray, config: GeometricMaskConfig) -> np.ndarray
     if floors:
         floor = min(floors, key=lambda p: float(np.median(centres[p.inliers, 2])))
         support |= centres @ floor.coefficients[:3] + floor.coefficients[3] < config.floor_margin
+        floor_z = float(np.median(centres[floor.inliers, 2]))
+        for plane in planes:  # floor pieces of a not quite flat floor (depth distortion at range)
+            if is_horizontal(plane, config) and \
+                    abs(float(np.median(centres[plane.inliers, 2])) - floor_z) < config.floor_band:
+                support[plane.inliers] = True
     for plane in planes:
         if (len(plane.inliers) >= config.holding_min_voxels and is_horizontal(plane, config)
                 and not support[plane.inliers].all()):
@@ -224,6 +249,32 @@ def connected_clusters(centres: np.ndarray, size: float) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
+def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
+    """Labels with vertically stacked clusters joined: a cluster whose floor footprint lies
+    mostly within another's and whose height range meets it within ``stack_gap`` (a table top
+    over its legs, whose joint the views do not see)."""
+    ids = np.unique(labels)
+    lo = np.array([centres[labels == i].min(0) for i in ids])
+    hi = np.array([centres[labels == i].max(0) for i in ids])
+    parent = np.arange(len(ids))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    big = np.flatnonzero([np.sum(labels == i) >= config.holding_min_voxels for i in ids])
+    for a in big:
+        for b in big:
+            overlap = np.clip(np.minimum(hi[a, :2], hi[b, :2]) - np.maximum(lo[a, :2], lo[b, :2]), 0, None)
+            area_b = np.prod(np.maximum(hi[b, :2] - lo[b, :2], config.voxel_size))
+            gap = max(lo[a, 2] - hi[b, 2], lo[b, 2] - hi[a, 2])
+            if a != b and np.prod(overlap) > 0.8 * area_b and gap < config.stack_gap:
+                parent[root(b)] = root(a)
+    roots = np.array([root(i) for i in range(len(ids))])
+    return roots[np.searchsorted(ids, labels)]
+
+
 def rejection(points: np.ndarray, config: GeometricMaskConfig) -> str | None:
     """Why a cluster is not an object (None when it may be one)."""
     if len(points) < config.min_cluster_voxels:
@@ -243,6 +294,7 @@ def segment(frames: list[RGBDFrame], config: GeometricMaskConfig) -> VoxelInstan
     vmap = build_voxel_map(frames, config)
     free = np.flatnonzero(~support_mask(vmap.centres, config))
     labels = connected_clusters(vmap.centres[free], config.voxel_size)
+    labels = merge_stacked(vmap.centres[free], labels, config) if len(labels) else labels
     order = np.argsort(-np.bincount(labels), kind="stable") if len(labels) else []
     codes, ids = [], []
     for cluster in order:

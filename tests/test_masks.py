@@ -1,0 +1,301 @@
+"""The mask stage: each source on generated scenes with the masks withheld, touching objects,
+the folder layout, the auto choice, the category choice and the empty-map exit code."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from fakes_io import FakePrior, fake_components, make_frame
+from gom_graph import cli, pipeline
+from gom_graph.data.generate import GenerationConfig, generate_dataset, render_frames, synthetic_intrinsics
+from gom_graph.data.procedural import TEST_SEED_OFFSET, make_shape
+from gom_graph.data.scene import Scene, SceneConfig, _object_mesh, _room
+from gom_graph.data.synthetic import SyntheticSequence
+from gom_graph.data.trajectory import make_trajectory
+from gom_graph.errors import InputError
+from gom_graph.geometry import rot_z
+from gom_graph.masks import MASK_SOURCES, run_mask_stage
+from gom_graph.masks import geometric
+from gom_graph.masks.auto import auto_choice
+from gom_graph.masks.base import UNLABELLED, CategoriseConfig, GeometricMaskConfig, MaskConfig
+from gom_graph.masks.categorise import CandidateScore, choose_category
+from gom_graph.types import GroundTruthObject, ObjectPose
+
+MIN_PIXELS = 150
+"""Objects with fewer visible pixels (within max_depth, over all frames) are not checked."""
+
+
+def withheld(frames):
+    """The frames without their instance masks (the ground truth stays with the test)."""
+    return [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+
+
+def coverage(truth_frames, masked_frames, max_depth: float) -> dict[int, dict[int, float]]:
+    """Ground-truth id -> {instance id: fraction of its visible pixels (depth < max_depth)}."""
+    out: dict[int, dict[int, float]] = {}
+    ids = sorted({i for f in truth_frames for i in f.instance_labels})
+    for gt in ids:
+        values = []
+        for truth, masked in zip(truth_frames, masked_frames):
+            near = truth.valid_depth & (np.nan_to_num(truth.depth) < max_depth)
+            values.append(masked.instance_mask[(truth.instance_mask == gt) & near])
+        values = np.concatenate(values)
+        if len(values) >= MIN_PIXELS:
+            found, counts = np.unique(values, return_counts=True)
+            out[gt] = dict(zip(found.tolist(), (counts / counts.sum()).tolist()))
+    return out
+
+
+def dominant(shares: dict[int, float]) -> tuple[int, float]:
+    """The instance (not background) covering most of an object, and its share."""
+    objects = {k: v for k, v in shares.items() if k != 0}
+    if not objects:
+        return 0, 0.0
+    best = max(objects, key=objects.get)
+    return best, objects[best]
+
+
+@pytest.fixture(scope="module")
+def scene_frames(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scene")
+    path = generate_dataset(root, n_scenes=1, split="test", seed=0, n_frames=8, width=160,
+                            height=120)[0]
+    sequence = SyntheticSequence(path)
+    return [sequence[i] for i in range(len(sequence))]
+
+
+def two_chairs_at_a_table(gap: float = 0.0) -> Scene:
+    """A table with a chair against each long side, their boxes ``gap`` apart (0: touching)."""
+    table, chair = make_shape("table", TEST_SEED_OFFSET + 1), make_shape("chair", TEST_SEED_OFFSET + 2)
+    ht, hc = table.half_extents_m, chair.half_extents_m
+    poses = [ObjectPose(np.eye(3), [0.0, 0.0, ht[2]], ht)]
+    for side in (-1, 1):  # each chair's front (+x) faces the table
+        poses.append(ObjectPose(rot_z(np.pi if side > 0 else 0.0),
+                                [side * (ht[0] + hc[0] + gap), 0.0, hc[2]], hc))
+    shapes = [table, chair, chair]
+    objects = [GroundTruthObject(i + 1, s.category, p, _object_mesh(s, p))
+               for i, (s, p) in enumerate(zip(shapes, poses))]
+    half = np.array([3.5, 3.5])
+    return Scene(0, objects, {o.object_id: s for o, s in zip(objects, shapes)},
+                 _room(np.random.default_rng(0), half, SceneConfig()), half, 1.3,
+                 np.array([0.0, 0.0, 0.5]))
+
+
+# ----------------------------------------------------------------------------- geometric
+def test_geometric_masks_find_the_generated_objects(scene_frames):
+    config = MaskConfig()
+    masked = MASK_SOURCES.get("geometric")(withheld(scene_frames), config)
+    shares = coverage(scene_frames, masked, config.geometric.max_depth)
+    assert len(shares) >= 2
+    winners = [dominant(s) for s in shares.values()]
+    assert all(share >= 0.5 for _, share in winners), shares
+    assert len({k for k, _ in winners}) == len(winners), "two objects share one instance"
+    # one id per object in every frame: an instance's pixels belong to one object
+    for instance in {k for k, _ in winners}:
+        owners = np.concatenate([t.instance_mask[m.instance_mask == instance]
+                                 for t, m in zip(scene_frames, masked)])
+        assert np.mean(owners == np.bincount(owners).argmax()) > 0.9
+    assert all(set(f.instance_labels.values()) <= {UNLABELLED} for f in masked)
+
+
+def test_geometric_masks_separate_touching_chairs_at_a_table():
+    scene = two_chairs_at_a_table(gap=0.0)
+    rng = np.random.default_rng(0)
+    poses = make_trajectory("orbit", 8, scene.centre, scene.cluster_radius_m, rng)
+    frames = list(render_frames(scene, poses, synthetic_intrinsics(160, 120), rng,
+                                GenerationConfig()))
+    config = MaskConfig()
+    masked = MASK_SOURCES.get("geometric")(withheld(frames), config)
+    shares = coverage(frames, masked, config.geometric.max_depth)
+    assert sorted(shares) == [1, 2, 3]
+    winners = [dominant(shares[k]) for k in (1, 2, 3)]
+    assert len({k for k, _ in winners}) == 3, shares
+    assert all(share >= 0.5 for _, share in winners), shares
+
+
+def box_surface(lo, hi, step: float) -> np.ndarray:
+    """Points on the surface of the box [lo, hi] at spacing ``step``."""
+    axes = [np.arange(a, b + 1e-9, step) for a, b in zip(lo, hi)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    on_face = np.any(np.isclose(grid, lo, atol=step / 2) | np.isclose(grid, hi, atol=step / 2), 1)
+    return grid[on_face]
+
+
+def floor(size: float, step: float) -> np.ndarray:
+    xs = np.arange(-size, size, step) + step / 2
+    return np.stack(np.meshgrid(xs, xs, [0.0], indexing="ij"), -1).reshape(-1, 3)
+
+
+def test_support_planes_are_the_floor_and_loaded_table_tops_only():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    cabinet = box_surface([-1.5 + v / 2, -0.3 + v / 2, v / 2], [-0.9, 0.3, 0.9], v)
+    top = np.stack(np.meshgrid(np.arange(0.4, 1.6, v) + v / 2, np.arange(-0.4, 0.4, v) + v / 2,
+                               [0.7 + v / 2], indexing="ij"), -1).reshape(-1, 3)
+    legs = np.concatenate([np.stack([np.full(20, x), np.full(20, y), np.arange(20) * v + v / 2], 1)
+                           for x in (0.45, 1.5) for y in (-0.35, 0.35)])
+    held = box_surface([0.9 + v / 2, -0.1 + v / 2, 0.73 + v], [1.2, 0.1, 0.95], v)
+    parts = [floor(3.0, v), cabinet, top, legs, held]
+    centres = np.concatenate(parts)
+    support = geometric.support_mask(centres, config)
+    sizes = np.cumsum([0] + [len(p) for p in parts])
+    share = [support[a:b].mean() for a, b in zip(sizes[:-1], sizes[1:])]
+    assert share[0] > 0.99          # the floor
+    assert share[1] < 0.2           # a solid cabinet's top is not a support
+    assert share[2] > 0.9           # a table top holding a box is
+    assert share[4] < 0.1           # the box it holds stays
+
+
+def test_flat_and_small_clusters_are_rejected():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    poster = np.stack(np.meshgrid(np.arange(0, 1.0, v), [0.0], np.arange(0, 0.8, v),
+                                  indexing="ij"), -1).reshape(-1, 3)
+    assert geometric.rejection(poster, config) == "too flat"
+    assert geometric.rejection(poster[:20], config) == "too small"
+    assert geometric.rejection(box_surface([0, 0, 0], [0.5, 0.4, 0.6], v), config) is None
+
+
+# ----------------------------------------------------------------------------- folder, dataset, auto
+def write_mask_folder(folder: Path, frames, labels: dict) -> None:
+    folder.mkdir()
+    (folder / "labels.json").write_text(json.dumps(labels))
+    for frame in frames:
+        Image.fromarray(frame.instance_mask.astype(np.uint16)).save(folder / f"{frame.index:06d}.png")
+
+
+def test_folder_source_reads_the_documented_layout(tmp_path):
+    frames = [make_frame(i, {1: "chair", 2: "table"}) for i in range(3)]
+    write_mask_folder(tmp_path / "masks", frames[:2], {"1": "chair"})
+    config = MaskConfig(source="folder", folder=tmp_path / "masks")
+    out = MASK_SOURCES.get("folder")(withheld(frames), config)
+    assert np.array_equal(out[0].instance_mask, frames[0].instance_mask)
+    assert out[0].instance_labels == {1: "chair", 2: UNLABELLED}  # 2 is not in labels.json
+    assert out[2].instance_labels == {} and not out[2].instance_mask.any()  # no PNG: no instances
+
+
+def test_folder_source_errors_name_the_problem(tmp_path):
+    frames = [make_frame(i) for i in range(2)]
+    with pytest.raises(InputError, match="does not exist"):
+        MASK_SOURCES.get("folder")(frames, MaskConfig(source="folder", folder=tmp_path / "none"))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="000000.png"):
+        MASK_SOURCES.get("folder")(frames, MaskConfig(source="folder", folder=tmp_path / "empty"))
+
+
+def test_dataset_source_needs_masks_and_auto_falls_back_to_geometric():
+    with_masks = [make_frame(i) for i in range(2)]
+    assert MASK_SOURCES.get("dataset")(with_masks, MaskConfig()) is with_masks
+    with pytest.raises(InputError, match="no frame of the sequence has instance masks"):
+        MASK_SOURCES.get("dataset")(withheld(with_masks), MaskConfig())
+    assert auto_choice(with_masks) == "dataset"
+    assert auto_choice(withheld(with_masks)) == "geometric"
+
+
+def test_one_prompt_labels_every_unlabelled_object(tmp_path):
+    frames = [make_frame(i, {1: "chair", 2: "table"}) for i in range(2)]
+    write_mask_folder(tmp_path / "masks", frames, {})
+    config = MaskConfig(source="folder", folder=tmp_path / "masks", prompt="table")
+    stage = run_mask_stage(withheld(frames), FakePrior(), None, config)
+    assert stage.frames[0].instance_labels == {1: "table", 2: "table"}
+    assert stage.prompts == {"table": "table"}
+
+
+# ----------------------------------------------------------------------------- prompt auto
+class ScoringMapper:
+    """A mapper whose fits leave a per-category loss; the prior's energy prefers ``liked``."""
+
+    def __init__(self, losses: dict[str, float], liked: str) -> None:
+        import torch
+
+        self.losses, self.torch = losses, torch
+        outer = self
+
+        class Prior:
+            categories = list(losses)
+
+            def encode_prompt(self, prompt):
+                return prompt
+
+            def energy(self, z, cond, **kwargs):
+                assert kwargs["seed"] == 0 and z == cond  # the same noise for every candidate
+                return torch.tensor(0.0 if cond == liked else 1.0)
+
+        self.prior = Prior()
+        outer.fitted = []
+
+    def prepare(self, observations):
+        return type("Batch", (), {"points_world": np.zeros((4, 3))})()
+
+    def initialise(self, batch, prompt):
+        return SimpleNamespace(z=prompt, category=prompt)
+
+    def refine(self, state, batch, prompt, iterations, optimise_pose, mode):
+        self.fitted.append((state.category, iterations, mode))
+        return state, [1.0]
+
+    def observation_losses(self, state, batch, points, generator):
+        return {"total": self.torch.tensor(self.losses[state.category])}
+
+    def total_loss(self, terms):
+        return terms["total"]
+
+
+def test_prompt_auto_picks_the_lowest_posterior_score():
+    mapper = ScoringMapper({"chair": 0.5, "table": 0.9, "sofa": 0.6}, liked="table")
+    best, scores = choose_category(mapper, [object()], CategoriseConfig(iterations=7))
+    assert [s.category for s in scores] == ["chair", "table", "sofa"]
+    assert best == "table"  # 0.9 + 0 beats 0.5 + 1 and 0.6 + 1
+    assert {(c, i, m) for c, i, m in mapper.fitted} == {(c, 7, "joint") for c in mapper.losses}
+    best, _ = choose_category(mapper, [object()], CategoriseConfig(energy_weight=0.1))
+    assert best == "chair"  # with a weak prior term the observation loss decides
+    assert isinstance(scores[0], CandidateScore) and scores[0].score == pytest.approx(1.5)
+
+
+# ----------------------------------------------------------------------------- CLI
+def test_a_map_without_objects_says_why_and_exits_2(tmp_path, monkeypatch):
+    frames = [make_frame(i, {}) for i in range(3)]  # no masks; a flat wall for geometric
+    monkeypatch.setattr(pipeline, "default_components", lambda: fake_components(frames))
+    runner = CliRunner()
+    result = runner.invoke(cli.app, ["map", str(tmp_path), "-o", str(tmp_path / "out")])
+    assert result.exit_code == 2, result.output
+    last = [line for line in result.stderr.splitlines() if line.strip()][-1]
+    assert last.startswith("error: no object was mapped") and "geometric masks have 0" in last
+    result = runner.invoke(cli.app, ["map", str(tmp_path), "-o", str(tmp_path / "out2"),
+                                     "--allow-empty"])
+    assert result.exit_code == 0, result.output
+
+
+def test_cli_mask_options_become_config_overrides(tmp_path):
+    assert cli.mask_overrides("geometric", None) == ["masks.source=geometric"]
+    assert cli.mask_overrides(str(tmp_path), "a chair") == [
+        "masks.source=folder", f'masks.folder="{tmp_path}"', 'masks.prompt="a chair"']
+    with pytest.raises(InputError, match="neither a source"):
+        cli.mask_overrides(str(tmp_path / "missing"), None)
+
+
+# ----------------------------------------------------------------------------- real data
+def test_geometric_masks_find_the_tum_cabinet(shared_data):
+    from gom_graph.data.tum import TUMSequence
+
+    path = shared_data / "tum_fr3_cabinet"
+    if not path.is_dir():
+        pytest.skip(f"the TUM cabinet subset is not at {path}")
+    sequence = TUMSequence(path)
+    frames = [sequence[i] for i in range(0, 10, 3)]  # one side of the loop
+    masked = MASK_SOURCES.get("geometric")(frames, MaskConfig())
+    largest = max({i for f in masked for i in f.instance_labels},
+                  key=lambda i: sum(int((f.instance_mask == i).sum()) for f in masked))
+    assert all(largest in f.instance_labels for f in masked)
+    points = np.concatenate([geometric.frame_points(f, 4.0)[0][(f.instance_mask.ravel()[
+        geometric.frame_points(f, 4.0)[1]] == largest)] for f in masked])
+    extents = np.percentile(points, 98, 0) - np.percentile(points, 2, 0)
+    assert 0.3 < extents[2] < 1.5 and extents[:2].max() < 2.0  # cabinet-sized, not the room
