@@ -89,10 +89,30 @@ def handles_errors(command: Callable) -> Callable:
     return wrapper
 
 
+def package_version() -> str:
+    """The installed package's version (the source tree's when it is not installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("gom-graph")
+    except PackageNotFoundError:
+        from gom_graph import __version__
+
+        return __version__
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        console.print(f"gom-graph {package_version()}")
+        raise typer.Exit()
+
+
 @app.callback()
 def main_options(
     verbose: int = typer.Option(0, "--verbose", "-v", count=True,
                                 help="More logging: -v info, -vv debug (and tracebacks)."),
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print the version and exit."),
 ) -> None:
     """gom-graph: turn a few one-sided RGB-D views into complete, posed, textured objects."""
     STATE.verbose = verbose
@@ -185,8 +205,9 @@ def mask_overrides(masks: str | None, prompt: str | None) -> list[str]:
 def map_command(
     sequence: Path = typer.Argument(..., help="Sequence folder."),
     format: Optional[str] = typer.Option(None, "--format", "-f",
-                                         help="Dataset format: synthetic, tum, scannet "
-                                              "[default: dataset.format of the config, synthetic]."),
+                                         help="Dataset format: synthetic, tum or scannet "
+                                              "(default: dataset.format of the config, "
+                                              "synthetic)."),
     output: Path = typer.Option(..., "--output", "-o", help="Output folder (created atomically)."),
     config: Optional[Path] = ConfigOption,
     set_: Optional[list[str]] = SetOption,
@@ -214,7 +235,7 @@ def map_command(
     cfg = load_config(config, [*([f"dataset.format={format}"] if format else []),
                                *executor_overrides(executor, ray_address),
                                *mask_overrides(masks, prompt), *(set_ or [])])
-    pipeline.load_plugins()
+    pipeline.check_names(cfg)  # every plug-in name is known before any frame is read
     batch = pipeline.sequence_folders(sequence)
     if batch is not None:
         print_batch(pipeline.run_batch(batch, output, cfg, overwrite))
@@ -381,23 +402,43 @@ def rerun_executable() -> str | None:
     return str(local) if local.is_file() else shutil.which("rerun")
 
 
+RRD_MAGIC = b"RRF"
+"""First bytes of a rerun recording file (RRF2 in current rerun releases)."""
+
+
+def check_recording(path: Path) -> None:
+    """InputError unless ``path`` is a readable, non-empty rerun recording."""
+    if not path.is_file():
+        raise InputError(f"recording {path} does not exist")
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(RRD_MAGIC) + 1)
+    except OSError as err:
+        raise InputError(f"cannot read recording {path}: {err.strerror}") from None
+    if not head.startswith(RRD_MAGIC):
+        raise InputError(f"{path} is not a rerun recording (.rrd); it is "
+                         f"{'empty' if not head else 'corrupt or another kind of file'}")
+
+
 @app.command("view")
 @handles_errors
 def view_command(
     recording: Path = typer.Argument(..., help="A recording.rrd (or an output folder)."),
     web: bool = typer.Option(False, "--web", help="Serve the web viewer instead of a window."),
+    host: str = typer.Option("127.0.0.1", "--host",
+                             help="Address the web viewer binds to (0.0.0.0 = every network "
+                                  "interface; only on a trusted network)."),
 ) -> None:
     """Open a recording in the rerun viewer."""
     path = recording / "recording.rrd" if recording.is_dir() else recording
-    if not path.is_file():
-        raise InputError(f"recording {path} does not exist")
+    check_recording(path)
     executable = rerun_executable()
     if executable is None:
         raise InputError("the rerun viewer is not installed (pip install rerun-sdk)")
     if not web and not has_display():
         raise InputError(f"no display found (DISPLAY is not set); copy {path} to a machine with "
                          f"a display and run `rerun {path.name}`, or use `gom-graph view --web {path}`")
-    command = [executable, *(["--web-viewer"] if web else []), str(path)]
+    command = [executable, *(["--web-viewer", "--bind", host] if web else []), str(path)]
     raise typer.Exit(subprocess.call(command))
 
 

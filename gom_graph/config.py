@@ -63,7 +63,8 @@ class InputConfig:
     min_mask_pixels: int = 50
     """Instance masks with fewer pixels are dropped from a frame (empty / one-pixel masks)."""
     min_views: int = 2
-    """Objects seen in fewer frames (after the mask filter) are skipped."""
+    """Objects seen in fewer frames (after the mask filter) are skipped; a lower value also
+    lowers ``backend.association.min_frames`` to it (1 maps objects seen once)."""
     min_valid_depth_fraction: float = 0.05
     """Frames with a smaller fraction of valid (finite, positive) depth pixels are skipped."""
     max_bad_frame_fraction: float = 0.5
@@ -288,7 +289,12 @@ def read_yaml(path: Path) -> dict:
     if not path.is_file():
         raise InputError(f"config file {path} does not exist")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as err:
+        raise InputError(f"config file {path} is not UTF-8 text (byte {err.start}: "
+                         f"{err.object[err.start:err.start + 1]!r}); save it as UTF-8") from None
+    except OSError as err:
+        raise InputError(f"cannot read config file {path}: {err.strerror}") from None
     except yaml.YAMLError as err:
         raise InputError(f"config file {path} is not valid YAML: {str(err).splitlines()[0]}") from None
     if data is None:
@@ -320,10 +326,60 @@ def apply_override(data: dict, text: str) -> dict:
     return _deep_merge(data, update)
 
 
+# ----------------------------------------------------------------------------- limits
+LIMITS: dict[str, tuple[float, float]] = {
+    "dataset.max_frames": (1, 1_000_000),
+    "input.min_mask_pixels": (0, 10_000_000),
+    "input.min_views": (1, 100_000),
+    "input.min_valid_depth_fraction": (0.0, 1.0),
+    "input.max_bad_frame_fraction": (0.0, 1.0),
+    "mapper.iterations": (0, 100_000),
+    "mapper.rays_per_iteration": (1, 1_000_000),
+    "mapper.points_per_iteration": (0, 1_000_000),
+    "mapper.n_yaw_hypotheses": (1, 360),
+    "mapper.mesh_resolution": (0, 512),
+    "backend.rounds": (1, 1_000),
+    "backend.refine_iterations": (0, 100_000),
+    "backend.lm_max_iterations": (1, 100_000),
+    "backend.mesh_resolution": (0, 512),
+    "output.view_crops": (0, 100),
+    "evaluation.num_samples": (1, 10_000_000),
+    "evaluation.fscore_tau": (1e-6, 100.0),
+    "evaluation.max_match_distance": (0.0, 1_000.0),
+}
+"""Inclusive [low, high] range of numeric config values: a run outside them is a typo or would
+not finish (``mapper.iterations = 1e9`` is years of CPU time), so it is refused up front."""
+
+
+def _value_at(config: Any, key: str) -> Any:
+    value = config
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def _number(value: float) -> str:
+    return f"{value:,}".replace(",", "_") if isinstance(value, int) else f"{value:g}"
+
+
+def check_limits(config: Any, limits: dict[str, tuple[float, float]] = LIMITS) -> None:
+    """InputError naming the key and its range when a value of ``config`` is out of bounds."""
+    for key, (low, high) in limits.items():
+        value = _value_at(config, key)
+        if value is None:
+            continue
+        if not low <= value <= high:
+            raise InputError(f"config key '{key}' must lie in [{_number(low)}, {_number(high)}], "
+                             f"got {_number(value)}")
+
+
 def load_config(path: Path | None = None, overrides: list[str] | tuple[str, ...] = (),
                 layers: tuple[Path, ...] = (DEFAULT_CONFIG,)) -> GomConfig:
-    """Resolve defaults, the YAML ``layers``, the user file ``path`` and ``overrides``, in order."""
-    return load_section(GomConfig, path, overrides, layers)
+    """Resolve defaults, the YAML ``layers``, the user file ``path`` and ``overrides``, in order,
+    and check every numeric value against ``LIMITS``."""
+    config = load_section(GomConfig, path, overrides, layers)
+    check_limits(config)
+    return config
 
 
 def load_section(cls: type, path: Path | None = None, overrides: list[str] | tuple[str, ...] = (),

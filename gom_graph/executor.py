@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import traceback
 from abc import ABC, abstractmethod
 from collections import deque
@@ -248,7 +249,11 @@ class RayExecutor(Executor):
                                            "runtime_env": runtime_env, "log_to_driver": True}
             if address is None:  # a new local instance, never someone else's cluster
                 init_kwargs["num_cpus"] = num_cpus
-            ray.init(**init_kwargs)
+            try:
+                ray.init(**init_kwargs)
+            except (ConnectionError, RuntimeError, ValueError) as err:
+                where = f"the Ray cluster at {address!r}" if address else "a local Ray instance"
+                raise InputError(f"cannot connect to {where}: {str(err).splitlines()[0]}") from None
         elif address is not None or num_cpus is not None:
             log.info("Ray is already initialised in this process; address/num_cpus are ignored")
         self._actor_cls = ray.remote(num_cpus=cpus_per_worker, max_restarts=0)(ObjectWorker)
@@ -397,8 +402,21 @@ def get_executor(name: str, **kwargs: Any) -> Executor:
     return EXECUTORS[name](**kwargs)
 
 
-def executor_from_config(config: ExecutorConfig) -> Executor:
-    """The executor a config names, with the options that executor takes."""
+RAY_ADDRESS = re.compile(r"(auto|local|ray://[^\s/:]+(:\d+)?|[^\s/:]+:\d+)")
+"""Accepted ``ray_address`` forms: auto, local, ray://host[:port] (Ray client), host:port."""
+
+
+def check_executor_config(config: ExecutorConfig) -> None:
+    """InputError for an unknown executor or a malformed Ray address (before any work)."""
     if config.name not in EXECUTORS:
         raise InputError(f"unknown executor '{config.name}'; known: {', '.join(sorted(EXECUTORS))}")
+    address = config.ray_address
+    if address is not None and not RAY_ADDRESS.fullmatch(address):
+        raise InputError(f"bad Ray address {address!r}: expected auto, local, "
+                         "ray://host:port or host:port")
+
+
+def executor_from_config(config: ExecutorConfig) -> Executor:
+    """The executor a config names, with the options that executor takes."""
+    check_executor_config(config)
     return EXECUTORS[config.name].from_config(config)

@@ -63,8 +63,10 @@ def check_rigid(T: np.ndarray, what: str = "pose", tol: float = 1e-3) -> np.ndar
     are re-orthonormalised; anything worse raises InputError.
     """
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise InputError(f"{what}: expected a finite 4x4 matrix, got shape {T.shape}")
+    if T.shape != (4, 4):
+        raise InputError(f"{what}: expected a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{what}: the pose has non-finite values (NaN or inf)")
     R = T[:3, :3]
     err = np.abs(R.T @ R - np.eye(3)).max()
     if err > tol or np.linalg.det(R) < 0 or np.abs(T[3] - [0, 0, 0, 1]).max() > 1e-6:

@@ -307,6 +307,17 @@ class PromptModeRefiner:
                                   optimise_pose, mode=self.mode, start_iteration=start)
 
 
+def backend_config(config: GomConfig) -> Any:
+    """The back-end settings of a run: the run's mapper and mesh resolution, and an association
+    that keeps tracks seen in ``input.min_views`` frames (1: objects seen once are mapped)."""
+    association = config.backend.association
+    association = dataclasses.replace(association, min_frames=min(association.min_frames,
+                                                                  config.input.min_views))
+    return dataclasses.replace(config.backend, mapper_config=config.mapper,
+                               mesh_resolution=config.mapper.mesh_resolution,
+                               association=association)
+
+
 def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: GomConfig, sink):
     """The factor-graph back-end with the run's mapper settings, prompts and mode."""
     from gom_graph.executor import executor_from_config
@@ -318,8 +329,7 @@ def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: 
     get_mode(config.mode)  # unknown modes fail before any work
     refiner = PromptModeRefiner(ObjectMapper(prior, config.mapper, sink), config.prior.prompts,
                                 config.mode)
-    backend = dataclasses.replace(config.backend, mapper_config=config.mapper,
-                                  mesh_resolution=config.mapper.mesh_resolution)
+    backend = backend_config(config)
     with executor_from_config(config.executor) as executor:
         refinement = ExecutorRefinement(
             executor, refine_spec(prior, config.mapper),
@@ -544,6 +554,15 @@ def _with_poses(frames: list[RGBDFrame], poses: list[np.ndarray]) -> list[RGBDFr
     return [dataclasses.replace(f, T_world_cam=T) for f, T in zip(frames, poses)]
 
 
+def step_noise(odometry: Odometry, n_keyframes: int, config: GomConfig) -> Any:
+    """The odometry step noise for the back-end. A single keyframe has no odometry step (and no
+    odometry factor): it gets the exact-source sigmas, which no factor uses."""
+    if odometry.noise is not None or n_keyframes > 1:
+        return odometry.noise
+    exact = config.odometry.step_noise
+    return np.array([np.deg2rad(exact.exact_sigma_rot_deg)] * 3 + [exact.exact_sigma_trans] * 3)
+
+
 def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Components,
          show_progress: bool) -> MapResult:
     with status(f"odometry ({config.odometry.source}) over {len(sequence.frames)} frames",
@@ -557,7 +576,10 @@ def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Co
     frames, config = apply_masks(frames, prior, config, sequence, components, show_progress)
     with status(f"mapping {len(frames)} keyframes of {len(sequence.frames)} frames "
                 f"(mode {config.mode})", show_progress):
-        result = components.map_sequence(frames, poses, odometry.noise, prior, config, sink)
+        result = components.map_sequence(frames, poses, step_noise(odometry, len(frames), config),
+                                         prior, config, sink)
+    for obj in result.objects:  # the prompt each object's shape was conditioned on
+        obj.prompt = config.prior.prompts.get(obj.category, obj.category)
     for frame in frames:  # keyframes with their optimised poses
         sink.log_frame(frame, result.T_world_cam.get(frame.index, frame.T_world_cam))
     for obj in result.objects:

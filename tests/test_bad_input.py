@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from fakes_io import (INTR, fake_components, make_frame, missing_prior, write_tum_sequence)
+from fakes_io import (INTR, coloured_box, fake_components, gt_pose, make_frame, missing_prior,
+                      write_tum_sequence)
 from gom_graph import cli, pipeline
 from gom_graph.config import load_config
 from gom_graph.errors import InputError
@@ -81,7 +82,7 @@ def test_one_corrupt_image_is_a_logged_skip(tmp_path, caplog, monkeypatch):
     monkeypatch.setattr(pipeline, "default_components",
                         lambda: fake_components(load_sequence=pipeline.load_sequence))
     with caplog.at_level(logging.WARNING, logger="gom_graph"):
-        result = _map(tmp_path, "--format", "tum", seq=seq)
+        result = _map(tmp_path, "--format", "tum", "--allow-empty", seq=seq)  # TUM has no masks
     assert result.exit_code == 0, result.output
     assert "skipped 1 unreadable frame(s); first: frame 2: corrupt or unreadable image" in caplog.text
     stamps, _ = outputs.read_trajectory_tum(tmp_path / "out" / "trajectory.txt")
@@ -408,10 +409,289 @@ def test_train_prior_config_sections_are_typed():
     assert config.prior.steps == 7 and str(config.output_dir) == "/tmp/gom-weights"
 
 
-def test_frames_without_any_mask_warn(tmp_path, use_frames, caplog):
-    frames = [make_frame(i, {}) for i in range(3)]
-    use_frames(frames)
-    with caplog.at_level(logging.WARNING, logger="gom_graph"):
-        assert _map(tmp_path).exit_code == 0
-    assert "no frame has instance masks" in caplog.text
+def test_frames_without_any_mask_give_an_empty_map_only_when_allowed(tmp_path, use_frames):
+    use_frames([make_frame(i, {}) for i in range(3)])
+    result = _map(tmp_path)
+    assert result.exit_code == 2 and "error: no object was mapped from 3 frames" in result.stderr
+    assert "Traceback" not in result.output
+    assert _map(tmp_path, "--allow-empty", "--overwrite").exit_code == 0
     assert _objects(tmp_path) == {}
+
+
+# ----------------------------------------------------------------------------- reliability fixes
+def _synthetic_sequence(root, n=3):
+    """A tiny synthetic-format sequence written by the real writer (fake frames, no rendering)."""
+    from gom_graph.data.synthetic import write_sequence
+    from gom_graph.types import GroundTruthObject
+
+    chair = GroundTruthObject(1, "chair", gt_pose(1), coloured_box(gt_pose(1)))
+    return write_sequence(root, INTR, [make_frame(i) for i in range(n)], [chair])
+
+
+@pytest.fixture
+def real_loader(monkeypatch):
+    """The real dataset loaders, then the instant fake odometry, prior and mapping."""
+    monkeypatch.setattr(pipeline, "default_components",
+                        lambda: fake_components(load_sequence=pipeline.load_sequence))
+
+
+def _save_8bit(path, value=200):
+    from PIL import Image
+
+    Image.fromarray(np.full((INTR.height, INTR.width), value, np.uint8)).save(path)
+
+
+def _no_reading(monkeypatch):
+    """Components whose loader fails the test if any frame is read."""
+    def read(*args, **kwargs):
+        raise AssertionError("frames were read before the config was checked")
+    monkeypatch.setattr(pipeline, "default_components", lambda: fake_components(load_sequence=read))
+
+
+def test_config_file_not_utf8(tmp_path):
+    (tmp_path / "latin1.yaml").write_bytes("seed: 1 # caf\xe9\n".encode("latin-1"))
+    assert_clean_failure(_map(tmp_path, "-c", tmp_path / "latin1.yaml"), tmp_path,
+                         "is not UTF-8 text")
+
+
+def test_config_file_is_a_folder(tmp_path):
+    (tmp_path / "conf.yaml").mkdir()
+    assert_clean_failure(_map(tmp_path, "-c", tmp_path / "conf.yaml"), tmp_path, "does not exist")
+
+
+def test_string_fx_in_camera_json(tmp_path, real_loader):
+    write_tum_sequence(tmp_path / "seq", camera={"fx": "forty", "fy": 40.0, "cx": 16, "cy": 12,
+                                                  "width": 32, "height": 24})
+    line = assert_clean_failure(_map(tmp_path, "--format", "tum", seq=tmp_path / "seq"),
+                                tmp_path, "camera.json", "non-numeric intrinsics")
+    assert "internal error" not in line
+
+
+def test_camera_json_not_an_object(tmp_path, real_loader):
+    seq = write_tum_sequence(tmp_path / "seq")
+    (seq / "camera.json").write_text("[40, 40, 16, 12]")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path, "must hold an object")
+
+
+def test_zero_depth_scale_in_camera_json(tmp_path, real_loader):
+    write_tum_sequence(tmp_path / "seq", camera={"fx": 40.0, "fy": 40.0, "cx": 16, "cy": 12,
+                                                  "width": 32, "height": 24, "depth_scale": 0})
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=tmp_path / "seq"), tmp_path,
+                         "depth_scale must be a positive number", "got 0")
+
+
+@pytest.mark.parametrize("scale", ["0", "-5000", ".nan"])
+def test_bad_depth_scale_option(tmp_path, real_loader, scale):
+    write_tum_sequence(tmp_path / "seq")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", "--set",
+                              f"dataset.options={{depth_scale: {scale}}}", seq=tmp_path / "seq"),
+                         tmp_path, "dataset.options: depth_scale must be a positive number")
+
+
+def test_zero_depth_scale_in_synthetic_meta(tmp_path, real_loader):
+    seq = _synthetic_sequence(tmp_path / "seq")
+    meta = json.loads((seq / "meta.json").read_text())
+    (seq / "meta.json").write_text(json.dumps({**meta, "depth_scale": 0}))
+    assert_clean_failure(_map(tmp_path, seq=seq), tmp_path, "meta.json", "depth_scale")
+
+
+def test_8bit_depth_in_synthetic_format(tmp_path, real_loader):
+    seq = _synthetic_sequence(tmp_path / "seq")
+    for path in (seq / "depth").iterdir():
+        _save_8bit(path)
+    assert_clean_failure(_map(tmp_path, seq=seq), tmp_path, "000000.png is 8-bit",
+                         "expected a 16-bit single-channel PNG (uint16, metres x 1000)")
+
+
+def test_8bit_depth_in_tum_format(tmp_path, real_loader):
+    seq = write_tum_sequence(tmp_path / "seq")
+    for path in (seq / "depth").iterdir():
+        _save_8bit(path)
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path, "0000.png is 8-bit",
+                         "16-bit", "metres x 5000")
+
+
+def test_8bit_depth_in_scannet_format(tmp_path, real_loader):
+    from test_data_loaders import make_scannet
+
+    make_scannet(tmp_path / "scene")
+    for path in (tmp_path / "scene" / "depth").iterdir():
+        _save_8bit(path)
+    assert_clean_failure(_map(tmp_path, "--format", "scannet", seq=tmp_path / "scene"), tmp_path,
+                         "is 8-bit", "16-bit")
+
+
+def test_rgb_depth_image_is_rejected(tmp_path, real_loader):
+    seq = write_tum_sequence(tmp_path / "seq")
+    from PIL import Image
+
+    for path in (seq / "depth").iterdir():
+        Image.fromarray(np.zeros((24, 32, 3), np.uint8)).save(path)
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path,
+                         "must be a 16-bit single-channel PNG", "mode RGB")
+
+
+def test_colour_and_depth_sizes_differ_in_synthetic_format(tmp_path, real_loader):
+    seq = _synthetic_sequence(tmp_path / "seq")
+    from PIL import Image
+
+    for path in (seq / "colour").iterdir():
+        Image.fromarray(np.zeros((12, 16, 3), np.uint8)).save(path)
+    assert_clean_failure(_map(tmp_path, seq=seq), tmp_path, "colour", "is 16x12",
+                         "the intrinsics say 32x24")
+
+
+def test_nan_pose_in_synthetic_frame(tmp_path, real_loader, caplog):
+    seq = _synthetic_sequence(tmp_path / "seq", n=4)
+    lines = (seq / "poses.txt").read_text().splitlines()
+    lines[2] = " ".join(lines[2].split()[:2] + ["nan"] * 12)  # frame 1
+    (seq / "poses.txt").write_text("\n".join(lines) + "\n")
+    with caplog.at_level(logging.WARNING, logger="gom_graph"):
+        assert _map(tmp_path, seq=seq).exit_code == 0
+    assert "frame 1 pose: the pose has non-finite values" in caplog.text
+    assert "got shape" not in caplog.text
+
+
+def test_non_finite_pose_message():
+    from gom_graph.geometry import check_rigid
+
+    T = np.eye(4)
+    T[0, 3] = np.inf
+    with pytest.raises(InputError, match="non-finite values"):
+        check_rigid(T)
+
+
+def test_quaternion_scaled_by_three_is_rejected(tmp_path, real_loader):
+    seq = write_tum_sequence(tmp_path / "seq")
+    (seq / "groundtruth.txt").write_text("0 0 0 0 0 0 0 3\n0.1 0 0 0 0 0 0 3\n0.2 0 0 0 0 0 0 3\n")
+    assert_clean_failure(_map(tmp_path, "--format", "tum", seq=seq), tmp_path,
+                         "quaternion has norm 3", "unit quaternions")
+
+
+def test_quaternion_rounding_is_normalised():
+    from gom_graph.data.tum import tum_pose_to_matrix
+
+    T = tum_pose_to_matrix("0 0 0 0 0 0.7071 0.7072".split())
+    np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+
+
+def test_sequence_is_a_file(tmp_path):
+    (tmp_path / "afile.txt").write_text("x")
+    line = assert_clean_failure(_map(tmp_path, seq=tmp_path / "afile.txt"), tmp_path,
+                                "is a file, not a folder", "expected a sequence folder")
+    assert "does not exist" not in line
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("mapper.iterations=1000000000", "'mapper.iterations' must lie in [0, 100_000]"),
+    ("backend.rounds=0", "'backend.rounds' must lie in [1, 1_000]"),
+    ("evaluation.num_samples=-1", "'evaluation.num_samples' must lie in"),
+    ("input.max_bad_frame_fraction=1.5", "'input.max_bad_frame_fraction' must lie in [0, 1]"),
+    ("mapper.mesh_resolution=100000", "'mapper.mesh_resolution' must lie in [0, 512]"),
+])
+def test_values_out_of_bounds_fail_before_reading(tmp_path, monkeypatch, override, fragment):
+    _no_reading(monkeypatch)
+    assert_clean_failure(_map(tmp_path, "--set", override), tmp_path, fragment)
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("prior.name=dreamfusion", "unknown shape prior 'dreamfusion'"),
+    ("mode=magic", "unknown mapping mode 'magic'"),
+    ("odometry.source=vins", "unknown pose source 'vins'"),
+    ("dataset.format=kitti", "unknown dataset 'kitti'"),
+    ("executor.name=spark", "unknown executor 'spark'"),
+])
+def test_unknown_names_fail_before_reading(tmp_path, monkeypatch, override, fragment):
+    _no_reading(monkeypatch)
+    assert_clean_failure(_map(tmp_path, "--set", override), tmp_path, fragment)
+
+
+@pytest.mark.parametrize("address", ["not an address", "http://", "ray://"])
+def test_malformed_ray_address(tmp_path, monkeypatch, address):
+    _no_reading(monkeypatch)
+    assert_clean_failure(_map(tmp_path, "--executor", "ray", "--ray-address", address), tmp_path,
+                         "bad Ray address")
+
+
+def test_unreachable_ray_address_is_an_input_error(monkeypatch):
+    import sys
+    import types
+
+    from gom_graph.executor import RayExecutor
+
+    def refuse(**kwargs):
+        raise ConnectionError(f"could not connect to {kwargs['address']}\nretrying")
+
+    monkeypatch.setitem(sys.modules, "ray", types.SimpleNamespace(is_initialized=lambda: False,
+                                                                  init=refuse))
+    with pytest.raises(InputError, match="cannot connect to the Ray cluster at '10.0.0.9:6379': "
+                                         "could not connect to 10.0.0.9:6379$"):
+        RayExecutor(address="10.0.0.9:6379")
+
+
+def test_single_frame_maps_with_min_views_1(tmp_path, use_frames):
+    use_frames([make_frame(0)])
+    result = _map(tmp_path, "--set", "input.min_views=1")
+    assert result.exit_code == 0, result.output
+    assert sorted(_objects(tmp_path)) == [1]
+
+
+def test_single_keyframe_gets_a_noise_model():
+    from gom_graph.config import load_config
+
+    config = load_config()
+    noise = pipeline.step_noise(pipeline.Odometry([np.eye(4)]), 1, config)
+    assert noise.shape == (6,) and (noise > 0).all()
+    assert pipeline.step_noise(pipeline.Odometry([np.eye(4)] * 2), 2, config) is None
+
+
+def test_min_views_1_lowers_the_association_minimum():
+    from gom_graph.config import load_config
+
+    assert pipeline.backend_config(load_config()).association.min_frames == 2
+    config = load_config(None, ["input.min_views=1"])
+    assert pipeline.backend_config(config).association.min_frames == 1
+
+
+def test_prompt_recorded_apart_from_category(tmp_path, use_frames):
+    use_frames([make_frame(i, {1: "chair", 2: "spaceship"}) for i in range(3)])
+    assert _map(tmp_path, "--set", "prior.prompts={chair: a wooden chair}").exit_code == 0
+    objects = _objects(tmp_path)
+    assert (objects[1]["category"], objects[1]["prompt"]) == ("chair", "a wooden chair")
+    assert (objects[2]["category"], objects[2]["prompt"]) == ("spaceship", "spaceship")
+
+
+def test_report_without_objects_folder(tmp_path, use_frames):
+    import shutil
+
+    use_frames(None)
+    assert invoke("map", tmp_path, "-o", tmp_path / "run").exit_code == 0
+    shutil.rmtree(tmp_path / "run" / "objects")
+    assert_clean_failure(invoke("report", tmp_path / "run", "-o", tmp_path / "out"), tmp_path,
+                         "objects is missing", "incomplete")
+
+
+def test_report_with_a_missing_mesh(tmp_path, use_frames):
+    use_frames(None)
+    assert invoke("map", tmp_path, "-o", tmp_path / "run").exit_code == 0
+    next((tmp_path / "run" / "objects").glob("*.ply")).unlink()
+    assert_clean_failure(invoke("report", tmp_path / "run", "-o", tmp_path / "out"), tmp_path,
+                         ".ply (object 1) is missing")
+
+
+def test_report_of_a_run_without_objects(tmp_path):
+    from gom_graph.mapping.result import MapResult
+
+    outputs.write_outputs(tmp_path / "run", MapResult([], {0: np.eye(4)}))
+    assert_clean_failure(invoke("report", tmp_path / "run", "-o", tmp_path / "out"), tmp_path,
+                         "0 mapped objects")
+
+
+@pytest.mark.parametrize("content", [b"", b"PK\x03\x04 a zip file"])
+def test_view_web_checks_the_recording(tmp_path, monkeypatch, content):
+    (tmp_path / "recording.rrd").write_bytes(content)
+    calls = []
+    monkeypatch.setattr(cli.subprocess, "call", lambda command: calls.append(command) or 0)
+    assert_clean_failure(invoke("view", "--web", tmp_path / "recording.rrd"), tmp_path,
+                         "is not a rerun recording")
+    assert calls == []

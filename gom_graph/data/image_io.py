@@ -40,12 +40,32 @@ def read_label_png(path: Path, size: tuple[int, int] | None = None) -> np.ndarra
     return np.asarray(image).astype(np.int32)
 
 
+def check_depth_scale_value(depth_scale: float, where: str) -> float:
+    """``depth_scale`` (raw depth units per metre) as a float, InputError unless finite and > 0."""
+    try:
+        scale = float(depth_scale)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: depth_scale must be a number, got {depth_scale!r}") from None
+    if not np.isfinite(scale) or scale <= 0:
+        raise InputError(f"{where}: depth_scale must be a positive number of raw depth units "
+                         f"per metre (e.g. 1000 for millimetres), got {depth_scale!r}")
+    return scale
+
+
 def read_depth_png(path: Path, depth_scale: float) -> np.ndarray:
-    """H x W float32 metres from a 16-bit PNG holding ``metres * depth_scale`` (0 = missing)."""
-    raw = np.asarray(_open(path))
+    """H x W float32 metres from a 16-bit PNG holding ``metres * depth_scale`` (0 = missing).
+
+    8-bit depth is refused: it cannot hold millimetres (or TUM's 1/5000 m) beyond 0.25 m, and
+    nearly always means the depth was saved with the wrong bit depth."""
+    depth_scale = check_depth_scale_value(depth_scale, str(path))
+    image = _open(path)
+    raw = np.asarray(image)
+    expected = f"a 16-bit single-channel PNG (uint16, metres x {depth_scale:g})"
     if raw.ndim != 2 or raw.dtype.kind not in "ui":
-        raise InputError(f"depth image {path} must be single-channel integer (16-bit PNG), "
-                         f"got shape {raw.shape} dtype {raw.dtype}")
+        raise InputError(f"depth image {path} must be {expected}, got mode {image.mode} "
+                         f"(shape {raw.shape}, dtype {raw.dtype})")
+    if raw.dtype.itemsize < 2:
+        raise InputError(f"depth image {path} is 8-bit (mode {image.mode}); expected {expected}")
     return (raw.astype(np.float32) / np.float32(depth_scale)).astype(np.float32)
 
 

@@ -22,8 +22,8 @@ from typing import Iterator
 
 import numpy as np
 
-from gom_graph.data.image_io import (check_depth_scale, read_colour, read_depth_png,
-                                     read_label_png)
+from gom_graph.data.image_io import (check_depth_scale, check_depth_scale_value, read_colour,
+                                     read_depth_png, read_label_png)
 from gom_graph.errors import InputError
 from gom_graph.geometry import check_rigid
 from gom_graph.registry import DATASETS
@@ -97,7 +97,7 @@ class ScanNetScene:
                 raise InputError(f"ScanNet scene {self.root} lacks the folder {self.root / sub}")
         if stride < 1:
             raise InputError(f"stride must be >= 1, got {stride}")
-        self.depth_scale = float(depth_scale)
+        self.depth_scale = check_depth_scale_value(depth_scale, "dataset.options")
         self.check_depth = check_depth
         frame_ids = sorted(int(p.stem) for p in (self.root / "color").glob("*.jpg")
                            if p.stem.isdigit())[::stride]

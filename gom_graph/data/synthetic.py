@@ -29,7 +29,8 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from gom_graph.data.image_io import read_colour, read_depth_png, read_label_png, read_text_rows
+from gom_graph.data.image_io import (check_depth_scale_value, read_colour, read_depth_png,
+                                     read_label_png, read_text_rows)
 from gom_graph.errors import InputError
 from gom_graph.io.atomic import atomic_output_dir
 from gom_graph.registry import DATASETS
@@ -217,6 +218,8 @@ class SyntheticSequence:
             raise InputError(f"{self.root}: unsupported format version {meta.get('version')!r}")
         if not isinstance(meta.get("n_frames"), int):
             raise InputError(f"{self.root / 'meta.json'}: n_frames must be an integer")
+        meta["depth_scale"] = check_depth_scale_value(meta.get("depth_scale", DEPTH_SCALE),
+                                                      str(self.root / "meta.json"))
         return meta
 
     def __len__(self) -> int:

@@ -23,8 +23,8 @@ from typing import Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from gom_graph.data.image_io import (check_depth_scale, read_colour, read_depth_png,
-                                     read_text_rows)
+from gom_graph.data.image_io import (check_depth_scale, check_depth_scale_value, read_colour,
+                                     read_depth_png, read_text_rows)
 from gom_graph.errors import InputError
 from gom_graph.geometry import make_T
 from gom_graph.registry import DATASETS
@@ -53,12 +53,27 @@ class FrameRecord:
     T_world_cam: np.ndarray | None
 
 
+QUATERNION_NORM_TOL = 0.01
+"""Quaternions whose norm is within 1% of 1 are normalised (rounding in text files); farther
+off they are refused: the file was not written as unit quaternions."""
+
+
+def unit_quaternion(q: np.ndarray, what: str) -> np.ndarray:
+    """``q`` (x y z w) normalised; InputError when its norm is more than 1% away from 1."""
+    norm = float(np.linalg.norm(q))
+    if not abs(norm - 1.0) <= QUATERNION_NORM_TOL:
+        raise InputError(f"{what}: the quaternion has norm {norm:.4g}, not 1 (tolerance "
+                         f"{QUATERNION_NORM_TOL:.0%}); write unit quaternions qx qy qz qw")
+    return np.asarray(q, dtype=np.float64) / norm
+
+
 def tum_pose_to_matrix(fields: list[str]) -> np.ndarray:
     """4 x 4 camera-to-world from ``tx ty tz qx qy qz qw`` strings."""
     values = np.array([float(f) for f in fields[:7]])
     if not np.all(np.isfinite(values)) or np.linalg.norm(values[3:]) < 1e-6:
         raise InputError(f"invalid TUM pose {' '.join(fields[:7])}")
-    return make_T(Rotation.from_quat(values[3:]).as_matrix(), values[:3])
+    q = unit_quaternion(values[3:], f"TUM pose {' '.join(fields[:7])}")
+    return make_T(Rotation.from_quat(q).as_matrix(), values[:3])
 
 
 def _float(text: str, path: Path) -> float:
@@ -135,9 +150,15 @@ def index_numbered_layout(root: Path) -> list[FrameRecord]:
 def read_camera_json(path: Path) -> tuple[CameraIntrinsics, float]:
     try:
         data = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
         raise InputError(f"cannot read camera file {path}: {err}") from None
-    return CameraIntrinsics.from_dict(data), float(data.get("depth_scale", TUM_DEPTH_SCALE))
+    if not isinstance(data, dict):
+        raise InputError(f"camera file {path} must hold an object, got {type(data).__name__}")
+    try:
+        intrinsics = CameraIntrinsics.from_dict(data)
+    except (TypeError, ValueError) as err:
+        raise InputError(f"camera file {path}: non-numeric intrinsics ({err})") from None
+    return intrinsics, check_depth_scale_value(data.get("depth_scale", TUM_DEPTH_SCALE), str(path))
 
 
 def default_intrinsics(root: Path) -> CameraIntrinsics:
@@ -166,7 +187,8 @@ class TUMSequence:
         file_intr, file_scale = (read_camera_json(camera_path) if camera_path.is_file()
                                  else (default_intrinsics(self.root), TUM_DEPTH_SCALE))
         self.intrinsics = intrinsics or file_intr
-        self.depth_scale = float(depth_scale or file_scale)
+        self.depth_scale = (file_scale if depth_scale is None
+                            else check_depth_scale_value(depth_scale, "dataset.options"))
         self.check_depth = check_depth
         self.records = self._index(max_time_diff)
         if not self.records:

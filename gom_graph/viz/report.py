@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 
 from gom_graph.errors import InputError
 from gom_graph.io.atomic import atomic_output_dir
-from gom_graph.io.outputs import load_map
+from gom_graph.io.outputs import OBJECTS_DIR, load_map
 
 RENDER_SIZE = (256, 256)
 BACKGROUND = np.array([1.0, 1.0, 1.0])
@@ -203,6 +203,25 @@ def cd_vs_views_figure(table: dict[str, dict[int, list[float]]]) -> Figure:
 
 
 # ----------------------------------------------------------------------------- entry
+def _record_files(record: dict) -> list[str]:
+    files = record.get("files", {})
+    names = [v for k, v in files.items() if k != "views" and isinstance(v, str)]
+    return names + list(files.get("views", []))
+
+
+def check_run_files(run_dir: Path, document: dict) -> None:
+    """InputError when a file that map.json lists (meshes, view crops) is missing, naming it."""
+    objects = document.get("objects", [])
+    if objects and not (run_dir / OBJECTS_DIR).is_dir():
+        raise InputError(f"{run_dir / OBJECTS_DIR} is missing, but map.json lists {len(objects)} "
+                         "object(s); the output folder is incomplete (copy the whole folder)")
+    for record in objects:
+        missing = [name for name in _record_files(record) if not (run_dir / name).is_file()]
+        if missing:
+            raise InputError(f"{run_dir / missing[0]} (object {record.get('id')}) is missing; "
+                             "the output folder is incomplete")
+
+
 def make_report(run_dir: Path, out_dir: Path, baseline: Path | None = None,
                 bench_csv: Path | None = None, overwrite: bool = False) -> list[Path]:
     """Write the report's PNG figures into ``out_dir`` (atomically); returns their paths."""
@@ -211,6 +230,12 @@ def make_report(run_dir: Path, out_dir: Path, baseline: Path | None = None,
     document = load_map(run_dir)
     baseline_document = load_map(baseline) if baseline is not None else None
     table = read_bench_csv(bench_csv) if bench_csv is not None else None
+    if not document.get("objects") and table is None:
+        raise InputError(f"{run_dir} has 0 mapped objects: there is nothing to draw (pass "
+                         "--bench for the CD-vs-views figure)")
+    check_run_files(run_dir, document)
+    if baseline is not None:
+        check_run_files(baseline, baseline_document)
     names = []
     with atomic_output_dir(out_dir, overwrite) as staging:
         for record in document.get("objects", []):
