@@ -6,8 +6,8 @@ There are no masks and no object ground truth, so both are made from the data:
   the floor plane, largest cluster;
 - reference box: yaw from the minimum-area rectangle of the reference's footprint, z from the
   floor to the top;
-- per-frame mask: the frame's own depth points above the floor plane, largest cluster (no
-  information from other frames).
+- per-frame masks: the library's geometric mask source (``gom_graph.masks.geometric``) over
+  the mapped frames, its largest instance.
 
 The object is then mapped from 1, 3 and 10 frames of one side of the loop (known cameras) and
 scored against the reference (CD in metres, IoU of world boxes).
@@ -21,13 +21,15 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull
 
 from gom_graph.geometry import backproject, rot_z, transform_points
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.bench.mapping import Scores, score
 from gom_graph.errors import GomGraphError
+from gom_graph.masks.base import GeometricMaskConfig, MaskConfig
+from gom_graph.masks.geometric import geometric_masks
 from gom_graph.prior.base import ShapePrior
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
 
@@ -41,13 +43,9 @@ class CabinetConfig:
     max_depth: float = 4.0
     """Depth beyond this (metres) is ignored."""
     min_height: float = 0.03
-    """Points less than this above the floor plane are floor."""
+    """Reference points less than this above the floor plane are floor."""
     cluster_eps: float = 0.05
-    """DBSCAN neighbourhood radius, metres."""
-    cluster_points: int = 4000
-    """Points kept (by random subsampling) for clustering a frame."""
-    mask_radius: float = 0.03
-    """A pixel joins the mask when its point lies this close to the chosen cluster."""
+    """DBSCAN neighbourhood radius of the reference's clustering, metres."""
     tsdf_voxel: float = 0.01
     """TSDF voxel size, metres."""
     downscale: int = 2
@@ -83,24 +81,29 @@ def frame_points_world(frame: RGBDFrame, max_depth: float) -> tuple[np.ndarray, 
     return transform_points(frame.T_world_cam, points_cam), valid
 
 
-def object_mask(frame: RGBDFrame, plane: np.ndarray, config: CabinetConfig,
-                rng: np.random.Generator) -> np.ndarray:
-    """H x W mask of the largest above-floor cluster seen in this frame alone."""
-    points, valid = frame_points_world(frame, config.max_depth)
-    above = heights(points, plane) > config.min_height
-    candidates = points[above]
-    mask = np.zeros(valid.shape, bool)
-    if len(candidates) < 50:
-        return mask
-    pick = rng.choice(len(candidates), min(config.cluster_points, len(candidates)), replace=False)
-    sample = candidates[pick]
-    cluster = sample[largest_cluster(sample, config.cluster_eps)]
-    if len(cluster) == 0:
-        return mask
-    dist, _ = cKDTree(cluster).query(candidates, distance_upper_bound=config.mask_radius)
-    pixels = np.flatnonzero(valid.ravel())[above]
-    mask.ravel()[pixels[np.isfinite(dist)]] = True
-    return mask
+def cabinet_masks(frames: list[RGBDFrame], config: GeometricMaskConfig = GeometricMaskConfig()
+                  ) -> list[np.ndarray]:
+    """H x W masks of the cabinet in each frame: the library's geometric mask source over the
+    frames (world-frame clusters, support planes removed), its instance with the most pixels."""
+    masked = geometric_masks(frames, MaskConfig(geometric=config))
+    counts: dict[int, int] = {}
+    for frame in masked:
+        ids, n = np.unique(frame.instance_mask[frame.instance_mask > 0], return_counts=True)
+        for i, c in zip(ids.tolist(), n.tolist()):
+            counts[i] = counts.get(i, 0) + c
+    if not counts:
+        return [np.zeros(f.depth.shape, bool) for f in frames]
+    best = max(counts, key=counts.get)
+    return [frame.instance_mask == best for frame in masked]
+
+
+def object_mask(frame: RGBDFrame, plane: np.ndarray | None = None,
+                config: CabinetConfig | None = None, rng: np.random.Generator | None = None
+                ) -> np.ndarray:
+    """H x W mask of the largest object seen in this frame alone (``cabinet_masks`` of the one
+    frame; ``plane`` and ``rng`` are not needed by the library segmenter and are ignored)."""
+    return cabinet_masks([frame], GeometricMaskConfig(
+        max_depth=(config or CabinetConfig()).max_depth))[0]
 
 
 def fuse_reference(frames: list[RGBDFrame], plane: np.ndarray,
@@ -194,7 +197,6 @@ def run_cabinet(sequence, prior: ShapePrior, mapper_config: MapperConfig,
     plane = floor_plane(sample)
     reference = fuse_reference(frames, plane, config)
     ref_box = reference_box(reference, plane)
-    rng = np.random.default_rng(0)
     if use_floor:
         floor_z = float(-plane[3] / plane[2])
         mapper_config = replace(mapper_config, icp=replace(mapper_config.icp, floor_z=floor_z))
@@ -202,9 +204,9 @@ def run_cabinet(sequence, prior: ShapePrior, mapper_config: MapperConfig,
     trials = []
     for n_views in views:
         picks = one_sided_views(n_views)
-        observations = [ObjectObservation(*downscale_frame(frames[i], config.downscale,
-                                                            object_mask(frames[i], plane, config, rng)))
-                        for i in picks]
+        masks = cabinet_masks([frames[i] for i in picks], GeometricMaskConfig(max_depth=config.max_depth))
+        observations = [ObjectObservation(*downscale_frame(frames[i], config.downscale, mask))
+                        for i, mask in zip(picks, masks)]
         for mode in modes:
             trial = CabinetTrial(n_views, mode, picks)
             trials.append(trial)

@@ -1,0 +1,237 @@
+"""The mask stage against its targets; prints Markdown tables.
+
+Usage:
+  python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4]
+  python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
+  python benchmarks/bench_masks.py timing [--frames 10]
+  python benchmarks/bench_masks.py tum --run OUT [--side-run OUT10]
+
+synthetic: each scene of DIR (``gom-graph generate``) mapped twice through the pipeline, with
+the dataset masks and with the masks withheld (``masks.source=geometric``, ``--prompt auto``):
+objects found (the pipeline's matching, any category, box IoU >= 0.5), false objects per
+scene, and the CD of the objects both runs found.
+categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
+3 views each): confusion matrix and accuracy.
+timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
+tum: the output folders of the README's TUM command (all frames, and ``dataset.max_frames=10``
+for the 10 frames of one side) against the fused-points reference of all 58 frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from gom_graph import metrics, pipeline
+from gom_graph.bench.mapping import select_views
+from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
+from gom_graph.data.synthetic import SyntheticSequence
+from gom_graph.masks.base import CategoriseConfig, MaskConfig
+
+TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
+FOUND_IOU = 0.5
+VISIBLE_PIXELS = 200
+"""A ground-truth object counts when at least 2 frames show this many of its pixels."""
+
+
+def command_line() -> str:
+    return f"python benchmarks/bench_masks.py {shlex.join(sys.argv[1:])}"
+
+
+def scenes_of(data: Path, n: int) -> list[Path]:
+    return (pipeline.sequence_folders(data) or [data])[:n]
+
+
+def map_scene(path: Path, out: Path, overrides: list[str]) -> pipeline.RunSummary:
+    config = load_config(overrides=["output.recording=false", "output.view_crops=0",
+                                    "evaluation.match_category=false", *overrides],
+                         layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+    return pipeline.run_map(path, out, config, overwrite=True, show_progress=False)
+
+
+def visible_objects(path: Path) -> set[int]:
+    sequence = SyntheticSequence(path)
+    counts = Counter()
+    for i in range(len(sequence)):
+        ids, n = np.unique(sequence[i].instance_mask, return_counts=True)
+        counts.update(int(k) for k, c in zip(ids, n) if k and c >= VISIBLE_PIXELS)
+    return {k for k, c in counts.items() if c >= 2}
+
+
+def found(summary: pipeline.RunSummary) -> dict[int, dict]:
+    """Ground-truth id -> metrics of the mapped object matched to it with IoU >= 0.5."""
+    return {int(m["ground_truth_id"]): m for m in summary.object_metrics.values()
+            if m["iou_aabb"] >= FOUND_IOU}
+
+
+def synthetic(args: argparse.Namespace) -> None:
+    rows, cd_pairs = [], []
+    with tempfile.TemporaryDirectory() as tmp:
+        for path in scenes_of(args.data, args.scenes):
+            visible = visible_objects(path)
+            runs = {}
+            for name, overrides in (("dataset", ["masks.source=dataset"]),
+                                    ("geometric", ["masks.source=geometric", "masks.prompt=auto"])):
+                start = time.perf_counter()
+                summary = map_scene(path, Path(tmp) / f"{path.name}-{name}", overrides)
+                hits = {k: v for k, v in found(summary).items() if k in visible}
+                false = len(summary.result.objects) - len(summary.object_metrics)
+                runs[name] = hits
+                rows.append([path.name, name, len(visible), len(hits), false,
+                             len(summary.result.objects), time.perf_counter() - start])
+                print(f"[{time.strftime('%H:%M:%S')}] {path.name} {name}: {len(hits)}/{len(visible)} "
+                      f"found, {false} false", flush=True)
+            both = set(runs["dataset"]) & set(runs["geometric"])
+            cd_pairs += [(runs["dataset"][k]["chamfer"], runs["geometric"][k]["chamfer"]) for k in both
+                         if "chamfer" in runs["dataset"][k] and "chamfer" in runs["geometric"][k]]
+    print(f"\nCommand: `{command_line()}`\n")
+    print("| scene | masks | visible objects | found (IoU >= 0.5) | false objects | mapped | s |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[6]:.0f} |")
+    for name in ("dataset", "geometric"):
+        sel = [r for r in rows if r[1] == name]
+        print(f"\n{name}: found {sum(r[3] for r in sel)}/{sum(r[2] for r in sel)} "
+              f"({sum(r[3] for r in sel) / max(sum(r[2] for r in sel), 1):.0%}), false objects per "
+              f"scene mean {np.mean([r[4] for r in sel]):.2f} max {max(r[4] for r in sel)}")
+    if cd_pairs:
+        d, g = np.array(cd_pairs).T
+        print(f"CD on the {len(cd_pairs)} objects both found: dataset {100 * d.mean():.2f} cm, "
+              f"geometric {100 * g.mean():.2f} cm, ratio {g.mean() / d.mean():.2f}")
+
+
+def categorise(args: argparse.Namespace) -> None:
+    from gom_graph.mapping.object_mapper import ObjectMapper
+    from gom_graph.mapping.observations import ObjectObservation
+    from gom_graph.masks.categorise import choose_category
+    from gom_graph.prior.bundled import BundledPrior
+
+    config = load_config(layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+    cat_config = CategoriseConfig(iterations=args.iterations, energy_weight=args.energy_weight)
+    prior = BundledPrior.load()
+    mapper = ObjectMapper(prior, config.mapper)
+    pairs = []
+    for path in scenes_of(args.data, 10_000):
+        sequence = SyntheticSequence(path)
+        for gt in sequence.ground_truth(load_meshes=False):
+            if len(pairs) >= args.max_objects:
+                break
+            views = select_views(sequence, gt.object_id, cat_config.max_views, VISIBLE_PIXELS)
+            if not views:
+                continue
+            observations = [ObjectObservation.from_instance(sequence[i], gt.object_id) for i in views]
+            chosen, _ = choose_category(mapper, observations, cat_config)
+            pairs.append((gt.category, chosen))
+            print(f"[{time.strftime('%H:%M:%S')}] {path.name} object {gt.object_id}: "
+                  f"{gt.category} -> {chosen}", flush=True)
+    categories = list(prior.categories)
+    print(f"\nCommand: `{command_line()}`\n\n{len(pairs)} objects, rows: true, columns: chosen\n")
+    print("| true \\ chosen | " + " | ".join(categories) + " |")
+    print("|---" * (len(categories) + 1) + "|")
+    for true in categories:
+        counts = Counter(c for t, c in pairs if t == true)
+        print(f"| {true} | " + " | ".join(str(counts.get(c, 0)) for c in categories) + " |")
+    accuracy = np.mean([t == c for t, c in pairs]) if pairs else float("nan")
+    print(f"\naccuracy {accuracy:.1%} ({sum(t == c for t, c in pairs)}/{len(pairs)}), "
+          f"chance {1 / len(categories):.0%}")
+
+
+def timing(args: argparse.Namespace) -> None:
+    from gom_graph.data.generate import generate_dataset
+    from gom_graph.data.tum import TUMSequence
+    from gom_graph.masks.geometric import geometric_masks
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        path = generate_dataset(Path(tmp), 1, "test", 0, n_frames=args.frames, width=640,
+                                height=480)[0]
+        sequence = SyntheticSequence(path)
+        sets = [("synthetic 640x480", [sequence[i] for i in range(len(sequence))])]
+        if TUM.is_dir():
+            tum = TUMSequence(TUM)
+            sets.append(("TUM cabinet 640x480", [tum[i] for i in range(args.frames)]))
+        for name, frames in sets:
+            start = time.perf_counter()
+            geometric_masks(frames, MaskConfig())
+            rows.append((name, len(frames), (time.perf_counter() - start) / len(frames)))
+    print(f"\nCommand: `{command_line()}` (torch threads {torch.get_num_threads()})\n")
+    print("| frames | keyframes | s per keyframe |\n|---|---|---|")
+    for name, n, s in rows:
+        print(f"| {name} | {n} | {s:.3f} |")
+
+
+def cabinet_reference(frames: list, config) -> tuple:
+    from gom_graph.bench.tum_cabinet import floor_plane, frame_points_world, fuse_reference, reference_box
+
+    sample = np.concatenate([frame_points_world(f, config.max_depth)[0][::97] for f in frames])
+    plane = floor_plane(sample)
+    reference = fuse_reference(frames, plane, config)
+    return reference, reference_box(reference, plane)
+
+
+def read_objects(run: Path) -> list[dict]:
+    return json.loads((run / "map.json").read_text())["objects"]
+
+
+def tum(args: argparse.Namespace) -> None:
+    import trimesh
+
+    from gom_graph.bench.tum_cabinet import CabinetConfig
+    from gom_graph.data.tum import TUMSequence
+    from gom_graph.types import ObjectPose
+
+    sequence = TUMSequence(args.data)
+    reference, ref_box = cabinet_reference([sequence[i] for i in range(len(sequence))],
+                                           CabinetConfig())
+    print(f"\nCommand: `{command_line()}`\n\nreference: {len(sequence)} frames, box half-extents "
+          f"{ref_box.scale.round(3).tolist()} m\n")
+    print("| run | objects | categories | best IoU (AABB) | its CD (cm) |\n|---|---|---|---|---|")
+    for run in [r for r in (args.run, args.side_run) if r is not None]:
+        objects = read_objects(run)
+        scored = []
+        for obj in objects:
+            p = obj["pose"]
+            pose = ObjectPose(np.array(p["R"]), np.array(p["t"]), np.array(p["scale"]))
+            mesh_path = run / obj["files"]["mesh_ply"] if obj.get("files", {}).get("mesh_ply") else None
+            cd = (metrics.chamfer_distance(trimesh.load(mesh_path, force="mesh"), reference)
+                  if mesh_path is not None and mesh_path.is_file() else float("nan"))
+            scored.append((metrics.box_iou_aabb(pose, ref_box), cd))
+        best = max(scored, default=(float("nan"), float("nan")))
+        print(f"| {run} | {len(objects)} | {', '.join(o['category'] for o in objects)} | "
+              f"{best[0]:.3f} | {100 * best[1]:.2f} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="suite", required=True)
+    p = sub.add_parser("synthetic")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--scenes", type=int, default=4)
+    p = sub.add_parser("categorise")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--max-objects", type=int, default=35)
+    p.add_argument("--iterations", type=int, default=CategoriseConfig.iterations)
+    p.add_argument("--energy-weight", type=float, default=CategoriseConfig.energy_weight)
+    p = sub.add_parser("timing")
+    p.add_argument("--frames", type=int, default=10)
+    p = sub.add_parser("tum")
+    p.add_argument("--data", type=Path, default=TUM)
+    p.add_argument("--run", type=Path, required=True)
+    p.add_argument("--side-run", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    {"synthetic": synthetic, "categorise": categorise, "timing": timing, "tum": tum}[args.suite](args)
+
+
+if __name__ == "__main__":
+    main()
