@@ -90,7 +90,7 @@ def test_stale_staging_folder_is_removed_and_logged(tmp_path, caplog):
         with atomic_output_dir(tmp_path / "other") as staging:
             atomic_write_text(staging / "a.txt", "x")
     assert not stale.exists()
-    assert f"removed {stale}" in caplog.text and "interrupted run" in caplog.text
+    assert f"interrupted run (process {DEAD_PID}): {stale}" in caplog.text
     assert sorted(os.listdir(tmp_path)) == ["other"]
 
 
@@ -105,3 +105,72 @@ def test_map_after_a_killed_run_leaves_no_staging_folder(tmp_path, monkeypatch):
     _fake_stale(tmp_path)
     assert invoke("map", tmp_path, "-o", tmp_path / "out").exit_code == 0
     assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
+
+
+# ----------------------------------------------------------------------------- kill -9
+TINY_RUN = ["-c", "gom_graph/configs/demo.yaml", "--set", "mapper.iterations=5",
+            "--set", "backend.rounds=1", "--set", "backend.refine_iterations=5",
+            "--set", "mapper.mesh_resolution=16", "--set", "evaluation.num_samples=300"]
+TIMING_STATS = ("seconds",)
+"""map.json stats that measure time, the only fields two runs of the same input may differ in."""
+
+
+def _map_process(scene: Path, out: Path, *extra: str) -> subprocess.Popen:
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "COLUMNS": "400"}
+    return subprocess.Popen([sys.executable, "-m", "gom_graph.cli", "map", str(scene), "-o",
+                             str(out), *TINY_RUN, *extra], cwd=root, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def _map_document(out: Path) -> dict:
+    document = json.loads((out / "map.json").read_text())
+    for key in TIMING_STATS:
+        document["stats"].pop(key, None)
+    return document
+
+
+def _kill_when_mapping(process: subprocess.Popen, parent: Path, delay: float) -> None:
+    """SIGKILL ``process`` ``delay`` seconds after its staging folder appeared."""
+    deadline = time.monotonic() + 120
+    while not any(p.startswith(STAGING_PREFIX) for p in os.listdir(parent)):
+        assert process.poll() is None, process.stderr.read().decode()
+        assert time.monotonic() < deadline, "the run never started writing"
+        time.sleep(0.05)
+    time.sleep(delay)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+
+
+@pytest.fixture(scope="module")
+def tiny_scene(tmp_path_factory) -> Path:
+    from gom_graph.data.generate import generate_dataset
+    from gom_graph.errors import PriorUnavailableError
+    from gom_graph.prior.bundled import BundledPrior
+
+    try:
+        BundledPrior.load()
+    except PriorUnavailableError as err:
+        pytest.skip(str(err))
+    root = tmp_path_factory.mktemp("scene")
+    return generate_dataset(root / "data", n_scenes=1, split="test", seed=0, n_frames=4,
+                            width=64, height=48)[0]
+
+
+@pytest.mark.slow
+def test_kill_9_then_overwrite_gives_the_uninterrupted_map(tiny_scene, tmp_path):
+    reference = _map_process(tiny_scene, tmp_path / "reference")
+    assert reference.wait() == 0, reference.stderr.read().decode()
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    killed = _map_process(tiny_scene, runs / "out")
+    _kill_when_mapping(killed, runs, delay=1.5)
+    assert killed.returncode == -signal.SIGKILL
+    assert not (runs / "out").exists()
+    assert [p for p in os.listdir(runs) if p.startswith(STAGING_PREFIX)]  # what SIGKILL leaves
+    again = _map_process(tiny_scene, runs / "out", "--overwrite")
+    _, stderr = again.communicate()
+    assert again.returncode == 0, stderr.decode()
+    assert "interrupted run" in stderr.decode()
+    assert os.listdir(runs) == ["out"]
+    assert _map_document(runs / "out") == _map_document(tmp_path / "reference")

@@ -144,8 +144,8 @@ def remove_stale_staging(parent: Path) -> list[Path]:
     for path in stale_staging_dirs(parent):
         shutil.rmtree(path, ignore_errors=True)
         if not path.exists():
-            log.warning("removed %s, the unfinished output of an interrupted run (process %s)",
-                        path, _STAGING_PID.match(path.name).group(1))
+            log.warning("removed the unfinished output of an interrupted run (process %s): %s",
+                        _STAGING_PID.match(path.name).group(1), path)
             removed.append(path)
     return removed
 
