@@ -182,6 +182,19 @@ def test_folder_source_reads_the_documented_layout(tmp_path):
     assert out[2].instance_labels == {} and not out[2].instance_mask.any()  # no PNG: no instances
 
 
+def test_folder_and_auto_sources_on_a_generated_scene(scene_frames, tmp_path):
+    labels = {str(k): v for f in scene_frames for k, v in f.instance_labels.items()}
+    write_mask_folder(tmp_path / "masks", scene_frames, labels)
+    stage = run_mask_stage(withheld(scene_frames), FakePrior(), None,
+                           MaskConfig(source="folder", folder=tmp_path / "masks"))
+    assert stage.source == "folder"
+    for truth, out in zip(scene_frames, stage.frames):
+        assert np.array_equal(out.instance_mask, truth.instance_mask)
+        assert out.instance_labels == truth.instance_labels
+    stage = run_mask_stage(scene_frames, FakePrior(), None, MaskConfig())  # auto: dataset masks
+    assert stage.source == "dataset" and stage.frames == scene_frames
+
+
 def test_folder_source_errors_name_the_problem(tmp_path):
     frames = [make_frame(i) for i in range(2)]
     with pytest.raises(InputError, match="does not exist"):
