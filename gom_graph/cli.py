@@ -61,6 +61,14 @@ def setup_logging(verbose: int) -> None:
     log.setLevel(level if verbose else logging.NOTSET)
 
 
+def quiet_library_progress() -> None:
+    """No progress bars from huggingface / transformers (the text encoder's "Loading weights"):
+    gom-graph draws its own. The variable also reaches Ray workers and later imports."""
+    os.environ.setdefault("HF_HUB_DISABLE_PROGRESS_BARS", "1")
+    if "transformers" in sys.modules:  # imported already: its flag was read at import
+        sys.modules["transformers"].utils.logging.disable_progress_bar()
+
+
 def fail(message: str, code: int = 1) -> None:
     err_console.print(f"error: {message}", markup=False, soft_wrap=True)
     raise typer.Exit(code)
@@ -117,6 +125,7 @@ def main_options(
     """gom-graph: turn a few one-sided RGB-D views into complete, posed, textured objects."""
     STATE.verbose = verbose
     setup_logging(verbose)
+    quiet_library_progress()
 
 
 ConfigOption = typer.Option(None, "--config", "-c", help="YAML config file (see gom_graph/configs/default.yaml).")
