@@ -153,3 +153,11 @@ def test_a_refinement_on_an_executor_returns_fitted_detail() -> None:
     refined, losses = refine_object(worker, ObjectTask(1, job, 0))
     assert len(losses) == 4 and refined.base == "decoder"
     assert not torch.equal(refined.detail_sdf, state.detail_sdf)  # carried and refined further
+
+
+def test_a_field_without_decoder_is_the_sphere_field_of_sphere_codes() -> None:
+    full = DetailField(decoder(), LATENT.shape, SPEC)
+    sphere_only = DetailField(None, LATENT.shape, SPEC)
+    code = object_code(torch.randn(LATENT.shape), 0.1 * torch.randn(SPEC.size), "sphere")
+    for a, b in zip(full(code, points()), sphere_only(code, points())):
+        assert torch.allclose(a, b, atol=1e-6)

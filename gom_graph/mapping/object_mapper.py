@@ -206,6 +206,8 @@ class ObjectMapper:
             lambda latent, points: functional_call(decoder, weights, (latent, points)),
             prior.latent_spec.shape, config.detail.spec)
         """The combined field ``(object code, points) -> (sdf, rgb)`` (``shape.detail``)."""
+        self._sphere_field = DetailField(None, prior.latent_spec.shape, config.detail.spec)
+        """The same for codes on the sphere base, without evaluating the decoder."""
 
     # ------------------------------------------------------------------ public API
     def prepare(self, observations: Observations) -> ObservationBatch:
@@ -277,6 +279,7 @@ class ObjectMapper:
         for i, step in enumerate(plan):
             iteration = start_iteration + i
             if step.observe and optimiser is not None:
+                self._gate_detail(state, mode_spec, (i + 0.5) / len(plan))
                 history.append(self._observation_step(state, batch, points, optimiser,
                                                       generator, object_id, iteration))
             if step.prior and mode_spec.prior_step is not None:
@@ -352,7 +355,8 @@ class ObjectMapper:
             return self.field(state.z)
         detail = zero_detail(self.config.detail.spec) if detail is None else detail
         code = object_code(self.prior.denormalise(state.z), detail, state.base)
-        return lambda points: self.code_field(code, points)
+        field = self._sphere_field if state.base == "sphere" else self.code_field
+        return lambda points: field(code, points)
 
     def with_detail(self, state: ObjectState, base: str = "decoder") -> ObjectState:
         """The state with zero detail grids where it has none, on ``base``."""
@@ -374,6 +378,15 @@ class ObjectMapper:
     def fits_detail(self, mode: Mode) -> bool:
         """Observation steps of ``mode`` move the detail grids."""
         return mode.shape_from_observations and (self.config.detail.enabled or mode.base != "decoder")
+
+    def _gate_detail(self, state: ObjectState, mode: Mode, progress: float) -> None:
+        """Hold the detail grids (no gradient, so Adam skips them) until ``progress`` (share
+        of the refinement done) reaches ``detail.start_fraction``."""
+        if state.detail_sdf is None or state.detail_rgb is None or not self.fits_detail(mode):
+            return
+        start = 0.0 if mode.base != "decoder" else self.config.detail.start_fraction
+        for grid in (state.detail_sdf, state.detail_rgb):
+            grid.requires_grad_(progress >= start)
 
     def detail_penalty(self, state: ObjectState) -> torch.Tensor:
         """Decay + smoothness of the state's detail grids (0 without grids)."""

@@ -110,10 +110,13 @@ def sphere_field(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 class DetailField:
     """``FieldModel`` over object codes: base field (decoder or sphere) + residual grids.
 
-    ``code`` is (L,) with points (..., 3), or a batch (B, L) with points (B, ..., 3).
+    ``code`` is (L,) with points (..., 3), or a batch (B, L) with points (B, ..., 3). Without a
+    ``decoder`` the field is the sphere base + residuals whatever the code's base weight (the
+    ``scratch`` mode's field, without the cost of a decoder it would multiply by 0).
     """
 
-    def __init__(self, decoder: Callable, latent_shape: tuple[int, ...], spec: DetailSpec) -> None:
+    def __init__(self, decoder: Callable | None, latent_shape: tuple[int, ...],
+                 spec: DetailSpec) -> None:
         self.decoder = decoder
         self.latent_shape = tuple(latent_shape)
         self.latent_size = math.prod(self.latent_shape)
@@ -135,14 +138,15 @@ class DetailField:
     def __call__(self, code: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         latent, weight, detail = self.split(code)
         sdf_grid, colour_grid = split_detail(detail, self.spec)
-        w = weight.reshape(tuple(weight.shape) + (1,) * (points.dim() - 1 - weight.dim()))
-        dec_sdf, dec_rgb = self.decoder(latent, points)
-        sph_sdf, sph_rgb = sphere_field(points)
+        sdf, rgb = sphere_field(points)
+        if self.decoder is not None:
+            w = weight.reshape(tuple(weight.shape) + (1,) * (points.dim() - 1 - weight.dim()))
+            dec_sdf, dec_rgb = self.decoder(latent, points)
+            sdf = w * dec_sdf + (1 - w) * sdf
+            rgb = w[..., None] * dec_rgb + (1 - w[..., None]) * rgb
         inside = points.clamp(-self.spec.bound, self.spec.bound)
-        sdf = (w * dec_sdf + (1 - w) * sph_sdf
-               + trilinear(sdf_grid, inside, self.spec.bound)[..., 0])
-        rgb = (w[..., None] * dec_rgb + (1 - w[..., None]) * sph_rgb
-               + trilinear(colour_grid, inside, self.spec.bound))
+        sdf = sdf + trilinear(sdf_grid, inside, self.spec.bound)[..., 0]
+        rgb = rgb + trilinear(colour_grid, inside, self.spec.bound)
         return sdf, rgb.clamp(0.0, 1.0)
 
 
@@ -188,3 +192,6 @@ class DetailConfig:
     """Adam step size of the colour residual (0..1)."""
     regulariser: DetailRegulariser = DetailRegulariser()
     """Decay and smoothness weights."""
+    start_fraction: float = 0.0
+    """Share of a refinement's iterations after which the grids start to move (the latent
+    and the pose settle first; the ``scratch`` mode always starts at once)."""
