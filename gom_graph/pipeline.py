@@ -26,6 +26,7 @@ from gom_graph.io.atomic import atomic_output_dir
 from gom_graph.mapping.result import MappedObject, MapResult
 from gom_graph.registry import DATASETS, POSE_SOURCES, PRIORS
 from gom_graph.types import GroundTruthObject, RGBDFrame
+from gom_graph.viz.progress import mapping_progress, odometry_progress, progress_enabled
 from gom_graph.viz.sink import NullSink, Sink
 
 log = logging.getLogger(__name__)
@@ -565,9 +566,10 @@ def step_noise(odometry: Odometry, n_keyframes: int, config: GomConfig) -> Any:
 
 def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Components,
          show_progress: bool) -> MapResult:
+    bars = progress_enabled(show_progress)  # bars with counts replace the spinners
     with status(f"odometry ({config.odometry.source}) over {len(sequence.frames)} frames",
-                show_progress):
-        odometry = components.estimate_odometry(sequence.frames, config)
+                show_progress and not bars), odometry_progress(sequence.frames, bars) as counted:
+        odometry = components.estimate_odometry(counted, config)
     with status(f"loading the shape prior '{config.prior.name}'", show_progress):
         prior = components.load_prior(config)
     keep = odometry.keyframes if odometry.keyframes is not None else range(len(sequence.frames))
@@ -575,9 +577,10 @@ def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Co
     frames = _with_poses([sequence.frames[k] for k in keep], poses)
     frames, config = apply_masks(frames, prior, config, sequence, components, show_progress)
     with status(f"mapping {len(frames)} keyframes of {len(sequence.frames)} frames "
-                f"(mode {config.mode})", show_progress):
+                f"(mode {config.mode})", show_progress and not bars), \
+            mapping_progress(sink, config.backend.rounds, bars) as counting_sink:
         result = components.map_sequence(frames, poses, step_noise(odometry, len(frames), config),
-                                         prior, config, sink)
+                                         prior, config, counting_sink)
     for obj in result.objects:  # the prompt each object's shape was conditioned on
         obj.prompt = config.prior.prompts.get(obj.category, obj.category)
     for frame in frames:  # keyframes with their optimised poses

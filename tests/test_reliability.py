@@ -210,3 +210,36 @@ def test_view_web_binds_to_localhost_by_default(tmp_path, monkeypatch):
     local, everywhere = calls
     assert local[local.index("--bind") + 1] == "127.0.0.1" and "--web-viewer" in local
     assert everywhere[everywhere.index("--bind") + 1] == "0.0.0.0"
+
+
+# ----------------------------------------------------------------------------- progress
+def test_progress_sink_counts_rounds_objects_and_iterations():
+    from gom_graph.viz.progress import ProgressSink
+
+    logged, rounds, iterations = [], [], []
+    inner = type("Inner", (), {"log_scalar": lambda self, *a: logged.append(a)})()
+    sink = ProgressSink(inner, lambda: rounds.append(1), iterations.append)
+    for it in range(3):
+        sink.log_scalar("objects/4/loss/total", 1.0, it)  # the driver's mapper
+        sink.log_scalar("objects/4/loss/depth", 1.0, it)  # a term: not an extra iteration
+        sink.log_scalar("objects/7/loss", 1.0, it)  # the executor's per-iteration loss
+    sink.log_scalar("graph/error", 0.5, 0)
+    assert iterations == [4, 7] * 3 and rounds == [1] and len(logged) == 10
+
+
+def test_counted_frames_advance_once_per_frame():
+    from gom_graph.viz.progress import CountedFrames
+
+    advanced = []
+    frames = CountedFrames(["a", "b", "c"], lambda: advanced.append(1))
+    assert len(frames) == 3 and frames[1] == "b" and not advanced
+    assert list(frames) == ["a", "b", "c"] and len(advanced) == 3
+
+
+def test_no_progress_output_without_a_terminal(tmp_path, monkeypatch):
+    from gom_graph.viz.progress import progress_enabled
+
+    monkeypatch.setattr(pipeline, "default_components", lambda: fake_components())
+    result = invoke("map", tmp_path, "-o", tmp_path / "out")
+    assert result.exit_code == 0 and result.stderr == ""
+    assert not progress_enabled(True) and not progress_enabled(False)
