@@ -243,3 +243,19 @@ def test_no_progress_output_without_a_terminal(tmp_path, monkeypatch):
     result = invoke("map", tmp_path, "-o", tmp_path / "out")
     assert result.exit_code == 0 and result.stderr == ""
     assert not progress_enabled(True) and not progress_enabled(False)
+
+
+def test_every_package_folder_is_declared_in_pyproject():
+    """setuptools warns about (and a wheel silently lacks) folders missing from ``packages``."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    config = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    declared = set(config["packages"])
+    folders = {".".join(p.relative_to(root).parts) for p in (root / "gom_graph").rglob("*")
+               if p.is_dir() and p.name != "__pycache__"
+               and any(f.is_file() and f.suffix != ".pyc" for f in p.iterdir())}
+    assert folders | {"gom_graph"} <= declared, sorted(folders - declared)
+    for package, patterns in config["package-data"].items():
+        folder = root / Path(*package.split("."))
+        assert all(any(folder.glob(pattern)) or pattern == "*.json" for pattern in patterns)
