@@ -37,7 +37,7 @@ def parse_setting(text: str) -> tuple[str, dict]:
     """``"name:key=value,key=value"`` -> (name, overrides)."""
     name, _, body = text.partition(":")
     overrides = {}
-    for item in filter(None, re.split(r",(?=\w+=)", body)):
+    for item in filter(None, re.split(r",(?=[\w.]+=)", body)):
         key, _, raw = item.partition("=")
         value = yaml.safe_load(raw)
         overrides[key.strip()] = tuple(value) if isinstance(value, list) else value
