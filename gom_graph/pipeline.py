@@ -47,9 +47,26 @@ def check_names(config: GomConfig) -> None:
     load_plugins()
     DATASETS.get(config.dataset.format)
     POSE_SOURCES.get(config.odometry.source)
-    PRIORS.get(config.prior.name)
+    check_options(PRIORS.get(config.prior.name), config.prior.options,
+                  f"prior.options for '{config.prior.name}'")
     get_mode(config.mode)
     check_executor_config(config.executor)
+
+
+def check_options(factory: Callable[..., Any], options: dict[str, Any], what: str) -> None:
+    """InputError when ``factory`` does not take the keyword arguments ``options``."""
+    import inspect
+
+    try:
+        signature = inspect.signature(factory)
+    except (TypeError, ValueError):  # no signature to check (a builtin): the call will tell
+        return
+    try:
+        signature.bind_partial(**options)
+    except TypeError as err:
+        known = [n for n, p in signature.parameters.items()
+                 if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        raise InputError(f"bad {what}: {err}; known: {', '.join(known) or 'none'}") from None
 
 
 # ----------------------------------------------------------------------------- progress
@@ -267,7 +284,12 @@ def estimate_odometry(frames: list[RGBDFrame], config: GomConfig) -> Odometry:
 
 def load_prior(config: GomConfig) -> Any:
     """The shape prior named ``config.prior.name`` (PriorUnavailableError without weights)."""
-    return PRIORS.create(config.prior.name, **config.prior.options)
+    try:
+        return PRIORS.create(config.prior.name, **config.prior.options)
+    except TypeError as err:  # a factory taking **kwargs passes them on: checked only here
+        if "keyword argument" not in str(err) or not config.prior.options:
+            raise
+        raise InputError(f"bad prior.options for '{config.prior.name}': {err}") from None
 
 
 def check_prompts(frames: list[RGBDFrame], prior: Any, config: GomConfig) -> list[str]:

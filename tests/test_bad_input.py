@@ -588,6 +588,11 @@ def test_sequence_is_a_file(tmp_path):
     ("evaluation.num_samples=-1", "'evaluation.num_samples' must lie in"),
     ("input.max_bad_frame_fraction=1.5", "'input.max_bad_frame_fraction' must lie in [0, 1]"),
     ("mapper.mesh_resolution=100000", "'mapper.mesh_resolution' must lie in [0, 512]"),
+    ("seed=-5", "'seed' must lie in [0, 4_294_967_295]"),
+    ("mapper.depth_sigma=0", "'mapper.depth_sigma' must lie in"),
+    ("mapper.prior_every=0", "'mapper.prior_every' must lie in [1, 100_000]"),
+    ("executor.num_workers=-2", "'executor.num_workers' must lie in [1, 100_000]"),
+    ("backend.association.min_frames=0", "'backend.association.min_frames' must lie in"),
 ])
 def test_values_out_of_bounds_fail_before_reading(tmp_path, monkeypatch, override, fragment):
     _no_reading(monkeypatch)
@@ -695,3 +700,19 @@ def test_view_web_checks_the_recording(tmp_path, monkeypatch, content):
     assert_clean_failure(invoke("view", "--web", tmp_path / "recording.rrd"), tmp_path,
                          "is not a rerun recording")
     assert calls == []
+
+
+def test_unknown_prior_option(tmp_path, monkeypatch):
+    monkeypatch.setattr(pipeline, "default_components",
+                        lambda: fake_components(load_prior=pipeline.load_prior))
+    assert_clean_failure(_map(tmp_path, "--set", "prior.options={foo: 1}"), tmp_path,
+                         "bad prior.options for 'bundled'", "foo")
+
+
+def test_options_are_checked_against_the_factory_signature():
+    def factory(path, threshold: float = 0.5):
+        return path
+
+    pipeline.check_options(factory, {"threshold": 0.2}, "x.options")
+    with pytest.raises(InputError, match="bad x.options: .*'thresold'.*known: path, threshold"):
+        pipeline.check_options(factory, {"thresold": 0.2}, "x.options")
