@@ -157,23 +157,30 @@ def tiny_scene(tmp_path_factory) -> Path:
                             width=64, height=48)[0]
 
 
-@pytest.mark.slow
-def test_kill_9_then_overwrite_gives_the_uninterrupted_map(tiny_scene, tmp_path):
-    reference = _map_process(tiny_scene, tmp_path / "reference")
+@pytest.fixture(scope="module")
+def reference_map(tiny_scene, tmp_path_factory) -> dict:
+    """map.json of an uninterrupted run of the tiny scene."""
+    out = tmp_path_factory.mktemp("reference") / "out"
+    reference = _map_process(tiny_scene, out)
     assert reference.wait() == 0, reference.stderr.read().decode()
-    runs = tmp_path / "runs"
-    runs.mkdir()
-    killed = _map_process(tiny_scene, runs / "out")
-    _kill_when_mapping(killed, runs, delay=1.5)
+    return _map_document(out)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay", [0.3, 2.0])
+def test_kill_9_then_overwrite_gives_the_uninterrupted_map(tiny_scene, reference_map, tmp_path,
+                                                           delay):
+    killed = _map_process(tiny_scene, tmp_path / "out")
+    _kill_when_mapping(killed, tmp_path, delay)
     assert killed.returncode == -signal.SIGKILL
-    assert not (runs / "out").exists()
-    assert [p for p in os.listdir(runs) if p.startswith(STAGING_PREFIX)]  # what SIGKILL leaves
-    again = _map_process(tiny_scene, runs / "out", "--overwrite")
+    assert not (tmp_path / "out").exists()
+    assert [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]  # what SIGKILL leaves
+    again = _map_process(tiny_scene, tmp_path / "out", "--overwrite")
     _, stderr = again.communicate()
     assert again.returncode == 0, stderr.decode()
     assert "interrupted run" in stderr.decode()
-    assert os.listdir(runs) == ["out"]
-    assert _map_document(runs / "out") == _map_document(tmp_path / "reference")
+    assert os.listdir(tmp_path) == ["out"]
+    assert _map_document(tmp_path / "out") == reference_map
 
 
 # ----------------------------------------------------------------------------- newcomer details
