@@ -161,3 +161,30 @@ def test_a_field_without_decoder_is_the_sphere_field_of_sphere_codes() -> None:
     code = object_code(torch.randn(LATENT.shape), 0.1 * torch.randn(SPEC.size), "sphere")
     for a, b in zip(full(code, points()), sphere_only(code, points())):
         assert torch.allclose(a, b, atol=1e-6)
+
+
+def test_fitted_residuals_stay_near_zero_away_from_the_observed_surface() -> None:
+    """Fitted from one side of the chair (two views), the sdf residual lives near the surface:
+    far from it, where rays see only free space or nothing, the decay and smoothness penalties
+    hold it near zero."""
+    import numpy as np
+
+    from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
+    from gom_graph.shape.detail import DetailConfig
+    from gom_graph.shape.renderer import RenderConfig
+    from test_initialisation import TRUE_POSE, chair_sdf, scene, tiny_prior
+
+    spec = DetailSpec(sdf_resolution=12, colour_resolution=4)
+    config = MapperConfig(iterations=60, rays_per_iteration=128, points_per_iteration=64,
+                          render=RenderConfig(n_samples=16), mesh_resolution=16,
+                          detail=DetailConfig(spec=spec, start_fraction=0.0))
+    mapper = ObjectMapper(tiny_prior(), config)
+    mapped = mapper.map_object(list(scene((20.0, 60.0))), "a chair", mode="no-prior",
+                               init_pose=TRUE_POSE, optimise_pose=False)
+    residual = split_detail(mapped.detail, spec)[0][0].numpy()
+    axis = np.linspace(-spec.bound, spec.bound, spec.sdf_resolution)
+    vertices = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    distance = np.abs(chair_sdf(vertices)).reshape(residual.shape)
+    near, far = np.abs(residual[distance < 0.15]).mean(), np.abs(residual[distance > 0.6]).mean()
+    assert near > 1e-3, "the residual should have fitted something near the surface"
+    assert far < 0.25 * near, (far, near)

@@ -192,6 +192,8 @@ class DetailConfig:
     """Adam step size of the colour residual (0..1)."""
     regulariser: DetailRegulariser = DetailRegulariser()
     """Decay and smoothness weights."""
-    start_fraction: float = 0.0
-    """Share of a refinement's iterations after which the grids start to move (the latent
-    and the pose settle first; the ``scratch`` mode always starts at once)."""
+    start_fraction: float = 0.5
+    """Share of a refinement's iterations after which the grids start to move: the latent
+    and the pose settle first (on the tuning seed, 0 let the grids take up pose error: 6
+    objects at 3 views, CD 3.81 cm against 3.54 cm with 0.5). The ``scratch`` mode always
+    starts at once."""
