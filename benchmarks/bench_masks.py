@@ -150,6 +150,8 @@ def timing(args: argparse.Namespace) -> None:
     from gom_graph.data.tum import TUMSequence
     from gom_graph.masks.geometric import geometric_masks
 
+    import open3d  # noqa: F401  (imported once per process, not per keyframe)
+
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         path = generate_dataset(Path(tmp), 1, "test", 0, n_frames=args.frames, width=640,
@@ -163,7 +165,7 @@ def timing(args: argparse.Namespace) -> None:
             start = time.perf_counter()
             geometric_masks(frames, MaskConfig())
             rows.append((name, len(frames), (time.perf_counter() - start) / len(frames)))
-    print(f"\nCommand: `{command_line()}` (torch threads {torch.get_num_threads()})\n")
+    print(f"\nCommand: `{command_line()}` (open3d imported beforehand)\n")
     print("| frames | keyframes | s per keyframe |\n|---|---|---|")
     for name, n, s in rows:
         print(f"| {name} | {n} | {s:.3f} |")
