@@ -28,7 +28,7 @@ class GeometricMaskConfig:
 
     voxel_size: float = 0.03
     """Edge of the world voxels the keyframes' points are accumulated in, metres."""
-    max_depth: float = 4.0
+    max_depth: float = 6.0
     """Depth beyond this (metres) is ignored."""
     max_points_per_frame: int = 80_000
     """Pixels of a keyframe accumulated into the voxel map: every k-th pixel along both axes,
