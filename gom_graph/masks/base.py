@@ -78,8 +78,8 @@ class GeometricMaskConfig:
     min_extent: float = 0.15
     """Clusters whose largest extent is below this (metres) are dropped."""
     min_thickness: float = 0.05
-    """Clusters thinner than this along their least principal axis (metres) are flat (posters,
-    wall or floor remnants) and dropped."""
+    """Clusters thinner than this along their least principal axis or in height (metres) are
+    flat (posters, rugs, wall or floor remnants) and dropped."""
     max_extent: float = 3.0
     """Clusters larger than this along any axis (metres) are room structure and dropped."""
 

@@ -284,7 +284,8 @@ def rejection(points: np.ndarray, config: GeometricMaskConfig) -> str | None:
         return "too small"
     if extents[0] > config.max_extent:
         return "too large"
-    if extents[2] < config.min_thickness:
+    height = np.percentile(points[:, 2], 98) - np.percentile(points[:, 2], 2)
+    if min(extents[2], height) < config.min_thickness:
         return "too flat"
     return None
 
