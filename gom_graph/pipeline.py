@@ -367,7 +367,8 @@ def match_ground_truth(objects: list[MappedObject], truth: list[GroundTruthObjec
                        max_distance: float, same_category: bool = True
                        ) -> dict[int, GroundTruthObject]:
     """Mapped object id -> ground-truth object: a one-to-one assignment minimising the box-centre
-    distance (different categories cost an extra ``max_distance``); pairs farther apart than
+    distance (with ``same_category``, different categories cost an extra ``max_distance``:
+    they never match); pairs farther apart than
     ``max_distance`` stay unmatched. Mapped ids are the back-end's track ids, not instance ids."""
     from scipy.optimize import linear_sum_assignment
 
