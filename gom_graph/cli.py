@@ -377,6 +377,7 @@ BENCH_SUITES: dict[str, str] = {
     "ray": "bench_ray.py",
     "generation-prior": "bench_generation_prior.py",
     "pose-init": "bench_pose_init.py",
+    "masks": "bench_masks.py",
 }
 """Benchmark suite name -> script in benchmarks/ (each prints what it measured)."""
 
