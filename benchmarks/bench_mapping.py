@@ -21,6 +21,7 @@ import torch
 
 from gom_graph.bench.mapping import (MappingBenchConfig, benchmark_mapper_config, read_trials,
                                      run, write_results)
+from gom_graph.config import with_overrides
 from gom_graph.data.generate import generate_dataset
 from gom_graph.prior.bundled import BundledPrior
 
@@ -42,6 +43,8 @@ def main() -> None:
                         help="Table 1 modes (default: joint no-prior prior-icp scratch)")
     parser.add_argument("--detail", choices=("on", "off"), default="on",
                         help="fit the per-object detail grids (off: the decoded latent alone)")
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="override mapper settings, e.g. prior_lr=0.1 hypotheses.n_candidates=1")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
@@ -72,6 +75,7 @@ def main() -> None:
         config.modes = tuple(args.modes)
     config.mapper = benchmark_mapper_config(args.iterations)
     config.mapper.detail = replace(config.mapper.detail, enabled=args.detail == "on")
+    config.mapper = with_overrides(config.mapper, args.set)
     if args.suite == "main":
         config.ablation_modes, config.prompt_variants, config.recon = (), (), False
     elif args.suite == "ablation":

@@ -3,7 +3,7 @@
     python benchmarks/bench_prior_sweep.py --max-objects 14 --views 1 3 \
         --setting base: --setting lr0.3:prior_lr=0.3 --setting t400-900:prior_t_range=[400,900]
 
-Each ``--setting NAME:KEY=VALUE,KEY=VALUE`` overrides fields of the benchmark's ``MapperConfig``
+Each ``--setting NAME:KEY=VALUE,KEY.SUB=VALUE`` overrides fields of the benchmark's ``MapperConfig``
 (values are YAML). Every setting maps the same objects from the same views in the ``joint`` mode;
 ``--baseline`` modes (default ``no-prior``) run once per distinct ``init_latent``. The table gives
 mean IoU and CD per number of views and the share of objects whose CD the setting lowers against
@@ -24,38 +24,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from gom_graph.bench.mapping import (MappingBenchConfig, Trial, benchmark_mapper_config,
                                      csv_text, read_trials, run)
+from gom_graph.config import with_overrides
 from gom_graph.io.atomic import atomic_write_text
 from gom_graph.mapping.object_mapper import MapperConfig
 from gom_graph.prior.bundled import BundledPrior
 
 
-def parse_setting(text: str) -> tuple[str, dict]:
-    """``"name:key=value,key=value"`` -> (name, overrides)."""
+def parse_setting(text: str) -> tuple[str, list[str]]:
+    """``"name:key=value,key.sub=value"`` -> (name, ["key=value", "key.sub=value"])."""
     name, _, body = text.partition(":")
-    overrides = {}
-    for item in filter(None, re.split(r",(?=[\w.]+=)", body)):
-        key, _, raw = item.partition("=")
-        value = yaml.safe_load(raw)
-        overrides[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return name, overrides
-
-
-def apply_overrides(config, overrides: dict):
-    """``config`` with ``overrides`` applied; a dotted key (``hypotheses.n_candidates``) sets a
-    field of a nested config dataclass."""
-    flat = {k: v for k, v in overrides.items() if "." not in k}
-    nested: dict[str, dict] = {}
-    for key, value in overrides.items():
-        if "." in key:
-            head, _, rest = key.partition(".")
-            nested.setdefault(head, {})[rest] = value
-    for head, sub in nested.items():
-        flat[head] = apply_overrides(getattr(config, head), sub)
-    return replace(config, **flat)
+    return name, [item for item in re.split(r",(?=[\w.]+=)", body) if item]
 
 
 def run_setting(sequences: list[Path], prior: BundledPrior, base: MappingBenchConfig,
@@ -128,7 +109,7 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
     rows: list[dict] = []
     done_baselines: set[str] = set()
     for name, overrides in map(parse_setting, args.setting):
-        mapper = apply_overrides(default_mapper, overrides)
+        mapper = with_overrides(default_mapper, overrides)
         modes = tuple(args.modes)
         if mapper.init_latent not in done_baselines:
             modes += tuple(args.baseline)

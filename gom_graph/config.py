@@ -419,6 +419,15 @@ def load_section(cls: type, path: Path | None = None, overrides: list[str] | tup
     return _from_dict(cls, data, "")
 
 
+def with_overrides(config: Any, overrides: list[str] | tuple[str, ...]) -> Any:
+    """A copy of the config dataclass ``config`` with ``key.sub=value`` overrides applied and
+    validated as ``--set`` is (e.g. a ``MapperConfig`` with ``hypotheses.n_candidates=4``)."""
+    data = _plain(config)
+    for text in overrides:
+        data = apply_override(data, text)
+    return _from_dict(type(config), data, "")
+
+
 def load_train_prior_config(path: Path | None = None, overrides: list[str] | tuple[str, ...] = ()
                             ) -> Any:
     """``gom_graph.prior.training.BundledTrainConfig`` resolved like ``load_config``, with its

@@ -45,3 +45,16 @@ def test_coverage_damps_observed_cells_only():
 def test_mapper_config_rejects_bad_prior_weighting(field, value):
     with pytest.raises(InputError, match=field):
         MapperConfig(**{field: value})
+
+
+def test_mapper_config_overrides_reach_nested_sections():
+    from gom_graph.config import with_overrides
+
+    base = MapperConfig()
+    cfg = with_overrides(base, ["prior_lr=0.05", "hypotheses.n_candidates=3",
+                                "hypotheses.extent_factors=[0.7, 1.4]"])
+    assert cfg.prior_lr == 0.05 and cfg.hypotheses.n_candidates == 3
+    assert cfg.hypotheses.extent_factors == (0.7, 1.4)
+    assert base.prior_lr != 0.05 and base.hypotheses.n_candidates == 1  # a copy
+    with pytest.raises(InputError, match="unknown config key"):
+        with_overrides(base, ["hypotheses.n_candidate=3"])
