@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bench_prior_sweep import apply_overrides, parse_setting
+from bench_prior_sweep import parse_setting
 from gom_graph.bench.mapping import (benchmark_mapper_config, held_out_colour_error,
                                      held_out_views, score, spread_views, visible_frames)
+from gom_graph.config import with_overrides
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.mapping.modes import SCRATCH_ITERATION_SCALE
 from gom_graph.mapping.object_mapper import ObjectMapper
@@ -53,7 +54,7 @@ def map_one(mapper: ObjectMapper, sequence, gt, frames: list[int], mode: str, po
 def run_settings(args: argparse.Namespace, prior: BundledPrior) -> None:
     picked = objects(args.data, args.objects)
     for name, overrides in map(parse_setting, args.setting):
-        mapper = ObjectMapper(prior, apply_overrides(benchmark_mapper_config(200), overrides))
+        mapper = ObjectMapper(prior, with_overrides(benchmark_mapper_config(200), overrides))
         for views in args.views:
             rows = []
             for sequence, gt in picked:
