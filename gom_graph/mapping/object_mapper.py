@@ -58,13 +58,13 @@ class MapperConfig:
     """Optimise yaw only (z-up world, upright objects): roll and pitch stay as initialised."""
     prior_every: int = 2
     """A prior step after every ``prior_every``-th observation step."""
-    prior_lr: float = 0.1
+    prior_lr: float = 0.03
     """Prior step size lambda in ``z <- z - lambda * Delta``."""
     prior_t_range: tuple[int, int] = (200, 800)
     """Diffusion steps t of the prior gradient are drawn from U[lo, hi)."""
-    prior_k: int = 1
+    prior_k: int = 4
     """Noise draws averaged per prior step."""
-    prior_t_anneal: float = 0.0
+    prior_t_anneal: float = 0.5
     """In [0, 1): 0 draws t from the whole ``prior_t_range`` at every step; otherwise from a
     window ``(1 - prior_t_anneal)`` of the range wide that slides from its top to its bottom
     over a refinement (``prior_weighting.annealed_t_range``)."""
