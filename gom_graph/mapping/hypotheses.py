@@ -104,14 +104,14 @@ def hidden_extent_variants(pose: ObjectPose, camera_centres: np.ndarray,
 @torch.no_grad()
 def observation_score(mapper: "ObjectMapper", state: "ObjectState", batch: ObservationBatch,
                       batches: int, seed: int) -> float:
-    """The mapper's total observation loss averaged over ``batches`` seeded ray batches."""
+    """The mapper's total observation loss averaged over ``batches`` ray batches drawn in turn
+    from one generator seeded with ``seed``: every state scored with the same seed sees the
+    same rays and points."""
     points = torch.as_tensor(batch.points_world, dtype=torch.float32)
-    total = 0.0
-    for b in range(batches):
-        generator = torch.Generator().manual_seed(seed + b)
-        terms = mapper.observation_losses(state, batch, points, generator)
-        total += float(mapper.total_loss(terms))
-    return total / batches
+    generator = torch.Generator().manual_seed(seed)
+    values = [float(mapper.total_loss(mapper.observation_losses(state, batch, points, generator)))
+              for _ in range(max(int(batches), 1))]
+    return float(np.mean(values))
 
 
 def score_hypotheses(mapper: "ObjectMapper", batch: ObservationBatch, prompt: str, mode: str,

@@ -14,11 +14,11 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from gom_graph.errors import GomGraphError, InputError
-from gom_graph.masks.base import CategoriseConfig
+from gom_graph.mapping.hypotheses import observation_score
 from gom_graph.mapping.observations import ObjectObservation
+from gom_graph.masks.base import CategoriseConfig
 
 log = logging.getLogger(__name__)
 
@@ -43,16 +43,6 @@ def candidates_of(prior, config: CategoriseConfig) -> list[str]:
     return candidates
 
 
-def final_observation_loss(mapper, state, batch, config: CategoriseConfig) -> float:
-    """Mean total observation loss over ``loss_batches`` ray batches drawn from ``seed``."""
-    points = torch.as_tensor(batch.points_world, dtype=torch.float32)
-    generator = torch.Generator().manual_seed(config.seed)
-    with torch.no_grad():
-        values = [float(mapper.total_loss(mapper.observation_losses(state, batch, points, generator)))
-                  for _ in range(max(config.loss_batches, 1))]
-    return float(np.mean(values))
-
-
 def score_candidate(mapper, batch, category: str, config: CategoriseConfig) -> CandidateScore:
     """The short fit of one candidate and its posterior score."""
     try:
@@ -62,7 +52,7 @@ def score_candidate(mapper, batch, category: str, config: CategoriseConfig) -> C
     except GomGraphError as err:
         log.debug("category %s: fit failed (%s)", category, err)
         return CandidateScore(category, float("inf"), float("inf"), float("inf"))
-    loss = final_observation_loss(mapper, state, batch, config)
+    loss = observation_score(mapper, state, batch, config.loss_batches, config.seed)
     energy = float(mapper.prior.energy(state.z, mapper.prior.encode_prompt(category),
                                        t_range=tuple(config.energy_t_range),
                                        n_steps=config.energy_steps, n_noise=config.energy_noise,
