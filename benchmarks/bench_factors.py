@@ -69,8 +69,8 @@ def main() -> None:
         "ShapeDecoder (untrained)": (float64_field(ShapeDecoder(spec)), 0.1 * torch.randn(spec.shape)),
     }
     base = RenderFactorConfig()
-    print(f"{args.factors} factors, {base.max_mask_pixels}+{base.max_band_pixels} pixels, "
-          f"{base.render.n_samples} samples/ray, {base.weights.n_terms} residuals/pixel, "
+    print(f"{args.factors} factors, {base.max_pixels} pixels, "
+          f"{base.render.n_samples} samples/ray, {base.n_terms} residuals/pixel, "
           f"{args.threads} thread(s)")
     print("ms per factor and linearisation, CPU time (wall time in brackets)")
     print("| field | residual model | per-factor | batched | speed-up (CPU) |")
@@ -92,7 +92,8 @@ def main() -> None:
 def solve_times(models: list[str]) -> None:
     """CPU seconds of a whole ``map_sequence`` (3 cameras, 2 objects, 2 rounds, analytic field)."""
     from gom_graph.factors.synthetic import AnalyticPrior, StaticMapper
-    from gom_graph.graph.backend import BackendConfig, map_sequence
+    from gom_graph.graph.backend_config import BackendConfig
+    from gom_graph.graph.batch import map_sequence
 
     frames, _ = default_scene(n_cameras=3, n_objects=2, width=128, height=96)
     prior = AnalyticPrior()

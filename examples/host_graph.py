@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from gom_graph.factors.synthetic import AnalyticPrior, StaticMapper, default_scene
-from gom_graph.graph.backend import isam2_params
-from gom_graph.graph.plugin import ObjectLayer, ObjectLayerConfig
+from gom_graph.graph.incremental import isam2_params
+from gom_graph.graph.object_layer import ObjectLayer, ObjectLayerConfig
 
 
 def main() -> None:

@@ -1,15 +1,13 @@
 """Rendering-residual factor linking an object (Pose3 + log-scale) to a camera (Pose3).
 
-Residuals are computed at a fixed pixel sample chosen when the factor is built (pixels of the
-object's mask plus a band around it, capped in count). Per pixel, with rays rendered through the
-object's neural field (shape latent held fixed):
-
-- depth:      opacity * (rendered z-depth - observed z-depth) / sigma_depth, on mask pixels with
-              a valid depth (the opacity weighting is the unnormalised expected depth, smooth
-              when a ray leaves the object),
-- silhouette: (opacity - mask) / sigma_silhouette on mask and band pixels,
-- miss:       miss_weight * relu(min_sdf) on mask pixels: a smooth pull for mask rays that miss,
-- colour:     (rendered colour - opacity * observed colour) / sigma_colour (optional).
+What the factor compares is the shared observation model (``gom_graph.observation_model``), the
+per-object mapper's own: the same depth, silhouette, miss and colour terms, noise levels, Huber
+threshold, mask band and mask / band share. Residuals are computed at a fixed pixel sample drawn
+from the model's pools when the factor is built (``sample_pixels``); each pixel is weighted by
+how many pool pixels it stands for (``weigh_samples``), so the factors of an object sum to a
+multiple of the mapper's objective and the alternation of mapper steps and graph solves descends
+one objective. Rays are rendered through the object's neural field with the shape latent held
+fixed.
 
 The error functions are pure torch functions of a 15-dim perturbation ``delta`` laid out in
 GTSAM's tangent convention: ``[omega_obj, v_obj, d_log_scale, omega_cam, v_cam]``, with Pose3 right
@@ -29,11 +27,14 @@ from typing import Callable
 import gtsam
 import numpy as np
 import torch
-from scipy import ndimage
 from torch.func import jacfwd, vmap
 
 from gom_graph.errors import InputError
 from gom_graph.geometry import pixel_rays_cam, so3_exp_t
+from gom_graph.observation_model import (ObservationModel, ViewSample, colour_residual,
+                                         depth_residual, frame_regions, huber_irls, miss_residual,
+                                         object_scale, ray_shares, region_counts, sample_weights,
+                                         silhouette_residual)
 from gom_graph.shape.renderer import RenderConfig, render_rays
 from gom_graph.types import RGBDFrame
 
@@ -56,46 +57,26 @@ scheme one bad pixel would down-weight the whole factor."""
 
 
 # ----------------------------------------------------------------------------- configuration
-@dataclass(frozen=True)
-class ResidualWeights:
-    """Scales that whiten each residual term (the noise model is then unit-sigma)."""
-
-    sigma_depth: float = 0.02
-    """Depth noise, metres."""
-    sigma_silhouette: float = 0.2
-    """Silhouette (opacity vs mask) noise."""
-    miss_weight: float = 5.0
-    """Multiplier of relu(min_sdf) (canonical units) for mask rays that miss the object."""
-    sigma_colour: float = 0.1
-    """Colour noise (RGB in [0, 1])."""
-    use_colour: bool = False
-    """Add the colour residuals (3 per pixel)."""
-
-    @property
-    def n_terms(self) -> int:
-        return 6 if self.use_colour else 3
+TERMS = ("depth", "silhouette", "miss", "colour")
+"""Residual columns per pixel; colour stands for three (r, g, b)."""
 
 
 @dataclass(frozen=True)
 class RenderFactorConfig:
-    """How rendering factors are built."""
+    """How rendering factors are built. What they compare, with which noise and which pixels,
+    is the shared ``ObservationModel`` (the per-object mapper's own)."""
 
-    max_mask_pixels: int = 64
-    """Cap on pixels sampled inside the object's mask."""
-    max_band_pixels: int = 48
-    """Cap on pixels sampled in the band around the mask (silhouette target 0)."""
-    band_px: int = 6
-    """Band width around the mask, pixels."""
-    min_mask_pixels: int = 20
-    """Masks with fewer pixels give no factor (logged skip)."""
-    weights: ResidualWeights = ResidualWeights()
-    """Residual scales."""
+    model: ObservationModel = ObservationModel()
+    """Terms, noise levels, band, mask share and minimum mask size (the back-end passes the
+    mapper's: ``MapperConfig.observation_model()``)."""
+    max_pixels: int = 112
+    """Pixels sampled per view, ``model.mask_fraction`` of them in the mask, the rest in the
+    free-space band."""
+    observation_weight: float = 1.0
+    """Weight of an object's observations against the odometry: its factors' error is this
+    times its number of sampled pixels times the mapper's objective."""
     render: RenderConfig = RenderConfig(n_samples=32)
-    """Volume-rendering settings used inside the factor."""
-    robust_kernel: str = "huber"
-    """One of ROBUST_KERNELS."""
-    robust_k: float = 1.5
-    """Kernel threshold, in whitened units."""
+    """Volume-rendering settings used inside the factor (the back-end passes the mapper's)."""
     seed: int = 0
     """Seed of the pixel sampling."""
     chunk_size: int = 16
@@ -104,6 +85,14 @@ class RenderFactorConfig:
     """One of RESIDUAL_MODELS: "surface" (detached search along the ray, two differentiated
     points per ray: 3-6x cheaper) or "volume" (NeuS volume rendering, every sample
     differentiated)."""
+
+    @property
+    def use_colour(self) -> bool:
+        return self.model.colour_weight > 0
+
+    @property
+    def n_terms(self) -> int:
+        return 6 if self.use_colour else 3
 
 
 def robust_unit_noise(dim: int, kernel: str = "huber", k: float = 1.5) -> gtsam.noiseModel.Base:
@@ -130,10 +119,17 @@ class PixelSample:
     """(P, 3) observed colour in [0, 1]."""
     active: torch.Tensor = field(default=None)  # type: ignore[assignment]
     """(P,) 1 for real pixels, 0 for padding added by a batch."""
+    weights: torch.Tensor = field(default=None)  # type: ignore[assignment]
+    """(P, 4) square roots of each pixel's weight in the terms ``TERMS`` (``weigh_samples``;
+    ones until then)."""
+    view: ViewSample | None = None
+    """Pool sizes and sampled counts of the view (for ``weigh_samples``)."""
 
     def __post_init__(self) -> None:
         if self.active is None:
             self.active = torch.ones_like(self.mask)
+        if self.weights is None:
+            self.weights = torch.ones(self.mask.shape[0], len(TERMS), dtype=self.mask.dtype)
 
     @property
     def n_pixels(self) -> int:
@@ -150,37 +146,33 @@ class PixelSample:
             return torch.cat([x, torch.zeros_like(rep) if fill_zero else rep], 0)
 
         return PixelSample(pad(self.rays_cam, False), pad(self.depth_obs), pad(self.depth_valid),
-                           pad(self.mask), pad(self.colour_obs), pad(self.active))
+                           pad(self.mask), pad(self.colour_obs), pad(self.active),
+                           pad(self.weights), self.view)
+
+
+def _pick(region: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    idx = np.flatnonzero(region)
+    return np.sort(rng.choice(idx, n, replace=False)) if len(idx) > n else idx
 
 
 def sample_pixels(frame: RGBDFrame, mask: np.ndarray, config: RenderFactorConfig,
                   rng: np.random.Generator | None = None) -> PixelSample | None:
-    """Choose the factor's pixels: up to ``max_mask_pixels`` in ``mask`` and up to
-    ``max_band_pixels`` in a ``band_px`` band around it (pixels of other instances excluded: they
-    may occlude the object). Returns None (logged) when the mask is too small."""
+    """Choose the factor's pixels from the observation model's pools (``frame_regions``): up to
+    ``max_pixels``, ``model.mask_fraction`` of them in the mask and the rest in the free-space
+    band. Returns None (logged) when the mask is smaller than ``model.min_mask_pixels``."""
     mask = np.asarray(mask, dtype=bool)
     if mask.shape != frame.depth.shape:
         raise InputError(f"frame {frame.index}: mask {mask.shape} does not match depth "
                          f"{frame.depth.shape}")
-    if mask.sum() < config.min_mask_pixels:
-        log.info("frame %d: mask with %d pixels gives no rendering factor", frame.index, mask.sum())
+    model = config.model
+    if mask.sum() < max(model.min_mask_pixels, 1):
+        log.info("frame %d: mask with %d pixels (< %d) gives no rendering factor", frame.index,
+                 mask.sum(), model.min_mask_pixels)
         return None
     rng = rng if rng is not None else np.random.default_rng(config.seed)
-    band = ndimage.binary_dilation(mask, iterations=config.band_px) & ~mask
-    if frame.instance_mask is not None:
-        band &= frame.instance_mask == 0
-    # a band pixel is free-space evidence only where its depth lies behind the object's nearest
-    # observed depth (or is missing); anything in front may occlude the object
-    valid = frame.valid_depth
-    if (mask & valid).any():
-        nearest = float(frame.depth[mask & valid].min())
-        band &= ~valid | (np.nan_to_num(frame.depth, nan=0.0) > nearest)
-    picks = []
-    for region, cap in ((mask, config.max_mask_pixels), (band, config.max_band_pixels)):
-        idx = np.flatnonzero(region)
-        if len(idx) > cap:
-            idx = np.sort(rng.choice(idx, cap, replace=False))
-        picks.append(idx)
+    regions = frame_regions(frame.depth, mask, model)
+    n_mask, n_band = ray_shares(config.max_pixels, int(regions.band.sum()), model)
+    picks = [_pick(regions.mask, n_mask, rng), _pick(regions.band, n_band, rng)]
     flat = np.concatenate(picks)
     vs, us = np.unravel_index(flat, mask.shape)
     depth = frame.depth.reshape(-1)[flat].astype(np.float64)
@@ -193,7 +185,45 @@ def sample_pixels(frame: RGBDFrame, mask: np.ndarray, config: RenderFactorConfig
         depth_valid=as_t(valid.astype(np.float64)),
         mask=as_t(mask.reshape(-1)[flat].astype(np.float64)),
         colour_obs=as_t(colour),
+        view=ViewSample(region_counts(regions), len(picks[0]), len(picks[1])),
     )
+
+
+def robust_thresholds(sample: PixelSample, model: ObservationModel, use_colour: bool) -> np.ndarray:
+    """(P, n_terms) Huber threshold of each residual of a sample: ``huber_delta`` times the
+    residual's weight scale on the depth and colour columns, ``inf`` (least squares) on the
+    silhouette and miss columns."""
+    w = sample.weights.numpy()
+    inf = np.full(sample.n_pixels, np.inf)
+    columns = [model.huber_delta * w[:, 0], inf, inf]
+    if use_colour:
+        columns += [model.huber_delta * w[:, 3] / np.sqrt(3.0)] * 3
+    return np.stack(columns, -1)
+
+
+def weigh_samples(samples: list[PixelSample], config: RenderFactorConfig) -> float:
+    """Set the pixel weights of one object's samples (all its views at once) so that their
+    factors' error is ``object_scale`` times the mapper's objective; returns that scale."""
+    views = [s.view for s in samples]
+    if not samples or any(v is None for v in views):
+        raise InputError("weigh_samples needs the samples of sample_pixels")
+    n_sampled = sum(s.n_pixels for s in samples)
+    scale = object_scale(n_sampled, config.observation_weight)
+    for sample, weights in zip(samples, sample_weights(views, config.model, scale)):
+        sample.weights = torch.as_tensor(np.stack([np.sqrt(weights[t]) for t in TERMS], -1),
+                                         dtype=torch.float64)
+    return scale
+
+
+def object_samples(observations: list[tuple[RGBDFrame, np.ndarray]], config: RenderFactorConfig,
+                   rng: np.random.Generator | None = None) -> list[PixelSample | None]:
+    """Weighted pixel samples of one object's views (None where a view gives no factor)."""
+    rng = rng if rng is not None else np.random.default_rng(config.seed)
+    samples = [sample_pixels(frame, mask, config, rng) for frame, mask in observations]
+    kept = [s for s in samples if s is not None]
+    if kept:
+        weigh_samples(kept, config)
+    return samples
 
 
 # ----------------------------------------------------------------------------- pure error functions
@@ -221,24 +251,41 @@ def canonical_rays(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: to
     return torch.cat([rays_o, rays_d], -1)
 
 
+def _columns(depth_conf: torch.Tensor, depth_hat: torch.Tensor, opacity: torch.Tensor,
+             min_sdf: torch.Tensor, colour_hat: torch.Tensor | None, depth_obs: torch.Tensor,
+             depth_valid: torch.Tensor, mask: torch.Tensor, colour_obs: torch.Tensor,
+             active: torch.Tensor, weights: torch.Tensor, model: ObservationModel,
+             sharpness: float, colour_conf: torch.Tensor | float = 1.0) -> torch.Tensor:
+    """The observation model's whitened residual columns (P, 3 or 6) from rendered quantities,
+    each pixel scaled by the square root of its term weight (``PixelSample.weights``); the Huber
+    of the depth and colour columns is applied by ``FactorBatch`` (``robust_thresholds``).
+    ``depth_conf`` and ``colour_conf`` fade rays whose rendered depth / colour is
+    ill-conditioned."""
+    inside = mask * active
+    w = weights * active[:, None]
+    depth = depth_residual(depth_hat, depth_obs, model)
+    columns = [w[:, 0] * depth_conf * depth * depth_valid,
+               w[:, 1] * silhouette_residual(opacity, mask, model),
+               w[:, 2] * inside * miss_residual(min_sdf, sharpness)]
+    if colour_hat is not None:
+        colour = colour_residual(colour_hat, colour_obs, model)
+        per_channel = (w[:, 3] / np.sqrt(3.0) * inside * colour_conf)[:, None] * colour
+        columns += list(per_channel.unbind(-1))
+    return torch.stack(columns, -1)
+
+
 def residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torch.Tensor,
                        depth_valid: torch.Tensor, mask: torch.Tensor, colour_obs: torch.Tensor,
-                       active: torch.Tensor, *, field_model: FieldModel,
-                       render_config: RenderConfig, weights: ResidualWeights) -> torch.Tensor:
-    """Whitened residuals (P, n_terms) of canonical rays (P, 6); row p depends on ray p only.
-
-    Columns: depth, silhouette, miss[, r, g, b].
-    """
+                       active: torch.Tensor, weights: torch.Tensor, *, field_model: FieldModel,
+                       render_config: RenderConfig, model: ObservationModel,
+                       use_colour: bool) -> torch.Tensor:
+    """Residuals (P, n_terms) of canonical rays (P, 6) by volume rendering; row p depends on
+    ray p only. Columns: depth, silhouette, miss[, r, g, b]. The depth residual is scaled by
+    the opacity, smooth when a ray leaves the object (the mapper weights its penalty so)."""
     out = render_rays(lambda p: field_model(latent, p), rays[:, :3], rays[:, 3:], render_config)
-    inside = mask * active
-    depth = out.opacity * (out.depth - depth_obs) * depth_valid * active / weights.sigma_depth
-    silhouette = (out.opacity - mask) * active / weights.sigma_silhouette
-    miss = torch.relu(out.min_sdf) * inside * weights.miss_weight
-    columns = [depth, silhouette, miss]
-    if weights.use_colour:
-        colour = (out.colour - out.opacity[:, None] * colour_obs) * inside[:, None]
-        columns += list((colour / weights.sigma_colour).unbind(-1))
-    return torch.stack(columns, -1)
+    return _columns(out.opacity, out.depth, out.opacity, out.min_sdf,
+                    out.colour if use_colour else None, depth_obs, depth_valid, mask, colour_obs,
+                    active, weights, model, render_config.sharpness)
 
 
 def _ray_samples(rays: torch.Tensor, config: RenderConfig) -> torch.Tensor:
@@ -296,9 +343,10 @@ def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Te
 
 def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torch.Tensor,
                                depth_valid: torch.Tensor, mask: torch.Tensor,
-                               colour_obs: torch.Tensor, active: torch.Tensor, *,
-                               field_model: FieldModel, render_config: RenderConfig,
-                               weights: ResidualWeights) -> torch.Tensor:
+                               colour_obs: torch.Tensor, active: torch.Tensor,
+                               weights: torch.Tensor, *, field_model: FieldModel,
+                               render_config: RenderConfig, model: ObservationModel,
+                               use_colour: bool) -> torch.Tensor:
     """Surface-rendering variant of ``residual_from_rays`` (same columns), ~n_samples/2 times
     cheaper to differentiate: the search along each ray runs without derivatives, then the
     field is evaluated with derivatives at two points per ray only.
@@ -313,26 +361,21 @@ def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_o
     points = o[:, None] + torch.stack([t_surface, t_min], -1)[..., None] * d[:, None]
     sdf, _ = field_model(latent, points)
     # Newton correction on hitting rays only (a miss has no surface: its depth term is scaled
-    # away by the opacity), bounded by the sample spacing against grazing rays
+    # away), bounded by the sample spacing against grazing rays
     step = torch.where(hit, sdf[:, 0] / slope, torch.zeros_like(slope))
     depth_hat = t_surface - torch.maximum(torch.minimum(step, spacing), -spacing)
     min_sdf = sdf[:, 1]
     opacity = torch.sigmoid(-render_config.sharpness * min_sdf)
-    inside = mask * active
     # grazing rays (min sdf close to 0) have an ill-conditioned surface depth: fade their depth
-    # residual out smoothly over a margin of 4 / sharpness below the surface
-    depth_weight = torch.clamp(-min_sdf * render_config.sharpness / 4.0, 0.0, 1.0)
-    depth = depth_weight * (depth_hat - depth_obs) * depth_valid * active / weights.sigma_depth
-    silhouette = (opacity - mask) * active / weights.sigma_silhouette
-    miss = torch.relu(min_sdf) * inside * weights.miss_weight
-    columns = [depth, silhouette, miss]
-    if weights.use_colour:
+    # (and colour) residual out smoothly over a margin of 4 / sharpness below the surface
+    fade = torch.clamp(-min_sdf * render_config.sharpness / 4.0, 0.0, 1.0)
+    colour_hat = None
+    if use_colour:
         # colour at the differentiable surface point (the detached t_surface would miss how
         # the colour slides along the ray when the surface moves)
-        rgb_surface = field_model(latent, o + depth_hat[:, None] * d)[1]
-        colour = depth_weight[:, None] * (rgb_surface - colour_obs) * inside[:, None]
-        columns += list((colour / weights.sigma_colour).unbind(-1))
-    return torch.stack(columns, -1)
+        colour_hat = field_model(latent, o + depth_hat[:, None] * d)[1]
+    return _columns(fade, depth_hat, opacity, min_sdf, colour_hat, depth_obs, depth_valid, mask,
+                    colour_obs, active, weights, model, render_config.sharpness, fade)
 
 
 RESIDUAL_MODELS: dict[str, Callable[..., torch.Tensor]] = {
@@ -345,14 +388,16 @@ RESIDUAL_MODELS: dict[str, Callable[..., torch.Tensor]] = {
 def rendering_residual(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: torch.Tensor,
                        T_world_cam: torch.Tensor, latent: torch.Tensor, rays_cam: torch.Tensor,
                        depth_obs: torch.Tensor, depth_valid: torch.Tensor, mask: torch.Tensor,
-                       colour_obs: torch.Tensor, active: torch.Tensor, *, field_model: FieldModel,
-                       render_config: RenderConfig, weights: ResidualWeights,
+                       colour_obs: torch.Tensor, active: torch.Tensor, weights: torch.Tensor, *,
+                       field_model: FieldModel, render_config: RenderConfig,
+                       model: ObservationModel, use_colour: bool,
                        residual_model: str = "volume") -> torch.Tensor:
-    """Whitened residuals (P, n_terms) at the perturbation ``delta`` (15,)."""
+    """Residuals (P, n_terms) at the perturbation ``delta`` (15,)."""
     rays = canonical_rays(delta, T_world_obj, log_scale, T_world_cam, rays_cam)
     return RESIDUAL_MODELS[residual_model](rays, latent, depth_obs, depth_valid, mask, colour_obs,
-                                           active, field_model=field_model,
-                                           render_config=render_config, weights=weights)
+                                           active, weights, field_model=field_model,
+                                           render_config=render_config, model=model,
+                                           use_colour=use_colour)
 
 
 def residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
@@ -455,11 +500,14 @@ class FactorBatch:
         self.config = config
         self.batched = batched
         """False: every callback evaluates only its own factor (reference path, benchmarks)."""
+        self.robust = True
+        """False: plain whitened residuals and their exact Jacobians, no Huber (tests)."""
         self._entries: list[_Entry] = []
         self._cache: _Cache | None = None
         self.n_batched_calls = 0
         """How many batched evaluations ran (for tests and benchmarks)."""
-        bound = dict(field_model=field_model, render_config=config.render, weights=config.weights)
+        bound = dict(field_model=field_model, render_config=config.render, model=config.model,
+                     use_colour=config.use_colour)
         if config.residual_model not in RESIDUAL_MODELS:
             raise InputError(f"unknown residual model '{config.residual_model}'; known: "
                              f"{', '.join(RESIDUAL_MODELS)}")
@@ -472,7 +520,8 @@ class FactorBatch:
     # -------------------------------------------------------------- building
     def add(self, pose_key: int, scale_key: int, camera_key: int, sample: PixelSample,
             latent: torch.Tensor, noise: gtsam.noiseModel.Base | None = None) -> gtsam.CustomFactor:
-        """Register an observation and return its CustomFactor (robust unit noise by default)."""
+        """Register an observation and return its CustomFactor (unit noise by default: the
+        residuals are robust and weighted already)."""
         entry_id = len(self._entries)
         entry = _Entry((pose_key, scale_key, camera_key), sample,
                        torch.as_tensor(latent, dtype=torch.float64).detach())
@@ -481,9 +530,9 @@ class FactorBatch:
                              f"{tuple(self._entries[0].latent.shape)}")
         self._entries.append(entry)
         self._cache = None
-        dim = entry.residual_dim * self.config.weights.n_terms
-        if noise is None:
-            noise = robust_unit_noise(dim, self.config.robust_kernel, self.config.robust_k)
+        dim = entry.residual_dim * self.config.n_terms
+        if noise is None:  # the residuals carry the Huber already (observation_model)
+            noise = gtsam.noiseModel.Unit.Create(dim)
         return gtsam.CustomFactor(noise, list(entry.keys), partial(self._callback, entry_id))
 
     def deactivate(self, entry_id: int) -> None:
@@ -495,7 +544,7 @@ class FactorBatch:
         return len(self._entries)
 
     def residual_dim(self, entry_id: int) -> int:
-        return self._entries[entry_id].residual_dim * self.config.weights.n_terms
+        return self._entries[entry_id].residual_dim * self.config.n_terms
 
     # -------------------------------------------------------------- evaluation
     def linearize_entry(self, entry_id: int, values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -566,18 +615,23 @@ class FactorBatch:
         return (x[:, :16].reshape(-1, 4, 4), x[:, 16:19], x[:, 19:].reshape(-1, 4, 4),
                 torch.stack([self._entries[i].latent for i in ids]),
                 stack("rays_cam"), stack("depth_obs"), stack("depth_valid"), stack("mask"),
-                stack("colour_obs"), stack("active"))
+                stack("colour_obs"), stack("active"), stack("weights"))
 
     def _unpack(self, entry: _Entry, row: int, want_jacobian: bool) -> tuple[np.ndarray, list[np.ndarray]]:
         cache = self._cache
         assert cache is not None
         P = entry.residual_dim
-        m = P * self.config.weights.n_terms
+        m = P * self.config.n_terms
         # term-major layout: all depth residuals, then all silhouette residuals, ...
-        r = np.ascontiguousarray(cache.residuals[row, :P].T).reshape(m)
+        thresholds = robust_thresholds(entry.sample, self.config.model, self.config.use_colour)
+        jac = cache.jacobians[row, :P] if want_jacobian else None
+        res = cache.residuals[row, :P]
+        if self.robust:
+            res, jac = huber_irls(res, thresholds, jac)
+        r = np.ascontiguousarray(res.T).reshape(m)
         if not want_jacobian:
             return r, []
-        J = cache.jacobians[row, :P].transpose(1, 0, 2).reshape(m, TANGENT_DIM)
+        J = jac.transpose(1, 0, 2).reshape(m, TANGENT_DIM)
         blocks = [np.ascontiguousarray(J[:, 0:6]), np.ascontiguousarray(J[:, 6:9]),
                   np.ascontiguousarray(J[:, 9:15])]
         for block, width in zip(blocks, (6, 3, 6)):

@@ -8,26 +8,32 @@ A configuration is resolved in four layers, each overriding the one before:
 4. command-line overrides ``--set section.key=value`` (the value is parsed as YAML, so
    ``--set mapper.iterations=50`` gives an int and ``--set dataset.options={stride: 2}`` a dict).
 
-Every key is checked against the dataclass fields and every value against the field's type: an
-unknown key or a wrong type is an InputError naming the key. The resolved configuration is
-written into the output folder as ``config.yaml`` so a run can be repeated with ``--config``.
+pydantic checks every key against the dataclass fields and every value against the field's
+type (``STRICT``): an unknown key or a wrong type is an InputError naming the dotted key, what
+was expected and what was given. A section left empty in a YAML layer (``mapper:`` with nothing
+under it) keeps what the layers below gave it. The sections stay plain dataclasses. The resolved
+configuration is written into the output folder as ``config.yaml`` so a run can be repeated with
+``--config``.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import types
+import functools
+import json
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pydantic
 import yaml
 
 from gom_graph.executor import ExecutorConfig
 from gom_graph.errors import InputError
-from gom_graph.graph.backend import BackendConfig
+from gom_graph.graph.backend_config import BackendConfig
 from gom_graph.graph.frontend import KeyframeConfig, KissICPConfig, Open3DRGBDConfig, StepNoiseConfig
+from gom_graph.graph.host_odometry import HostDriftConfig, TrajectoryFileConfig
 from gom_graph.mapping.object_mapper import MapperConfig
 from gom_graph.masks.base import MaskConfig
 
@@ -76,11 +82,16 @@ class OdometryConfig:
     """Where the initial camera poses come from, and which frames become keyframes."""
 
     source: str = "ground-truth"
-    """Pose source name in ``registry.POSE_SOURCES`` (kiss-icp, open3d-rgbd, ground-truth)."""
+    """Pose source name in ``registry.POSE_SOURCES`` (kiss-icp, open3d-rgbd, trajectory,
+    host-drift, ground-truth). Each source reads the section of its own name (``-`` as ``_``)."""
     kiss_icp: KissICPConfig = field(default_factory=KissICPConfig)
     """Settings of the kiss-icp source."""
     open3d_rgbd: Open3DRGBDConfig = field(default_factory=Open3DRGBDConfig)
     """Settings of the open3d RGB-D odometry source."""
+    trajectory: TrajectoryFileConfig = field(default_factory=TrajectoryFileConfig)
+    """Settings of the trajectory source: a host SLAM's TUM trajectory file (``path``)."""
+    host_drift: HostDriftConfig = field(default_factory=HostDriftConfig)
+    """Settings of the host-drift source: ground truth plus a seeded random-walk drift."""
     keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
     """Keyframe selection: only keyframes are mapped."""
     step_noise: StepNoiseConfig = field(default_factory=StepNoiseConfig)
@@ -144,8 +155,7 @@ class GomConfig:
     mode: str = "joint"
     """Refinement mode of gom_graph.mapping.modes.MODES: joint (GOM), no-prior, ..."""
     backend: BackendConfig = field(default_factory=BackendConfig)
-    """Factor graph and alternation (gom_graph.graph.backend.BackendConfig); its
-    ``mapper_config`` is ignored: ``mapper`` above is used."""
+    """Factor graph and alternation (gom_graph.graph.backend_config.BackendConfig)."""
     output: OutputConfig = field(default_factory=OutputConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     executor: ExecutorConfig = field(default_factory=ExecutorConfig)
@@ -155,99 +165,91 @@ class GomConfig:
     """Seed of every random draw of the run."""
 
 
-# ----------------------------------------------------------------------------- type checking
-def _type_name(hint: Any) -> str:
-    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+# ----------------------------------------------------------------------------- validation
+STRICT = pydantic.ConfigDict(extra="forbid", strict=True)
+"""pydantic's rules for every config section (nested sections inherit them): an unknown key is
+an error, and values are validated in strict JSON mode, as YAML values are JSON values. An int
+is a valid float and a list a valid tuple, a string a valid Path, ``null`` a valid optional
+value; a string is no number, and a bool is no int."""
+
+_EXPECTED = {
+    "int_type": "int", "int_parsing": "int", "int_from_float": "int", "float_type": "float",
+    "float_parsing": "float", "bool_type": "bool", "bool_parsing": "bool", "string_type": "str",
+    "list_type": "a list", "tuple_type": "a list", "dict_type": "a mapping",
+    "path_type": "a path (string)",
+}
+"""What a pydantic error type expects, in the words of the config errors."""
 
 
-def _coerce(value: Any, hint: Any, key: str) -> Any:
-    """``value`` checked (and gently converted) against the type hint ``hint``."""
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
-    if hint is Any or hint is object:
-        return value
-    if origin in (typing.Union, types.UnionType):
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for option in (a for a in args if a is not type(None)):
-            try:
-                return _coerce(value, option, key)
-            except InputError as err:
-                errors.append(err)
-        raise errors[0] if errors else InputError(f"config key '{key}' cannot be {value!r}")
-    if origin is typing.Literal:
-        if value not in args:
-            raise InputError(f"config key '{key}' must be one of {list(args)}, got {value!r}")
-        return value
-    if dataclasses.is_dataclass(hint):
-        return _from_dict(hint, value, key)
-    if origin in (list, tuple) or hint in (list, tuple):
-        if not isinstance(value, (list, tuple)):
-            raise InputError(f"config key '{key}' must be a list, got {value!r}")
-        item_hint = args[0] if args else Any
-        items = [_coerce(v, item_hint, f"{key}[{i}]") for i, v in enumerate(value)]
-        return tuple(items) if (origin or hint) is tuple else items
-    if origin is dict or hint is dict:
-        if not isinstance(value, dict):
-            raise InputError(f"config key '{key}' must be a mapping, got {value!r}")
-        return dict(value)
-    return _coerce_scalar(value, hint, key)
+@functools.lru_cache(maxsize=32)
+def _document(cls: type) -> type[pydantic.BaseModel]:
+    """A pydantic model with the one field ``section`` of the config dataclass ``cls``, which
+    carries ``STRICT`` down to every nested dataclass."""
+    return pydantic.create_model(f"{cls.__name__}Document", __config__=STRICT, section=(cls, ...))
 
 
-def _coerce_scalar(value: Any, hint: Any, key: str) -> Any:
-    wrong = InputError(f"config key '{key}' must be {_type_name(hint)}, got {value!r}")
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise wrong
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise wrong
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise wrong
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise wrong
-        return value
-    if hint is Path:
-        if not isinstance(value, (str, Path)):
-            raise wrong
-        return Path(value)
-    return value
+def _dotted(loc: tuple) -> str:
+    """``("mapper", "icp", "icp_thresholds", 1)`` -> ``"mapper.icp.icp_thresholds[1]"``."""
+    key = ""
+    for part in loc:
+        key += f"[{part}]" if isinstance(part, int) else (f".{part}" if key else str(part))
+    return key
 
 
-def _from_dict(cls: type, data: Any, where: str) -> Any:
-    """An instance of the dataclass ``cls`` from ``data``; unknown keys are errors."""
-    if data is None:
-        return cls()
-    if dataclasses.is_dataclass(data) and isinstance(data, cls):
-        return data
+def _section_type(cls: type, path: tuple) -> type:
+    """The config dataclass at the nested section ``path`` of ``cls``."""
+    for part in path:
+        hint = typing.get_type_hints(cls)[part]
+        cls = next(a for a in (hint, *typing.get_args(hint)) if dataclasses.is_dataclass(a))
+    return cls
+
+
+def _input_error(cls: type, error: pydantic.ValidationError) -> InputError:
+    """The first problem pydantic found, as an InputError naming the dotted key."""
+    problems = error.errors(include_url=False)
+    first, more = problems[0], len(problems) - 1
+    loc, kind, given = first["loc"][1:], first["type"], first.get("input")
+    cause = first.get("ctx", {}).get("error")
+    key = _dotted(loc)
+    if isinstance(cause, InputError):  # a section's own check (its __post_init__)
+        return cause
+    if kind == "unexpected_keyword_argument":
+        where = _dotted(loc[:-1])
+        known = [f.name for f in dataclasses.fields(_section_type(cls, loc[:-1])) if f.init]
+        message = (f"unknown config key '{key}'; known keys{' in ' + where if where else ''}: "
+                   f"{', '.join(known)}")
+    elif kind == "missing" and loc and isinstance(loc[-1], int):  # a fixed-length tuple
+        message = f"config key '{_dotted(loc[:-1])}' has too few items, got {given!r}"
+    elif kind in ("dataclass_type", "dataclass_exact_type"):
+        message = f"config section '{key or 'top level'}' must be a mapping, got {given!r}"
+    elif kind == "value_error":
+        message = f"invalid config section '{key or 'top level'}': {cause or first['msg']}"
+    elif kind in _EXPECTED:
+        message = f"config key '{key}' must be {_EXPECTED[kind]}, got {given!r}"
+    else:
+        message = f"config key '{key}': {first['msg'][:1].lower()}{first['msg'][1:]}, got {given!r}"
+    return InputError(message + (f" (and {more} more problem{'s' * (more > 1)})" if more else ""))
+
+
+def _validated(cls: type, data: Any) -> Any:
+    """An instance of the config dataclass ``cls`` from the nested mapping ``data`` (plain YAML
+    values), validated by pydantic: unknown keys and wrong types are InputErrors."""
     if not isinstance(data, dict):
-        raise InputError(f"config section '{where or 'top level'}' must be a mapping, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls) if f.init]
-    unknown = sorted(set(map(str, data)) - set(names))
-    if unknown:
-        prefix = f"{where}." if where else ""
-        raise InputError(f"unknown config key '{prefix}{unknown[0]}'; known keys"
-                         f"{' in ' + where if where else ''}: {', '.join(names)}")
-    kwargs = {k: _coerce(v, hints.get(k, Any), f"{where}.{k}" if where else k)
-              for k, v in data.items()}
+        raise InputError(f"config section 'top level' must be a mapping, got {data!r}")
     try:
-        return cls(**kwargs)
+        text = json.dumps({"section": data}, default=str)  # YAML dates etc. are strings here
+        return _document(cls).model_validate_json(text).section
+    except pydantic.ValidationError as err:
+        raise _input_error(cls, err) from None
     except InputError:
         raise
     except (TypeError, ValueError) as err:
-        raise InputError(f"invalid config section '{where}': {err}") from None
+        raise InputError(f"invalid config: {err}") from None
 
 
 def config_from_dict(data: dict) -> GomConfig:
     """A GomConfig from a nested mapping (unknown keys and wrong types are InputErrors)."""
-    return _from_dict(GomConfig, data, "")
+    return _validated(GomConfig, data)
 
 
 # ----------------------------------------------------------------------------- dict <-> yaml
@@ -274,8 +276,12 @@ def config_to_yaml(config: GomConfig) -> str:
 
 
 def _deep_merge(base: dict, update: dict) -> dict:
+    """``base`` updated by ``update``, mappings merged key by key; an empty (null) value over a
+    mapping keeps the mapping (a YAML section with nothing under it)."""
     merged = dict(base)
     for key, value in update.items():
+        if value is None and isinstance(merged.get(key), dict):
+            continue
         if isinstance(value, dict) and isinstance(merged.get(key), dict):
             merged[key] = _deep_merge(merged[key], value)
         else:
@@ -416,7 +422,7 @@ def load_section(cls: type, path: Path | None = None, overrides: list[str] | tup
             data = _deep_merge(data, read_yaml(layer))
     for text in overrides:
         data = apply_override(data, text)
-    return _from_dict(cls, data, "")
+    return _validated(cls, data)
 
 
 def with_overrides(config: Any, overrides: list[str] | tuple[str, ...]) -> Any:
@@ -425,7 +431,7 @@ def with_overrides(config: Any, overrides: list[str] | tuple[str, ...]) -> Any:
     data = _plain(config)
     for text in overrides:
         data = apply_override(data, text)
-    return _from_dict(type(config), data, "")
+    return _validated(type(config), data)
 
 
 def load_train_prior_config(path: Path | None = None, overrides: list[str] | tuple[str, ...] = ()

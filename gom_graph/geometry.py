@@ -1,16 +1,20 @@
 """Rigid-body and camera geometry, in numpy (data side) and torch (differentiable side).
 
+The bottom of the package with ``errors``: it imports no other gom_graph module. The pinhole
+camera model ``CameraIntrinsics`` lives here; ``gom_graph.types`` builds its frames on it.
+
 Rotation vectors follow GTSAM: ``Pose3.retract(xi) = pose.compose(Pose3.Expmap(xi))`` with
 ``xi = [omega, v]`` (rotation first, right perturbation).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
 from gom_graph.errors import InputError
-from gom_graph.types import CameraIntrinsics
 
 
 # ----------------------------------------------------------------------------- numpy SO(3)
@@ -78,6 +82,49 @@ def check_rigid(T: np.ndarray, what: str = "pose", tol: float = 1e-3) -> np.ndar
 
 
 # ----------------------------------------------------------------------------- camera
+@dataclass(frozen=True)
+class CameraIntrinsics:
+    """Pinhole intrinsics of an undistorted image."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    def __post_init__(self) -> None:
+        values = (self.fx, self.fy, self.cx, self.cy)
+        if not all(np.isfinite(v) for v in values) or self.fx <= 0 or self.fy <= 0:
+            raise InputError(f"invalid camera intrinsics {self}")
+        if self.width <= 0 or self.height <= 0:
+            raise InputError(f"invalid image size {self.width}x{self.height}")
+
+    @property
+    def K(self) -> np.ndarray:
+        """The 3x3 camera matrix."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    def scaled(self, factor: float) -> "CameraIntrinsics":
+        """Intrinsics of the same camera with the image resized by ``factor``."""
+        return CameraIntrinsics(
+            self.fx * factor, self.fy * factor, self.cx * factor, self.cy * factor,
+            int(round(self.width * factor)), int(round(self.height * factor)),
+        )
+
+    def to_dict(self) -> dict:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
+                "width": self.width, "height": self.height}
+
+    @staticmethod
+    def from_dict(d: dict) -> "CameraIntrinsics":
+        try:
+            return CameraIntrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
+                                    int(d["width"]), int(d["height"]))
+        except KeyError as missing:
+            raise InputError(f"camera intrinsics lack the field {missing}") from None
+
+
 def pixel_grid(intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Pixel-centre coordinates (u + 0.5, v + 0.5), each H x W."""
     u = np.arange(intr.width) + 0.5

@@ -23,7 +23,7 @@ from gom_graph.config import GomConfig, config_to_yaml
 from gom_graph.errors import GomGraphError, InputError
 from gom_graph.io import outputs
 from gom_graph.io.atomic import atomic_output_dir
-from gom_graph.mapping.result import MappedObject, MapResult
+from gom_graph.results import MappedObject, MapResult
 from gom_graph.registry import DATASETS, POSE_SOURCES, PRIORS
 from gom_graph.types import GroundTruthObject, RGBDFrame
 from gom_graph.viz.progress import mapping_progress, odometry_progress, progress_enabled
@@ -250,22 +250,29 @@ class Odometry:
     T_world_cam: list[np.ndarray]
     """One 4 x 4 camera-to-world pose per frame, in frame order."""
     noise: Any = None
-    """Odometry uncertainty of one keyframe step, 6 sigmas [rot (rad) x3, trans (m) x3]
-    (None = the back-end's default)."""
+    """Typical odometry uncertainty of one keyframe step, 6 sigmas [rot (rad) x3, trans (m) x3]
+    (median over the steps; None = the back-end's default)."""
     keyframes: list[int] | None = None
     """Positions of the keyframes in the frame list (None = every frame)."""
+    step_covariances: list[np.ndarray] | None = None
+    """One 6 x 6 covariance per consecutive keyframe pair, of ``T_kf_i^-1 T_kf_j`` composed over
+    the frames in between, in GTSAM's Pose3 tangent order [rot, trans] with right perturbations
+    (None = only ``noise`` is known)."""
 
 
 def _pose_source(config: GomConfig) -> Any:
-    settings = {"kiss-icp": config.odometry.kiss_icp, "open3d-rgbd": config.odometry.open3d_rgbd}
-    name = config.odometry.source
-    return (POSE_SOURCES.create(name, settings[name]) if name in settings
-            else POSE_SOURCES.create(name))
+    """The configured pose source; its factory reads its own settings from the section."""
+    return POSE_SOURCES.create(config.odometry.source, config.odometry)
+
+
+def keyframe_covariances(trajectory: Any, keyframes: list[int]) -> list[np.ndarray]:
+    """The composed covariance of every step between consecutive keyframes."""
+    return [trajectory.relative(i, j).covariance for i, j in zip(keyframes[:-1], keyframes[1:])]
 
 
 def keyframe_noise(trajectory: Any, keyframes: list[int]) -> np.ndarray | None:
     """Median sigmas of the composed odometry steps between consecutive keyframes."""
-    sigmas = [trajectory.relative(i, j).sigmas() for i, j in zip(keyframes[:-1], keyframes[1:])]
+    sigmas = [np.sqrt(np.diag(c)) for c in keyframe_covariances(trajectory, keyframes)]
     return np.median(np.array(sigmas), axis=0) if sigmas else None
 
 
@@ -279,7 +286,8 @@ def estimate_odometry(frames: list[RGBDFrame], config: GomConfig) -> Odometry:
         raise InputError(f"pose source '{config.odometry.source}' gave "
                          f"{len(trajectory.T_world_cam)} poses for {len(frames)} frames")
     keyframes = list(trajectory.keyframes)
-    return Odometry(list(trajectory.T_world_cam), keyframe_noise(trajectory, keyframes), keyframes)
+    return Odometry(list(trajectory.T_world_cam), keyframe_noise(trajectory, keyframes), keyframes,
+                    keyframe_covariances(trajectory, keyframes))
 
 
 def load_prior(config: GomConfig) -> Any:
@@ -306,60 +314,46 @@ def check_prompts(frames: list[RGBDFrame], prior: Any, config: GomConfig) -> lis
     return notes
 
 
-class PromptModeRefiner:
-    """The object mapper as the back-end's ``LatentRefiner``, with the configured prompts
-    (category -> text) and refinement mode (e.g. no-prior for the baseline)."""
+def make_refinement(prior: Any, config: GomConfig, sink: Sink, executor: Any) -> Any:
+    """The back-end's ``graph.refinement.Refinement`` of a run, the one place where the run's
+    mapper settings (``mapper``: detail grids, mesh resolution), prompts (``prior.prompts``),
+    mode and seed reach it: the object mapper initialises objects here, ``executor`` (local or
+    Ray) refines them."""
+    from gom_graph.graph.refinement import Refinement
+    from gom_graph.mapping.distributed import refine_spec
+    from gom_graph.mapping.object_mapper import ObjectMapper
 
-    def __init__(self, mapper: Any, prompts: dict[str, str], mode: str) -> None:
-        self.mapper, self.prompts, self.mode = mapper, prompts, mode
-        self.iterations_done = 0
-        """Refinement calls follow one another on the recording's iteration timeline."""
-
-    def prompt_of(self, label: str) -> str:
-        """The text prompt of a category label (the label itself when none is configured)."""
-        return self.prompts.get(label, label)
-
-    def initialise(self, observations: list, label: str) -> Any:
-        return self.mapper.initialise(observations, self.prompt_of(label), mode=self.mode)
-
-    def refine(self, state: Any, observations: list, label: str, iterations: int,
-               optimise_pose: bool = False) -> tuple[Any, list[float]]:
-        start = self.iterations_done
-        self.iterations_done += int(iterations)
-        return self.mapper.refine(state, observations, self.prompt_of(label), iterations,
-                                  optimise_pose, mode=self.mode, start_iteration=start)
+    return Refinement(ObjectMapper(prior, config.mapper, sink), prompts=config.prior.prompts,
+                      mode=config.mode, executor=executor, spec=refine_spec(prior, config.mapper),
+                      base_seed=config.seed, mapper_config=config.mapper, sink=sink)
 
 
 def backend_config(config: GomConfig) -> Any:
-    """The back-end settings of a run: the run's mapper and mesh resolution, and an association
-    that keeps tracks seen in ``input.min_views`` frames (1: objects seen once are mapped)."""
+    """The back-end settings of a run: ``backend`` with an association that keeps tracks seen
+    in ``input.min_views`` frames (1: objects seen once are mapped). The mapper's own settings
+    reach the back-end through ``make_refinement``, not through these."""
     association = config.backend.association
     association = dataclasses.replace(association, min_frames=min(association.min_frames,
                                                                   config.input.min_views))
-    return dataclasses.replace(config.backend, mapper_config=config.mapper,
-                               mesh_resolution=config.mapper.mesh_resolution,
-                               association=association)
+    return dataclasses.replace(config.backend, association=association)
 
 
 def default_map_sequence(frames, odometry_poses, odometry_noise, prior, config: GomConfig, sink):
-    """The factor-graph back-end with the run's mapper settings, prompts and mode."""
+    """The back-end the config names (``graph.batch.map_sequence``, or
+    ``graph.incremental.map_incremental`` with ``backend.incremental``) with the run's
+    refinement on the configured executor."""
     from gom_graph.executor import executor_from_config
-    from gom_graph.graph.backend import ExecutorRefinement, map_sequence
-    from gom_graph.mapping.distributed import refine_spec
+    from gom_graph.graph.batch import map_sequence
+    from gom_graph.graph.incremental import map_incremental
     from gom_graph.mapping.modes import get_mode
-    from gom_graph.mapping.object_mapper import ObjectMapper
 
     get_mode(config.mode)  # unknown modes fail before any work
-    refiner = PromptModeRefiner(ObjectMapper(prior, config.mapper, sink), config.prior.prompts,
-                                config.mode)
     backend = backend_config(config)
+    run = map_incremental if backend.incremental else map_sequence
     with executor_from_config(config.executor) as executor:
-        refinement = ExecutorRefinement(
-            executor, refine_spec(prior, config.mapper),
-            prompt_of=refiner.prompt_of, mode=config.mode,
-            base_seed=config.seed, sink=sink)
-        return map_sequence(frames, odometry_poses, odometry_noise, prior, backend, sink, refiner,
-                            refinement)
+        refinement = make_refinement(prior, config, sink, executor)
+        return run(frames, odometry_poses, odometry_noise, prior, backend, sink,
+                   refinement=refinement)
 
 
 # ----------------------------------------------------------------------------- evaluation
@@ -579,8 +573,13 @@ def _with_poses(frames: list[RGBDFrame], poses: list[np.ndarray]) -> list[RGBDFr
 
 
 def step_noise(odometry: Odometry, n_keyframes: int, config: GomConfig) -> Any:
-    """The odometry step noise for the back-end. A single keyframe has no odometry step (and no
-    odometry factor): it gets the exact-source sigmas, which no factor uses."""
+    """The odometry step noise for the back-end: the list of per-step 6 x 6 covariances when
+    the odometry has one per keyframe step, else its (6,) sigmas. A single keyframe has no
+    odometry step (and no odometry factor): it gets the exact-source sigmas, which no factor
+    uses."""
+    covariances = odometry.step_covariances
+    if covariances is not None and n_keyframes > 1 and len(covariances) == n_keyframes - 1:
+        return [np.asarray(c, dtype=np.float64) for c in covariances]
     if odometry.noise is not None or n_keyframes > 1:
         return odometry.noise
     exact = config.odometry.step_noise
@@ -599,20 +598,25 @@ def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Co
     poses = [odometry.T_world_cam[k] for k in keep]
     frames = _with_poses([sequence.frames[k] for k in keep], poses)
     frames, config = apply_masks(frames, prior, config, sequence, components, show_progress)
+    rounds = 1 if config.backend.incremental else config.backend.rounds
     with status(f"mapping {len(frames)} keyframes of {len(sequence.frames)} frames "
                 f"(mode {config.mode})", show_progress and not bars), \
-            mapping_progress(sink, config.backend.rounds, bars) as counting_sink:
+            mapping_progress(sink, rounds, bars) as counting_sink:
         result = components.map_sequence(frames, poses, step_noise(odometry, len(frames), config),
                                          prior, config, counting_sink)
-    for obj in result.objects:  # the prompt each object's shape was conditioned on
-        obj.prompt = config.prior.prompts.get(obj.category, obj.category)
-    for frame in frames:  # keyframes with their optimised poses
+    log_map(sink, frames, result)
+    return result
+
+
+def log_map(sink: Sink, frames: list[RGBDFrame], result: MapResult) -> None:
+    """The map into the recording, the one place it is logged (the back-end logs only its
+    scalars): the keyframes at their optimised poses, the objects, the trajectory."""
+    for frame in frames:
         sink.log_frame(frame, result.T_world_cam.get(frame.index, frame.T_world_cam))
     for obj in result.objects:
         sink.log_object(obj)
     if result.T_world_cam:
         sink.log_trajectory(np.array([result.T_world_cam[i][:3, 3] for i in sorted(result.T_world_cam)]))
-    return result
 
 
 def map_into(staging: Path, sequence_path: Path, config: GomConfig,

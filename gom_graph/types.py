@@ -1,4 +1,5 @@
-"""Core data types shared by every module.
+"""Core data types shared by every module (``CameraIntrinsics``, the camera model, is defined
+in ``gom_graph.geometry`` and importable from here too).
 
 Conventions (see docs/conventions.md):
 
@@ -19,49 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from gom_graph.errors import InputError
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics of an undistorted image."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    def __post_init__(self) -> None:
-        values = (self.fx, self.fy, self.cx, self.cy)
-        if not all(np.isfinite(v) for v in values) or self.fx <= 0 or self.fy <= 0:
-            raise InputError(f"invalid camera intrinsics {self}")
-        if self.width <= 0 or self.height <= 0:
-            raise InputError(f"invalid image size {self.width}x{self.height}")
-
-    @property
-    def K(self) -> np.ndarray:
-        """The 3x3 camera matrix."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def scaled(self, factor: float) -> "CameraIntrinsics":
-        """Intrinsics of the same camera with the image resized by ``factor``."""
-        return CameraIntrinsics(
-            self.fx * factor, self.fy * factor, self.cx * factor, self.cy * factor,
-            int(round(self.width * factor)), int(round(self.height * factor)),
-        )
-
-    def to_dict(self) -> dict:
-        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
-                "width": self.width, "height": self.height}
-
-    @staticmethod
-    def from_dict(d: dict) -> "CameraIntrinsics":
-        try:
-            return CameraIntrinsics(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]),
-                                    int(d["width"]), int(d["height"]))
-        except KeyError as missing:
-            raise InputError(f"camera intrinsics lack the field {missing}") from None
+from gom_graph.geometry import CameraIntrinsics, check_rigid, so3_log
 
 
 @dataclass
@@ -101,8 +60,6 @@ class RGBDFrame:
             raise InputError(f"frame {self.index}: mask is {self.instance_mask.shape}, "
                              f"expected {(h, w)}")
         if self.T_world_cam is not None:
-            from gom_graph.geometry import check_rigid
-
             self.T_world_cam = check_rigid(self.T_world_cam, what=f"frame {self.index} pose")
 
     @property
@@ -156,8 +113,6 @@ class ObjectPose:
         return self.to_world(corners)
 
     def to_dict(self) -> dict:
-        from gom_graph.geometry import so3_log
-
         return {
             "t_world_obj": self.t_world_obj.tolist(),
             "R_world_obj": self.R_world_obj.tolist(),

@@ -12,7 +12,7 @@ from PIL import Image
 
 from gom_graph.errors import PriorUnavailableError
 from gom_graph.geometry import make_T, rot_z
-from gom_graph.mapping.result import MappedObject, MapResult
+from gom_graph.results import MappedObject, MapResult
 from gom_graph.pipeline import Components, LoadedSequence, Odometry, sequence_from_dataset
 from gom_graph.prior.base import Condition
 from gom_graph.types import CameraIntrinsics, GroundTruthObject, ObjectPose, RGBDFrame
@@ -82,6 +82,7 @@ class FakePrior:
 def fake_map_sequence(frames, odometry_poses, odometry_noise, prior, config, sink) -> MapResult:
     """Objects at a perturbed ground-truth pose with box meshes; logs a few scalars."""
     labels = {k: v for f in frames for k, v in f.instance_labels.items()}
+    prompts = config.prior.prompts if config is not None else {}  # as the back-end records them
     for it in range(3):
         sink.log_scalar("loss/total", 1.0 / (1 + it), it)
     objects = []
@@ -89,7 +90,8 @@ def fake_map_sequence(frames, odometry_poses, odometry_noise, prior, config, sin
         true = gt_pose(k)
         pose = ObjectPose(true.R_world_obj, true.t_world_obj + 0.02, true.scale * 1.05)
         seen = [f.index for f in frames if k in f.instance_labels]
-        objects.append(MappedObject(k, category, category, pose, torch.zeros(4, 8, 8, 8),
+        objects.append(MappedObject(k, category, prompts.get(category, category), pose,
+                                    torch.zeros(4, 8, 8, 8),
                                     coloured_box(pose), [1.0, 0.5], seen))
     return MapResult(objects, {f.index: T for f, T in zip(frames, odometry_poses)},
                      {f.index: f.timestamp for f in frames}, {"graph_error": 0.1})

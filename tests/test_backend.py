@@ -1,5 +1,6 @@
 """Back-end: a small graph with perturbed cameras and objects converges to the truth; iSAM2
-stays determinate for an object seen once; the host plug-in adds, replaces and reports."""
+stays determinate for an object seen once; the host object layer adds, replaces and reports;
+the one refinement entry point passes prompts, mode and iteration offsets."""
 
 from __future__ import annotations
 
@@ -10,23 +11,31 @@ import torch
 
 from gom_graph.factors.synthetic import AnalyticPrior, AnalyticState, StaticMapper, default_scene
 from gom_graph.geometry import so3_log
-from gom_graph.graph.backend import BackendConfig, IncrementalMapper, isam2_params, map_sequence
-from gom_graph.graph.plugin import ObjectLayer
+from gom_graph.errors import InputError
+from gom_graph.graph.backend_config import BackendConfig
+from gom_graph.graph.batch import map_sequence
+from gom_graph.graph.incremental import IncrementalMapper, isam2_params, map_incremental
+from gom_graph.graph.object_layer import ObjectLayer
+from gom_graph.graph.objects import ObjectRecord, default_refiner
+from gom_graph.graph.odometry_noise import step_noise_models
+from gom_graph.graph.refinement import Refinement
 from gom_graph.graph.association import AssociationConfig
 from gom_graph.factors.rendering import RenderFactorConfig
+from gom_graph.viz.sink import NullSink
 
 
 class PerturbedTruthMapper(StaticMapper):
     """Initialises each object at its true pose moved by a fixed perturbation (the test knows the
     answer; a real mapper would start from ICP)."""
 
-    def __init__(self, prior, objects, rot=0.08, trans=0.06, log_scale=0.12) -> None:
+    def __init__(self, prior, objects, rot=0.08, trans=0.06, log_scale=0.12, prompts=None) -> None:
         super().__init__(prior)
         self.objects = {o.label: o for o in objects}
+        self.by_prompt = {**self.objects, **{p: self.objects[c] for c, p in (prompts or {}).items()}}
         self.delta = (rot, trans, log_scale)
 
     def initialise(self, observations, prompt):
-        o = self.objects[prompt]
+        o = self.by_prompt[prompt]
         rot, trans, ls = self.delta
         T = gtsam.Pose3(o.pose.rigid()).compose(gtsam.Pose3.Expmap(np.r_[rot, -rot, rot / 2, trans, trans, -trans]))
         as_t = lambda x: torch.tensor(np.array(x, dtype=np.float64))  # noqa: E731
@@ -146,13 +155,119 @@ def test_map_sequence_with_the_object_mapper_and_a_learned_decoder():
     fast = MapperConfig(iterations=24, rays_per_iteration=96, points_per_iteration=64,
                         mesh_resolution=20, render=RenderConfig(n_samples=16), lr=0.05,
                         translation_lr=0.01, scale_lr=0.02)
-    config = BackendConfig(rounds=2, refine_iterations=6, mapper_config=fast)
-    result = map_sequence(frames, [f.T_world_cam for f in frames], (0.01, 0.02), prior, config)
+    config = BackendConfig(rounds=2, refine_iterations=6)
+    refinement = Refinement(default_refiner(prior, NullSink(), fast))
+    assert refinement.mapper_config is fast and refinement.mesh_resolution() == 20
+    result = map_sequence(frames, [f.T_world_cam for f in frames], (0.01, 0.02), prior, config,
+                          refinement=refinement)
     assert len(result.objects) == 1
     obj = result.objects[0]
     assert obj.category == "chair" and obj.latent.shape == prior.latent_spec.shape
+    assert obj.mesh_world is not None, "meshes at the mapper's resolution"
     assert len(obj.loss_history) > 0, "the latent was refined"
     assert np.linalg.norm(obj.pose.t_world_obj - TRUE_POSE.t_world_obj) < 0.02
     assert np.abs(np.log(obj.pose.scale / TRUE_POSE.scale)).max() < 0.15
     assert obj.pose_covariance.shape == (9, 9)
     assert result.stats["graph_error"] < result.stats["graph_error_initial"]
+
+
+class RecordingMapper:
+    """A mapper with ObjectMapper's keywords that records every call."""
+
+    def __init__(self) -> None:
+        self.calls = []
+
+    def initialise(self, observations, prompt, mode="joint"):
+        self.calls.append(("init", prompt, mode))
+        return "state"
+
+    def refine(self, state, observations, prompt, iterations, optimise_pose=True, mode="joint",
+               object_id=0, start_iteration=0):
+        self.calls.append((prompt, iterations, mode, object_id, start_iteration, optimise_pose))
+        return f"{state}+", [1.0] * iterations
+
+
+def test_refinement_passes_prompts_mode_and_iteration_offsets():
+    mapper = RecordingMapper()
+    refinement = Refinement(mapper, prompts={"chair": "a wooden chair"}, mode="no-prior")
+    assert refinement.initialise([], "chair") == "state"
+    records = [ObjectRecord(3, "chair", "state"), ObjectRecord(5, "table", "s")]
+    refinement.refine(records, [[], []], iterations=4, round_index=0)
+    refinement.refine(records[:1], [[]], iterations=4, round_index=1)
+    refinement.refine(records, [[], []], iterations=0, round_index=2)  # skipped
+    assert mapper.calls == [("init", "a wooden chair", "no-prior"),
+                            ("a wooden chair", 4, "no-prior", 3, 0, False),
+                            ("table", 4, "no-prior", 5, 0, False),
+                            ("a wooden chair", 4, "no-prior", 3, 4, False)]
+    assert records[0].state == "state++" and records[0].losses == [1.0] * 8
+    assert refinement.prompt_of("sofa") == "sofa"
+    with pytest.raises(InputError, match="observation lists"):
+        refinement.refine(records, [[]], iterations=1, round_index=0)
+    with pytest.raises(InputError, match="WorkerSpec"):
+        Refinement(mapper, executor=object())
+
+
+def test_refinement_on_an_executor_keeps_a_failed_object_and_logs_losses():
+    from gom_graph.executor import LocalExecutor, TaskResult
+
+    class HalfFailing(LocalExecutor):
+        def map_objects(self, spec, tasks):
+            self.tasks = list(tasks)
+            return [TaskResult(t.object_id, ("new", [2.0, 1.0])) if t.object_id == 1
+                    else TaskResult(t.object_id, error="boom") for t in tasks]
+
+    class Sink(NullSink):
+        scalars = []
+
+        def log_scalar(self, name, value, iteration):
+            self.scalars.append((name, value, iteration))
+
+    executor, sink = HalfFailing(), Sink()
+    refinement = Refinement(RecordingMapper(), prompts={"chair": "a chair"}, mode="joint",
+                            executor=executor, spec="spec", base_seed=7, sink=sink)
+    records = [ObjectRecord(1, "chair", "old"), ObjectRecord(2, "table", "old")]
+    refinement.refine(records, [["o1"], ["o2"]], iterations=2, round_index=3)
+    assert [r.state for r in records] == ["new", "old"]
+    assert records[0].losses == [2.0, 1.0] and records[1].losses == []
+    job = executor.tasks[0].payload
+    assert (job.prompt, job.mode, job.start_iteration, job.observations) == ("a chair", "joint", 6, ["o1"])
+    assert executor.tasks[0].seed != executor.tasks[1].seed
+    assert sink.scalars == [("objects/1/loss", 2.0, 6), ("objects/1/loss", 1.0, 7)]
+
+
+def test_map_incremental_matches_the_batch_contract():
+    frames, objects = default_scene(n_cameras=3, n_objects=2, width=128, height=96)
+    prior = AnalyticPrior()
+    prompts = {objects[0].label: "a prompt"}
+    mapper = PerturbedTruthMapper(prior, objects, prompts=prompts)
+    config = BackendConfig(incremental=True, refine_every=3, refine_iterations=2,
+                           mesh_resolution=0, association=AssociationConfig(min_frames=1))
+    refinement = Refinement(mapper, prompts=prompts)
+    steps = [np.diag([1e-4] * 3 + [9e-4] * 3)] * (len(frames) - 1)  # per-step covariances
+    result = map_incremental(frames, _odometry(frames), steps, prior, config,
+                             refinement=refinement)
+    assert sorted(result.T_world_cam) == sorted(result.timestamps) == [0, 1, 2]
+    assert len(result.objects) == 2 and mapper.refine_calls == 2  # both objects, after frame 3
+    prompts = {o.category: o.prompt for o in result.objects}
+    assert prompts == {objects[0].label: "a prompt", objects[1].label: objects[1].label}
+    for obj in result.objects:
+        dt, dr, _ = _pose_errors(obj, mapper.objects[obj.category])
+        assert dt < 0.03 and dr < 4.0, (obj.category, dt, dr)
+        assert obj.pose_covariance.shape == (9, 9) and obj.mesh_world is None
+    assert result.stats["frames"] == 3 and result.stats["graph_error"] >= 0
+    with pytest.raises(InputError, match="mapper or a refinement"):
+        map_sequence(frames, _odometry(frames), None, prior, config, mapper=mapper,
+                     refinement=refinement)
+
+
+def test_odometry_noise_is_shared_or_per_step():
+    shared = step_noise_models((0.01, 0.03), 2)
+    assert len(shared) == 2 and shared[0] is shared[1]
+    np.testing.assert_allclose(shared[0].sigmas(), [0.01] * 3 + [0.03] * 3)
+    cov = np.diag([1e-4] * 3 + [9e-4] * 3)
+    per_step = step_noise_models([cov, 4 * cov], 2)
+    np.testing.assert_allclose(per_step[1].covariance(), 4 * cov, rtol=1e-9)
+    with pytest.raises(InputError, match="for 2 steps"):
+        step_noise_models([cov], 2)
+    with pytest.raises(InputError, match="positive definite"):
+        step_noise_models([cov, -cov], 2)

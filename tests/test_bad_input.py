@@ -685,7 +685,7 @@ def test_report_with_a_missing_mesh(tmp_path, use_frames):
 
 
 def test_report_of_a_run_without_objects(tmp_path):
-    from gom_graph.mapping.result import MapResult
+    from gom_graph.results import MapResult
 
     outputs.write_outputs(tmp_path / "run", MapResult([], {0: np.eye(4)}))
     assert_clean_failure(invoke("report", tmp_path / "run", "-o", tmp_path / "out"), tmp_path,

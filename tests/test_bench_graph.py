@@ -19,7 +19,7 @@ def test_loglog_slope_recovers_powers():
 
 
 def test_match_objects_gates_by_distance():
-    from gom_graph.mapping.result import MappedObject
+    from gom_graph.results import MappedObject
     from gom_graph.types import GroundTruthObject, ObjectPose
 
     def pose(x):
@@ -35,8 +35,12 @@ def test_match_objects_gates_by_distance():
 
 
 def test_run_solve_scaling_smoke():
+    from gom_graph.factors.rendering import RenderFactorConfig
+    from gom_graph.observation_model import ObservationModel
+
+    small_masks = RenderFactorConfig(model=ObservationModel(min_mask_pixels=20))  # 64 x 48 images
     config = gb.SolveScalingConfig(keyframes=(3, 5), objects=(1, 2), width=64, height=48,
-                                   lm_iterations=1)
+                                   lm_iterations=1, factor=small_masks)
     rows = gb.run_solve_scaling(config)
     assert [(r["keyframes"], r["objects"]) for r in rows] == [(3, 1), (5, 1), (3, 2), (5, 2)]
     for row in rows:

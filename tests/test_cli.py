@@ -214,3 +214,29 @@ def test_demo_end_to_end(tmp_path):
     assert all(len(o["pose"]["scale"]) == 3 for o in doc["objects"])
     assert "ate_rmse" in doc["metrics"]
     assert (out / "recording.rrd").is_file() and (out / "trajectory.txt").is_file()
+
+
+@pytest.mark.slow
+def test_map_incremental_end_to_end(tmp_path):
+    """`--set backend.incremental=true`: iSAM2 frame by frame, the same outputs as batch mode."""
+    from gom_graph.data.generate import generate_dataset
+    from gom_graph.errors import PriorUnavailableError
+    from gom_graph.prior.bundled import BundledPrior
+
+    try:
+        BundledPrior.load()
+    except PriorUnavailableError as err:
+        pytest.skip(str(err))
+    generate_dataset(tmp_path / "data", 1, "test", 5, "one-sided", n_frames=4, width=80, height=60)
+    out = tmp_path / "out"
+    result = invoke("map", tmp_path / "data" / "test_0000", "-o", out,
+                    "--set", "backend.incremental=true", "--set", "backend.refine_every=2",
+                    "--set", "backend.refine_iterations=2", "--set", "mapper.iterations=2",
+                    "--set", "mapper.mesh_resolution=16", "--set", "evaluation.num_samples=300")
+    assert result.exit_code == 0, result.output
+    doc = json.loads((out / "map.json").read_text())
+    assert doc["objects"], "incremental mode mapped no object"
+    assert doc["stats"]["frames"] >= 1, "the incremental back-end ran"
+    assert any(o["files"].get("mesh_ply") for o in doc["objects"]), "meshes are written"
+    assert "incremental: true" in (out / "config.yaml").read_text()
+    assert (out / "trajectory.txt").is_file() and (out / "recording.rrd").is_file()

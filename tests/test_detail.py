@@ -107,7 +107,7 @@ def test_the_back_end_reads_and_returns_the_detail_of_a_state() -> None:
     import gtsam
     import numpy as np
 
-    from gom_graph.graph.backend import (ObjectRecord, detail_spec, mapped_object, object_field,
+    from gom_graph.graph.objects import (ObjectRecord, detail_spec, mapped_object, object_field,
                                          object_latent, with_pose)
     from gom_graph.mapping.object_mapper import MapperConfig, ObjectState
     from gom_graph.shape.detail import DetailConfig

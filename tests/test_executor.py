@@ -207,7 +207,11 @@ def test_ray_map_sequences(ray_executor) -> None:
 def test_ray_maps_a_tiny_scene_like_local(ray_executor) -> None:
     """The whole alternation (ICP init, rounds of latent refinement on the executor, graph
     solves) on a tiny scene: the same poses, latents and meshes with ray as with local."""
-    from gom_graph.graph.backend import BackendConfig, ExecutorRefinement, map_sequence
+    from gom_graph.graph.backend_config import BackendConfig
+    from gom_graph.graph.batch import map_sequence
+    from gom_graph.graph.objects import default_refiner
+    from gom_graph.graph.refinement import Refinement
+    from gom_graph.viz.sink import NullSink
     from gom_graph.mapping.distributed import refine_spec
     from gom_graph.mapping.object_mapper import MapperConfig
     from gom_graph.shape.mesh import extract_mesh
@@ -218,11 +222,12 @@ def test_ray_maps_a_tiny_scene_like_local(ray_executor) -> None:
     prior = tiny_prior()
     fast = MapperConfig(iterations=6, rays_per_iteration=64, points_per_iteration=32,
                         mesh_resolution=16, render=RenderConfig(n_samples=12))
-    config = BackendConfig(rounds=2, refine_iterations=4, mapper_config=fast)
+    config = BackendConfig(rounds=2, refine_iterations=4)
     spec = refine_spec(prior, fast)
 
     def run(executor):
-        refinement = ExecutorRefinement(executor, spec, prompt_of=lambda label: f"a {label}")
+        refinement = Refinement(default_refiner(prior, NullSink(), fast), prompts={"chair": "a chair"},
+                                executor=executor, spec=spec)
         return map_sequence(frames, [f.T_world_cam for f in frames], (0.01, 0.02), prior, config,
                             refinement=refinement)
 

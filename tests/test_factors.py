@@ -9,13 +9,21 @@ import pytest
 import torch
 from gtsam.symbol_shorthand import O, S, X
 
-from gom_graph.factors import (FactorBatch, RenderFactorConfig, ResidualWeights, ellipsoid_field,
+from gom_graph.factors import (FactorBatch, RenderFactorConfig, ellipsoid_field,
                                log_scale_prior, odometry_factor, pose_prior, robust_unit_noise,
                                sample_pixels,
                                up_axis_factor, yaw_prior_factor)
 from gom_graph.factors.rendering import box_field
 from gom_graph.factors.synthetic import default_scene
 from gom_graph.geometry import rot_z
+from gom_graph.observation_model import ObservationModel
+
+
+def _config(pixels: int = 50, use_colour: bool = False, **kwargs) -> RenderFactorConfig:
+    """A factor config for the small test images (masks of a few hundred pixels)."""
+    model = ObservationModel(colour_weight=0.5 if use_colour else 0.0, min_mask_pixels=20,
+                             **kwargs.pop("model", {}))
+    return RenderFactorConfig(model=model, max_pixels=pixels, **kwargs)
 
 
 def _dims(key: int) -> int:
@@ -61,8 +69,12 @@ def _perturbed_values(frames, objects, seed: int = 3) -> gtsam.Values:
     return values
 
 
-def _batch(frames, objects, config: RenderFactorConfig, field=ellipsoid_field, latent=None):
+def _batch(frames, objects, config: RenderFactorConfig, field=ellipsoid_field, latent=None,
+           robust: bool = False):
+    """Factors of every (frame, object); ``robust=False`` (Jacobian checks): no Huber, whose
+    reweighted linearisation is by design not the derivative of its error."""
     batch = FactorBatch(field, config)
+    batch.robust = robust
     graph = gtsam.NonlinearFactorGraph()
     latent = torch.ones(3, dtype=torch.float64) if latent is None else latent
     for f in frames:
@@ -76,8 +88,7 @@ def _batch(frames, objects, config: RenderFactorConfig, field=ellipsoid_field, l
                                               ("surface", False), ("surface", True)])
 def test_rendering_jacobians_match_central_differences(scene, model, use_colour):
     frames, objects = scene
-    config = RenderFactorConfig(weights=ResidualWeights(use_colour=use_colour), max_mask_pixels=40,
-                                max_band_pixels=24, residual_model=model)
+    config = _config(64, use_colour, residual_model=model)
     batch, _ = _batch(frames, objects[:1], config)
     values = _perturbed_values(frames, objects)
     for entry in range(len(batch)):
@@ -88,17 +99,20 @@ def test_rendering_jacobians_match_central_differences(scene, model, use_colour)
         for analytic, num, width in zip(blocks, numeric, (6, 3, 6)):
             assert analytic.shape == (r.shape[0], width)
             scale = max(1.0, np.abs(num).max())
-            assert np.abs(analytic - num).max() < 2e-3 * scale, np.abs(analytic - num).max()
+            # the surface model's opacity is an envelope at the detached minimum of the sdf
+            # along the ray: far band rays whose minimum sits at the box's edge are approximate
+            tolerance = 2e-3 if model == "volume" else 5e-3
+            assert np.abs(analytic - num).max() < tolerance * scale, np.abs(analytic - num).max()
             assert np.abs(num).max() > 1e-2, "each key must influence the residual"
 
 
 def test_gtsam_linearisation_uses_the_blocks_in_key_order(scene):
     """Through GTSAM's own linearize (unit noise, so no whitening) the A blocks are ours."""
     frames, objects = scene
-    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20)
+    config = _config(50)
     batch = FactorBatch(ellipsoid_field, config)
     sample = sample_pixels(frames[0], frames[0].instance_mask == 1, config)
-    dim = sample.n_pixels * config.weights.n_terms
+    dim = sample.n_pixels * config.n_terms
     factor = batch.add(O(1), S(1), X(0), sample, torch.ones(3), gtsam.noiseModel.Unit.Create(dim))
     values = _perturbed_values(frames, objects)
     jf = factor.linearize(values)
@@ -113,7 +127,7 @@ def test_box_field_jacobians(scene, model, tolerance):
     """A rounded box has kinks in its sdf inside the object; the surface model's detached search
     (parabola at the smallest sdf) is then a close but not exact envelope: looser tolerance."""
     frames, objects = scene
-    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20, residual_model=model)
+    config = _config(50, residual_model=model)
     latent = torch.tensor([1.0, 1.0, 1.0, 0.2], dtype=torch.float64)
     batch, _ = _batch(frames[:1], objects[:1], config, field=box_field, latent=latent)
     values = _perturbed_values(frames, objects)
@@ -125,7 +139,7 @@ def test_box_field_jacobians(scene, model, tolerance):
 
 def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
     frames, objects = scene
-    config = RenderFactorConfig(max_mask_pixels=30, max_band_pixels=20)
+    config = _config(50)
     batch, graph = _batch(frames, objects, config)
     values = _perturbed_values(frames, objects)
     linear_batched = graph.linearize(values)
@@ -168,10 +182,10 @@ def test_sample_pixels_caps_and_band(scene):
     frames, _ = scene
     frame = frames[0]
     mask = frame.instance_mask == 1
-    config = RenderFactorConfig(max_mask_pixels=25, max_band_pixels=15, band_px=3)
+    config = _config(40, model={"band_pixels": 3})
     sample = sample_pixels(frame, mask, config)
     assert sample.n_pixels == 40
-    assert int(sample.mask.sum()) == 25
+    assert int(sample.mask.sum()) == 30, "the observation model's mask share (0.75)"
     assert torch.all(sample.depth_valid <= sample.mask), "depth only on mask pixels"
     tiny = np.zeros_like(mask)
     tiny[0, :3] = True
@@ -229,8 +243,7 @@ def test_combined_field_jacobians(scene, model, tolerance):
     code = object_code(0.1 * torch.randn(latent_spec.shape, generator=gen, dtype=torch.float64),
                        0.05 * torch.randn(spec.size, generator=gen, dtype=torch.float64), "sphere")
     code[latent_spec.size] = 0.3  # a little of the decoder too, so its path is differentiated
-    config = RenderFactorConfig(weights=ResidualWeights(use_colour=True), max_mask_pixels=30,
-                                max_band_pixels=20, residual_model=model)
+    config = _config(50, True, residual_model=model)
     frames, objects = scene
     batch, _ = _batch(frames[:1], objects[:1], config, field=field, latent=code)
     values = _perturbed_values(frames, objects)
@@ -243,3 +256,56 @@ def test_combined_field_jacobians(scene, model, tolerance):
         # a cell face (a kink) may differ; allow a handful of the entries
         bad = np.abs(analytic - num) > tolerance * max(1.0, np.abs(num).max())
         assert bad.sum() <= 0.005 * bad.size, (int(bad.sum()), bad.size)
+
+
+def test_huber_linearisation_matches_gtsams_robust_noise():
+    """``huber_irls`` (per-element thresholds) gives what GTSAM's Scalar-reweighted Huber noise
+    gives for one common threshold: the same error and the same whitened system."""
+    from gom_graph.observation_model import huber_irls
+
+    rng = np.random.default_rng(0)
+    r, J, k = rng.normal(0, 2.0, 12), rng.normal(size=(12, 4)), 1.3
+    noise = robust_unit_noise(12, "huber", k)
+    error_value, _ = huber_irls(r, np.full(12, k))
+    kernel = gtsam.noiseModel.mEstimator.Huber.Create(k)
+    np.testing.assert_allclose(0.5 * error_value @ error_value, sum(kernel.loss(x) for x in r),
+                               rtol=1e-9)
+    rw, Jw = huber_irls(r, np.full(12, k), J)
+
+    def error(this, values, H):
+        if H is not None:
+            H[0] = J
+        return r + J @ values.atVector(S(0))
+
+    values = gtsam.Values()
+    values.insert(S(0), np.zeros(4))
+    A, b = gtsam.CustomFactor(noise, [S(0)], error).linearize(values).jacobian()
+    np.testing.assert_allclose(rw, -b, rtol=1e-9)
+    np.testing.assert_allclose(Jw, A, rtol=1e-9)
+    assert np.abs(r).max() > k, "some elements must be outliers for the check to mean anything"
+
+
+def test_robust_factor_error_is_the_weighted_huber_objective(scene):
+    """With the Huber on, a factor's error is the sum of its pixels' weighted penalties:
+    Huber on depth / colour, squares on silhouette / miss."""
+    from gom_graph.observation_model import huber
+    import torch as _t
+
+    frames, objects = scene
+    config = _config(50, True)
+    robust, _ = _batch(frames[:1], objects[:1], config, robust=True)
+    plain, _ = _batch(frames[:1], objects[:1], config, robust=False)
+    values = _perturbed_values(frames, objects)
+    e = robust.error_entry(0, values)
+    r = plain.error_entry(0, values)
+    P = robust._entries[0].sample.n_pixels
+    thresholds = __import__("gom_graph.factors.rendering", fromlist=["x"]).robust_thresholds(
+        robust._entries[0].sample, config.model, True).T.reshape(-1)
+    finite = np.isfinite(thresholds)
+    expected = np.where(finite, 0.0, 0.5 * r * r)
+    scale = np.where(finite, thresholds / config.model.huber_delta, 1.0)
+    u = np.where(finite, r / np.maximum(scale, 1e-300), 0.0)
+    expected += np.where(finite, scale ** 2 * huber(_t.as_tensor(u), config.model.huber_delta).numpy(), 0.0)
+    np.testing.assert_allclose(0.5 * e * e, expected, rtol=1e-8, atol=1e-12)
+    assert np.abs(u[finite]).max() > config.model.huber_delta, "outliers present"
+    assert e.shape[0] == 6 * P

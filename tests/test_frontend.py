@@ -162,3 +162,267 @@ def test_unknown_pose_source_and_method():
         POSE_SOURCES.create("slam-magic")
     with pytest.raises(InputError, match="open3d odometry method"):
         POSE_SOURCES.create("open3d-rgbd", fe.Open3DRGBDConfig(method="magic"))
+
+
+# ----------------------------------------------------------------------------- calibration
+@pytest.fixture(scope="module")
+def synthetic_frames(tmp_path_factory) -> list[RGBDFrame]:
+    """A small generated synthetic sequence (12 frames, 320 x 240)."""
+    from gom_graph.data.generate import generate_dataset
+    from gom_graph.data.synthetic import SyntheticSequence
+
+    path = generate_dataset(tmp_path_factory.mktemp("synthetic"), 1, "test", 0, "one-sided", 12)[0]
+    sequence = SyntheticSequence(path)
+    return [sequence[i] for i in range(len(sequence))]
+
+
+def _scaled(trajectory: fe.Trajectory, factor: float) -> fe.Trajectory:
+    steps = [dataclasses.replace(s, covariance=s.covariance * factor) for s in trajectory.steps]
+    return dataclasses.replace(trajectory, steps=steps)
+
+
+def test_kiss_icp_step_covariances_are_calibrated(synthetic_frames):
+    """Mean NEES of the keyframe steps near 6 (a 6-dof Gaussian); a 10x over-confident covariance
+    (NEES x 100) and a 10x under-confident one (NEES / 100) both leave the band."""
+    truth = [f.T_world_cam for f in synthetic_frames]
+    trajectory = fe.track(POSE_SOURCES.create("kiss-icp"), synthetic_frames)
+    assert len(trajectory.keyframes) >= 8
+    nees = fe.step_nees(trajectory, truth)
+    assert 2.0 < nees.mean() < 30.0, nees
+    assert fe.step_nees(_scaled(trajectory, 0.01), truth).mean() > 30.0
+    assert fe.step_nees(_scaled(trajectory, 100.0), truth).mean() < 2.0
+
+
+def test_open3d_steps_use_the_information_matrix(room_frames):
+    source = POSE_SOURCES.create("open3d-rgbd")
+    trajectory = fe.track(source, room_frames[:3])
+    step = trajectory.steps[1]
+    noise = fe.Open3DRGBDConfig().noise
+    # the same step without the floor has a full (not diagonal) covariance, in [rot, trans]
+    floorless = dataclasses.replace(noise, min_sigma_rot_deg=0.0, min_sigma_trans=0.0,
+                                    rot_sigma_per_rad=0.0)
+    source.noise = floorless
+    bare = source.step_noise(room_frames[1], room_frames[2], step.T_prev_cur, fe.StepNoiseConfig())
+    np.testing.assert_allclose(step.covariance - bare.covariance, noise.floor(step.T_prev_cur),
+                               rtol=1e-3, atol=1e-9)
+    assert np.abs(bare.covariance[:3, 3:]).max() > 0  # rotation-translation coupling kept
+    assert step.reliable and step.fitness > 0.5
+    # more effective measurements, proportionally smaller covariance
+    source.noise = dataclasses.replace(floorless,
+                                       effective_measurements=10 * noise.effective_measurements)
+    tighter = source.step_noise(room_frames[1], room_frames[2], step.T_prev_cur,
+                                fe.StepNoiseConfig())
+    np.testing.assert_allclose(tighter.covariance, bare.covariance / 10, rtol=1e-2, atol=1e-11)
+
+
+def test_step_nees_of_exact_errors():
+    """NEES = e^T Sigma^-1 e with e = Log(estimate^-1 truth), in [rot, trans] order."""
+    T = [make_T(np.eye(3), [0.0, 0, 0]), make_T(np.eye(3), [1.0, 0, 0])]
+    estimate = make_T(np.eye(3), [0.9, 0, 0])  # 10 cm short
+    cov = np.diag([1e-4] * 3 + [0.01] * 3)  # 10 cm translation sigma
+    steps = [fe.RelativePose(estimate, cov, 1, 0, True)]
+    trajectory = fe.Trajectory([T[0], T[0] @ estimate], steps, [0, 1])
+    np.testing.assert_allclose(fe.step_nees(trajectory, T), [1.0], rtol=1e-9)
+
+
+# ----------------------------------------------------------------------------- host sources
+def test_host_drift_is_seeded_and_calibrated(room_frames):
+    from gom_graph.graph.host_odometry import HostDriftConfig
+
+    truth = [f.T_world_cam for f in room_frames]
+    a = fe.track(POSE_SOURCES.create("host-drift"), room_frames)
+    b = fe.track(POSE_SOURCES.create("host-drift"), room_frames)
+    c = fe.track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=1)), room_frames)
+    np.testing.assert_allclose(a.T_world_cam[-1], b.T_world_cam[-1])
+    assert not np.allclose(a.T_world_cam[-1], c.T_world_cam[-1])
+    np.testing.assert_allclose(a.T_world_cam[0], truth[0])
+    assert not np.allclose(a.T_world_cam[-1], truth[-1], atol=1e-4)
+    # each step's covariance is the drift model's: rms offset = 1.5 % of the distance + floor
+    step = a.steps[0]
+    distance = np.linalg.norm((invert_T(truth[0]) @ truth[1])[:3, 3])
+    np.testing.assert_allclose(np.sqrt(np.trace(step.covariance[3:, 3:])),
+                               0.015 * distance + 0.0005, rtol=1e-9)
+    np.testing.assert_allclose(np.degrees(np.sqrt(np.trace(step.covariance[:3, :3]))),
+                               1.0 * distance + 0.05, rtol=1e-9)
+    # many seeds: mean NEES of the frame steps of a chi-square with 6 dof
+    frame_steps = dataclasses.replace(a, keyframes=list(range(len(room_frames))))
+    nees = [fe.step_nees(dataclasses.replace(
+        fe.track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=s)), room_frames),
+        keyframes=frame_steps.keyframes), truth) for s in range(20)]
+    assert 5.0 < np.mean(nees) < 7.0
+
+
+def test_host_drift_grows_with_the_path():
+    from gom_graph.graph.host_odometry import HostDriftConfig
+
+    intr = CameraIntrinsics(50.0, 50.0, 16.0, 12.0, 32, 24)
+    frames = [RGBDFrame(i, 0.1 * i, np.zeros((24, 32, 3), np.uint8), np.ones((24, 32), np.float32),
+                        intr, make_T(np.eye(3), [0.1 * i, 0, 0])) for i in range(201)]
+    errors = []
+    for seed in range(10):
+        tr = fe.track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=seed)), frames)
+        errors.append([np.linalg.norm(tr.T_world_cam[k][:3, 3] - frames[k].T_world_cam[:3, 3])
+                       for k in (50, 200)])
+    rms = np.sqrt(np.mean(np.square(errors), axis=0))
+    assert rms[1] > 3 * rms[0]  # 4x the path: more than 3x the error (rotation drift compounds)
+    assert 0.01 < rms[1] < 1.0  # 20 m of path: centimetres to decimetres
+
+
+def test_host_drift_needs_ground_truth(room_frames):
+    bare = [dataclasses.replace(f, T_world_cam=None) for f in room_frames[:2]]
+    with pytest.raises(InputError, match="no ground-truth pose"):
+        fe.track(POSE_SOURCES.create("host-drift"), bare)
+    from gom_graph.graph.host_odometry import HostDriftConfig
+
+    with pytest.raises(InputError, match="translation_drift"):
+        POSE_SOURCES.create("host-drift", HostDriftConfig(translation_drift=-0.1))
+
+
+def write_tum_trajectory(path, frames, offset: float = 0.0, world=np.eye(4)):
+    lines = ["# timestamp tx ty tz qx qy qz qw"]
+    for f in frames:
+        T = world @ f.T_world_cam
+        q = Rotation.from_matrix(T[:3, :3]).as_quat()
+        lines.append(" ".join(f"{v:.9f}" for v in [f.timestamp + offset, *T[:3, 3], *q]))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_trajectory_file_source(room_frames, tmp_path):
+    from gom_graph.graph.host_odometry import TrajectoryFileConfig
+
+    world = make_T(rot_z(0.7), [5.0, -2.0, 0.3])  # the host SLAM's own world frame
+    path = write_tum_trajectory(tmp_path / "slam.txt", room_frames[::-1], offset=0.004, world=world)
+    tr = fe.track(POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path)), room_frames)
+    for T, frame in zip(tr.T_world_cam, room_frames):  # placed at the sequence's first pose
+        np.testing.assert_allclose(T, frame.T_world_cam, atol=1e-6)
+    assert all(s.reliable for s in tr.steps) and not POSE_SOURCES.create(
+        "trajectory", TrajectoryFileConfig(path)).exact
+    kept = fe.track(POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path, keep_world=True)),
+                    room_frames)
+    np.testing.assert_allclose(kept.T_world_cam[4], world @ room_frames[4].T_world_cam, atol=1e-6)
+
+
+def test_trajectory_file_bad_input(room_frames, tmp_path):
+    from gom_graph.graph.host_odometry import TrajectoryFileConfig
+
+    def make(path, **kwargs):
+        return POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path, **kwargs))
+
+    with pytest.raises(InputError, match="odometry.trajectory.path"):
+        make(None)
+    with pytest.raises(InputError, match="does not exist"):
+        make(tmp_path / "missing.txt")
+    good = write_tum_trajectory(tmp_path / "good.txt", room_frames)
+    lines = good.read_text().splitlines()
+    for name, line, message in [("short", "0.5 1 2 3", "expected 8 columns"),
+                                ("word", "0.5 1 2 x 0 0 0 1", "not a number"),
+                                ("quaternion", "0.5 1 2 3 0 0 0 3",
+                                 "TUM pose .* quaternion has norm 3")]:
+        bad = tmp_path / f"{name}.txt"
+        bad.write_text("\n".join(lines[:3] + [line] + lines[3:]) + "\n")
+        with pytest.raises(InputError, match=f"{name}.txt:4: {message}"):
+            make(bad)
+    (tmp_path / "empty.txt").write_text("# nothing\n")
+    with pytest.raises(InputError, match="has no poses"):
+        make(tmp_path / "empty.txt")
+    gap = tmp_path / "gap.txt"
+    gap.write_text("\n".join(lines[:5] + lines[6:]) + "\n")  # frame 4's pose is missing
+    with pytest.raises(InputError, match=r"frame 4 \(timestamp 0.133333\) has no pose"):
+        fe.track(make(gap), room_frames)
+    late = write_tum_trajectory(tmp_path / "late.txt", room_frames, offset=0.05)
+    with pytest.raises(InputError, match="max_time_diff"):
+        fe.track(make(late), room_frames)
+    fe.track(make(late, max_time_diff=0.06), room_frames)  # within a wider tolerance: fine
+
+
+# ----------------------------------------------------------------------------- pipeline, CLI
+def test_sources_read_their_own_section():
+    from gom_graph.config import load_config
+    from gom_graph import pipeline
+
+    config = load_config(overrides=["odometry.source=open3d-rgbd",
+                                    "odometry.open3d_rgbd.method=magic"])
+    with pytest.raises(InputError, match="open3d odometry method 'magic'"):
+        pipeline._pose_source(config)
+    config = load_config(overrides=["odometry.source=host-drift", "odometry.host_drift.seed=7"])
+    assert pipeline._pose_source(config).config.seed == 7
+    with pytest.raises(InputError, match="host program"):
+        pipeline._pose_source(load_config(overrides=["odometry.source=given"]))
+
+
+def test_estimate_odometry_keeps_per_step_covariances(room_frames):
+    from gom_graph.config import load_config
+    from gom_graph import pipeline
+
+    config = load_config(overrides=["odometry.source=host-drift",
+                                    "odometry.keyframes.min_translation=0.05"])
+    odometry = pipeline.estimate_odometry(room_frames, config)
+    keyframes = odometry.keyframes
+    assert 2 < len(keyframes) < len(room_frames)
+    assert len(odometry.step_covariances) == len(keyframes) - 1
+    trajectory = fe.track(POSE_SOURCES.create("host-drift"), room_frames, config.odometry.keyframes)
+    for (i, j), cov in zip(zip(keyframes[:-1], keyframes[1:]), odometry.step_covariances):
+        np.testing.assert_allclose(cov, trajectory.relative(i, j).covariance)
+    noise = pipeline.step_noise(odometry, len(keyframes), config)
+    assert isinstance(noise, list) and len(noise) == len(keyframes) - 1
+    assert noise[0].shape == (6, 6)
+    np.testing.assert_allclose(odometry.noise, np.median(
+        [np.sqrt(np.diag(c)) for c in odometry.step_covariances], axis=0))
+    odometry.step_covariances = None  # without them: the median sigmas
+    np.testing.assert_allclose(pipeline.step_noise(odometry, len(keyframes), config),
+                               odometry.noise)
+
+
+def _cli_map(tmp_path, monkeypatch, frames, *options):
+    from typer.testing import CliRunner
+
+    from fakes_io import fake_components
+    from gom_graph import cli, pipeline
+
+    seen = {}
+
+    def estimate(frames, config):
+        seen["odometry"] = pipeline.estimate_odometry(frames, config)
+        return seen["odometry"]
+
+    monkeypatch.setattr(pipeline, "default_components",
+                        lambda: fake_components(frames, estimate_odometry=estimate))
+    args = ["map", str(tmp_path), "-o", str(tmp_path / "out"), *options]
+    return CliRunner().invoke(cli.app, args), seen
+
+
+def test_cli_reaches_the_host_sources(tmp_path, monkeypatch):
+    from fakes_io import make_frame
+
+    frames = [make_frame(i) for i in range(4)]
+    result, seen = _cli_map(tmp_path, monkeypatch, frames, "--set", "odometry.source=host-drift",
+                            "--set", "odometry.host_drift.translation_drift=0.05")
+    assert result.exit_code == 0, result.output
+    assert seen["odometry"].step_covariances is not None
+    path = write_tum_trajectory(tmp_path / "slam.txt", frames)
+    result, seen = _cli_map(tmp_path, monkeypatch, frames, "--overwrite", "--set",
+                            "odometry.source=trajectory",
+                            "--set", f"odometry.trajectory.path={path}")
+    assert result.exit_code == 0, result.output
+    np.testing.assert_allclose(seen["odometry"].T_world_cam[3], frames[3].T_world_cam, atol=1e-6)
+
+
+@pytest.mark.parametrize("content, message", [
+    (None, "does not exist"),
+    ("0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0\n", "slam.txt:2: expected 8 columns"),
+    ("0.0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 0 1\n", "frame 2 (timestamp 0.200000) has no pose"),
+])
+def test_cli_trajectory_bad_input(tmp_path, monkeypatch, content, message):
+    from fakes_io import make_frame
+
+    path = tmp_path / "slam.txt"
+    if content is not None:
+        path.write_text(content)
+    result, _ = _cli_map(tmp_path, monkeypatch, [make_frame(i) for i in range(4)],
+                         "--set", "odometry.source=trajectory",
+                         "--set", f"odometry.trajectory.path={path}")
+    assert result.exit_code != 0
+    assert "Traceback" not in result.output
+    assert f"error: " in result.stderr and message in result.stderr, result.stderr
+    assert not (tmp_path / "out").exists()

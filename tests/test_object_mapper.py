@@ -14,7 +14,7 @@ import torch
 from gom_graph.errors import InputError
 from gom_graph.mapping.modes import MODES, Interleaved, Sequential
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper, ObjectState
-from gom_graph.mapping.result import MappedObject
+from gom_graph.results import MappedObject
 from gom_graph.shape.renderer import RenderConfig
 from gom_graph.types import ObjectPose
 from test_initialisation import TRUE_POSE, scene, tiny_prior

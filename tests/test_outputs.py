@@ -155,30 +155,9 @@ def test_no_staging_folders_left_after_runs(tmp_path):
     assert not [p for p in os.listdir(tmp_path) if p.startswith(STAGING_PREFIX)]
 
 
-def test_prompt_mode_refiner_passes_prompts_mode_and_iteration_offsets():
-    calls = []
-
-    class Mapper:
-        def initialise(self, observations, prompt, mode=None):
-            calls.append(("init", prompt))
-            return "state"
-
-        def refine(self, state, observations, prompt, iterations, optimise_pose, mode,
-                   start_iteration):
-            calls.append((prompt, iterations, mode, start_iteration))
-            return state, [0.0] * iterations
-
-    refiner = pipeline.PromptModeRefiner(Mapper(), {"chair": "a wooden chair"}, "no-prior")
-    refiner.initialise([], "chair")
-    refiner.refine("state", [], "chair", 5)
-    refiner.refine("state", [], "table", 3)
-    assert calls == [("init", "a wooden chair"), ("a wooden chair", 5, "no-prior", 0),
-                     ("table", 3, "no-prior", 5)]
-
-
 def test_ground_truth_matching_ignores_ids():
     from fakes_io import coloured_box, gt_pose
-    from gom_graph.mapping.result import MappedObject
+    from gom_graph.results import MappedObject
     from gom_graph.types import GroundTruthObject
 
     truth = [GroundTruthObject(k, c, gt_pose(k), coloured_box(gt_pose(k))) for k, c in
@@ -192,7 +171,7 @@ def test_ground_truth_matching_ignores_ids():
 
 def test_view_crops_without_instance_masks_use_the_projected_box():
     from fakes_io import camera_pose, coloured_box
-    from gom_graph.mapping.result import MappedObject
+    from gom_graph.results import MappedObject
     from gom_graph.types import ObjectPose
 
     frame = make_frame(0)

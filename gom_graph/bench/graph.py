@@ -1,4 +1,4 @@
-"""Benchmarks of the factor-graph back-end (``gom_graph.graph.backend``).
+"""Benchmarks of the factor-graph back-end (``gom_graph.graph.batch``).
 
 Three measurements, each a function of a config dataclass that returns table rows (dicts):
 
@@ -42,8 +42,10 @@ from gom_graph import metrics
 from gom_graph.errors import InputError
 from gom_graph.graph import frontend as fe
 from gom_graph.graph.association import AssociationConfig
-from gom_graph.graph.backend import BackendConfig, BatchProblem, ObjectRecord, map_sequence
-from gom_graph.mapping.result import MappedObject, MapResult
+from gom_graph.graph.backend_config import BackendConfig
+from gom_graph.graph.batch import BatchProblem, map_sequence
+from gom_graph.graph.objects import ObjectRecord
+from gom_graph.results import MappedObject, MapResult
 from gom_graph.registry import POSE_SOURCES
 from gom_graph.types import GroundTruthObject, ObjectPose, RGBDFrame
 
@@ -136,10 +138,10 @@ def with_init_views(setup: PriorSetup, n_views: int | None, backend: BackendConf
     """The setup with its mapper wrapped in ``FirstViewsMapper`` (None: unchanged)."""
     if n_views is None:
         return setup
-    from gom_graph.graph.backend import default_refiner
+    from gom_graph.graph.objects import default_refiner
     from gom_graph.viz.sink import NullSink
 
-    mapper = setup.mapper or default_refiner(setup.prior, NullSink(), backend.mapper_config)
+    mapper = setup.mapper or default_refiner(setup.prior, NullSink())
     return dataclasses.replace(setup, mapper=FirstViewsMapper(mapper, n_views))
 
 
@@ -501,7 +503,7 @@ def scaling_problem(frames: list[RGBDFrame], objects: list, config: SolveScaling
         state = AnalyticState(latent_of(obj.label), as_t(T[:3, 3]), as_t(so3_log(T[:3, :3])),
                               as_t(np.log(obj.pose.scale) + rng.normal(0, 0.05, 3)))
         obs = [(f.index, f.instance_mask == obj.instance_id) for f in frames
-               if (f.instance_mask == obj.instance_id).sum() >= backend.factor.min_mask_pixels]
+               if (f.instance_mask == obj.instance_id).sum() >= backend.factor.model.min_mask_pixels]
         problem.objects[obj.instance_id] = ObjectRecord(obj.instance_id, obj.label, state, obs)
     return problem
 

@@ -36,7 +36,7 @@ from gom_graph.errors import GomGraphError
 from gom_graph.io.atomic import atomic_write_text
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
-from gom_graph.mapping.result import MappedObject
+from gom_graph.results import MappedObject
 from gom_graph.prior.base import ShapePrior
 from gom_graph.types import GroundTruthObject, ObjectPose
 

@@ -7,7 +7,7 @@ dataset:
   max_frames: null         # null = all frames
   options: {}              # extra loader keyword arguments
 odometry:
-  source: ground-truth     # registry.POSE_SOURCES: kiss-icp, open3d-rgbd, ground-truth
+  source: ground-truth     # registry.POSE_SOURCES: kiss-icp, open3d-rgbd, trajectory, host-drift, ground-truth
   keyframes:               # only keyframes are mapped
     min_translation: 0.10  # metres
     min_rotation_deg: 10.0

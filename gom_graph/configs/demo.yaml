@@ -7,8 +7,7 @@ backend:
   refine_iterations: 20
   lm_max_iterations: 8
   factor:
-    max_mask_pixels: 32
-    max_band_pixels: 24
+    max_pixels: 56
     render:
       n_samples: 24
 mapper:

@@ -1,7 +1,7 @@
 """GTSAM keys of the graph: cameras X(k), object poses O(i), object log-scales S(i).
 
 ``k`` is a keyframe's frame index and ``i`` an object (track) id; both must fit GTSAM's symbol
-index (56 bits). A host pipeline can pass its own keys instead (see ``graph.plugin``).
+index (56 bits). A host pipeline can pass its own keys instead (see ``graph.object_layer``).
 """
 
 from __future__ import annotations

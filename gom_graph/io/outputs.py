@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from gom_graph.errors import InputError
 from gom_graph.io.atomic import atomic_write_bytes, atomic_write_text
-from gom_graph.mapping.result import MappedObject, MapResult
+from gom_graph.results import MappedObject, MapResult
 
 MAP_JSON = "map.json"
 TRAJECTORY = "trajectory.txt"

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -26,12 +26,31 @@ import torch
 from gom_graph.errors import InputError
 from gom_graph.mapping.modes import get_mode
 from gom_graph.mapping.observations import ObservationBatch
+from gom_graph.mapping.state import ObjectState
+from gom_graph.prior.base import ShapePrior
 from gom_graph.types import ObjectPose
 
-if TYPE_CHECKING:  # the mapper imports this module
-    from gom_graph.mapping.object_mapper import ObjectMapper, ObjectState
-
 log = logging.getLogger(__name__)
+
+
+class RefiningMapper(Protocol):
+    """What scoring needs of a mapper; ``object_mapper.ObjectMapper`` (which calls the scorer
+    from ``initialise``) is one."""
+
+    prior: ShapePrior
+
+    def refine(self, state: ObjectState, observations: ObservationBatch, prompt: str,
+               iterations: int | None = None, optimise_pose: bool = True,
+               mode: str = "joint") -> tuple[ObjectState, list[float]]:
+        """``state`` refined for ``iterations`` of ``mode``'s schedule, and the losses."""
+
+    def observation_losses(self, state: ObjectState, batch: ObservationBatch,
+                           points_world: torch.Tensor,
+                           generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """Unweighted loss terms of one random batch of rays and points."""
+
+    def total_loss(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
+        """The weighted sum of ``terms``."""
 
 
 @dataclass
@@ -69,7 +88,7 @@ class ScoredHypothesis:
     """One refined hypothesis with its score terms."""
 
     pose: ObjectPose
-    state: "ObjectState"
+    state: ObjectState
     observation: float
     energy: float
     score: float = field(init=False)
@@ -102,7 +121,7 @@ def hidden_extent_variants(pose: ObjectPose, camera_centres: np.ndarray,
 
 
 @torch.no_grad()
-def observation_score(mapper: "ObjectMapper", state: "ObjectState", batch: ObservationBatch,
+def observation_score(mapper: RefiningMapper, state: ObjectState, batch: ObservationBatch,
                       batches: int, seed: int) -> float:
     """The mapper's total observation loss averaged over ``batches`` ray batches drawn in turn
     from one generator seeded with ``seed``: every state scored with the same seed sees the
@@ -114,12 +133,10 @@ def observation_score(mapper: "ObjectMapper", state: "ObjectState", batch: Obser
     return float(np.mean(values))
 
 
-def score_hypotheses(mapper: "ObjectMapper", batch: ObservationBatch, prompt: str, mode: str,
+def score_hypotheses(mapper: RefiningMapper, batch: ObservationBatch, prompt: str, mode: str,
                      poses: list[ObjectPose], z0: torch.Tensor,
                      config: HypothesisConfig) -> list[ScoredHypothesis]:
     """Refine each pose briefly in ``mode`` from latent ``z0`` and score it; best first."""
-    from gom_graph.mapping.object_mapper import ObjectState
-
     with_prior = get_mode(mode).prior_step is not None
     cond = mapper.prior.encode_prompt(prompt)
     scored = []

@@ -1,8 +1,8 @@
-"""Observation loss terms of the per-object mapper (pure functions).
+"""The per-object mapper's reductions of the shared observation model's terms.
 
-Every residual is divided by its expected noise level (``sigma``) before a Huber penalty with
-threshold ``delta`` (in sigmas), so the terms are commensurate and one bad pixel (a flying depth
-pixel, a wrong mask label) cannot dominate a step.
+The per-ray terms (residuals, noise levels, Huber penalty) live in
+``gom_graph.observation_model``, which the graph's factors use too; here they are averaged over
+one random batch of rays and points, as the model's objective defines.
 """
 
 from __future__ import annotations
@@ -11,13 +11,12 @@ from dataclasses import dataclass
 
 import torch
 
+from gom_graph.observation_model import (ObservationModel, colour_residual, depth_residual, huber,
+                                         miss_penalty, point_residual, silhouette_penalty)
 from gom_graph.shape.renderer import RenderOutput
 
-
-def huber(residual: torch.Tensor, delta: float) -> torch.Tensor:
-    """Elementwise Huber penalty: ``r^2 / 2`` inside ``|r| < delta``, linear outside."""
-    a = residual.abs()
-    return torch.where(a < delta, 0.5 * a * a, delta * (a - 0.5 * delta))
+__all__ = ["RayTargets", "colour_loss", "depth_loss", "huber", "masked_mean", "miss_loss",
+           "point_loss", "silhouette_loss"]
 
 
 def masked_mean(values: torch.Tensor, mask: torch.Tensor,
@@ -41,44 +40,36 @@ class RayTargets:
     silhouette_valid: torch.Tensor
 
 
-def depth_loss(render: RenderOutput, targets: RayTargets, sigma: float,
-               delta: float) -> torch.Tensor:
+def depth_loss(render: RenderOutput, targets: RayTargets, model: ObservationModel) -> torch.Tensor:
     """Rendered vs observed z-depth on mask pixels with a depth measurement, each ray weighted
     by its (detached) opacity: the rendered depth is normalised by the opacity, so it means
     little on a ray that (nearly) misses the surface; the silhouette and miss terms handle
     those rays."""
     use = targets.in_mask & targets.depth_valid
-    residual = huber((render.depth - targets.depth) / sigma, delta)
-    return masked_mean(residual, use, render.opacity.detach())
+    penalty = huber(depth_residual(render.depth, targets.depth, model), model.huber_delta)
+    return masked_mean(penalty, use, render.opacity.detach())
 
 
-def colour_loss(render: RenderOutput, targets: RayTargets, sigma: float,
-                delta: float) -> torch.Tensor:
+def colour_loss(render: RenderOutput, targets: RayTargets, model: ObservationModel) -> torch.Tensor:
     """Rendered vs observed colour on mask pixels (the renderer's background is black, so
     the rendered colour already carries the opacity)."""
-    per_ray = huber((render.colour - targets.colour) / sigma, delta).mean(-1)
-    return masked_mean(per_ray, targets.in_mask)
+    per_ray = huber(colour_residual(render.colour, targets.colour, model), model.huber_delta)
+    return masked_mean(per_ray.mean(-1), targets.in_mask)
 
 
-def silhouette_loss(render: RenderOutput, targets: RayTargets) -> torch.Tensor:
-    """Opacity vs mask: 1 on mask pixels, 0 on free-space band pixels (squared error)."""
+def silhouette_loss(render: RenderOutput, targets: RayTargets,
+                    model: ObservationModel) -> torch.Tensor:
+    """Opacity vs mask: 1 on mask pixels, 0 on free-space band pixels."""
     target = targets.in_mask.to(render.opacity.dtype)
-    return masked_mean((render.opacity - target) ** 2, targets.silhouette_valid)
+    return masked_mean(silhouette_penalty(render.opacity, target, model), targets.silhouette_valid)
 
 
 def miss_loss(render: RenderOutput, targets: RayTargets, sharpness: float) -> torch.Tensor:
-    """Mask rays whose smallest sdf is positive miss the surface: penalise ``relu(min_sdf)``
-    smoothly (softplus at the renderer's opacity sharpness), which pulls the surface onto the
-    ray even where the opacity, and so the silhouette gradient, has vanished."""
-    excess = torch.nn.functional.softplus(render.min_sdf * sharpness) / sharpness
-    return masked_mean(excess, targets.in_mask)
+    """Mask rays whose smallest sdf is positive miss the surface (``miss_penalty``)."""
+    return masked_mean(miss_penalty(render.min_sdf, sharpness), targets.in_mask)
 
 
-def point_loss(sdf_canonical: torch.Tensor, metric_scale: torch.Tensor, sigma: float,
-               delta: float) -> torch.Tensor:
-    """Observed surface points should lie on the zero level set.
-
-    ``metric_scale`` converts canonical sdf units to metres (the geometric mean of the pose's
-    half-extents, detached by the caller: a unit conversion must not reward shrinking the
-    object)."""
-    return huber(sdf_canonical * metric_scale / sigma, delta).mean()
+def point_loss(sdf_canonical: torch.Tensor, metric_scale: torch.Tensor,
+               model: ObservationModel) -> torch.Tensor:
+    """Observed surface points should lie on the zero level set (``point_residual``)."""
+    return huber(point_residual(sdf_canonical, metric_scale, model), model.huber_delta).mean()

@@ -12,12 +12,11 @@ import logging
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
-import numpy as np
 import torch
 from torch.func import functional_call
 
 from gom_graph.errors import InputError
-from gom_graph.geometry import so3_exp_t, so3_log, world_to_object_rays_t
+from gom_graph.geometry import so3_exp_t, world_to_object_rays_t
 from gom_graph.mapping import losses
 from gom_graph.mapping.hypotheses import HypothesisConfig, candidate_poses, score_hypotheses
 from gom_graph.mapping.initialisation import (LATENT_INITS, PoseHypothesis, PoseInitConfig,
@@ -27,7 +26,9 @@ from gom_graph.mapping.modes import Mode, get_mode
 from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
                                             ObservationConfig, prepare_observations, sample_rays)
 from gom_graph.mapping.prior_weighting import annealed_t_range, coverage_weights
-from gom_graph.mapping.result import MappedObject
+from gom_graph.results import MappedObject
+from gom_graph.mapping.state import ObjectState
+from gom_graph.observation_model import ObservationModel, term_weights
 from gom_graph.prior.base import Condition, ShapePrior
 from gom_graph.shape.detail import (DetailConfig, DetailField, detail_regulariser, object_code,
                                     split_detail, zero_detail)
@@ -74,31 +75,31 @@ class MapperConfig:
     rays_per_iteration: int = 256
     """Rays per observation step, in total over all views (so the cost does not grow with
     the number of views)."""
-    mask_fraction: float = 0.75
+    mask_fraction: float = ObservationModel.mask_fraction
     """Share of the rays drawn from mask pixels; the rest come from the free-space band."""
     points_per_iteration: int = 256
     """Observed surface points per observation step for the point-to-surface term."""
-    band_pixels: int = 4
+    band_pixels: int = ObservationModel.band_pixels
     """Width (pixels) of the band around each mask whose rays should miss the object."""
     render: RenderConfig = field(default_factory=lambda: RenderConfig(n_samples=32))
     """Volume rendering (samples per ray, opacity sharpness)."""
-    depth_weight: float = 1.0
+    depth_weight: float = ObservationModel.depth_weight
     """Weight of the depth term."""
-    colour_weight: float = 0.5
+    colour_weight: float = ObservationModel.colour_weight
     """Weight of the colour term."""
-    silhouette_weight: float = 1.0
+    silhouette_weight: float = ObservationModel.silhouette_weight
     """Weight of the silhouette term (opacity vs mask / band)."""
-    miss_weight: float = 1.0
+    miss_weight: float = ObservationModel.miss_weight
     """Weight of the term pulling mask rays that miss the surface onto it."""
-    points_weight: float = 1.0
+    points_weight: float = ObservationModel.points_weight
     """Weight of the point-to-surface term."""
-    depth_sigma: float = 0.02
+    depth_sigma: float = ObservationModel.depth_sigma
     """Expected depth error (metres): depth residuals are divided by it."""
-    colour_sigma: float = 0.1
+    colour_sigma: float = ObservationModel.colour_sigma
     """Expected colour error (0..1): colour residuals are divided by it."""
-    point_sigma: float = 0.01
+    point_sigma: float = ObservationModel.point_sigma
     """Expected point-to-surface distance (metres)."""
-    huber_delta: float = 1.0
+    huber_delta: float = ObservationModel.huber_delta
     """Huber threshold, in sigmas, of the depth, colour and point terms."""
     n_yaw_hypotheses: int = 4
     """Yaw hypotheses of the ICP initialisation."""
@@ -118,6 +119,16 @@ class MapperConfig:
     """Per-object sdf and colour residual grids over the decoded field (see
     docs/shape_model.md); the ``scratch`` mode fits them whatever ``detail.enabled`` says."""
 
+    def observation_model(self) -> ObservationModel:
+        """The shared observation model of these settings (the graph's factors use it too)."""
+        return ObservationModel(
+            depth_sigma=self.depth_sigma, colour_sigma=self.colour_sigma,
+            point_sigma=self.point_sigma, huber_delta=self.huber_delta,
+            depth_weight=self.depth_weight, colour_weight=self.colour_weight,
+            silhouette_weight=self.silhouette_weight, miss_weight=self.miss_weight,
+            points_weight=self.points_weight, band_pixels=self.band_pixels,
+            occluder_margin=self.observations.occluder_margin, mask_fraction=self.mask_fraction)
+
     def __post_init__(self) -> None:
         if self.init_latent not in LATENT_INITS:
             raise InputError(f"init_latent must be one of {sorted(LATENT_INITS)}, "
@@ -132,57 +143,6 @@ class MapperConfig:
                              f"got {self.prior_observed_weight}")
         if self.rays_per_iteration < 1 or self.iterations < 0:
             raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
-
-
-@dataclass
-class ObjectState:
-    """What the mapper optimises: the normalised latent and the parameters of T_world_obj."""
-
-    z: torch.Tensor
-    """(D,) normalised latent."""
-    t: torch.Tensor
-    """(3,) translation, metres."""
-    rotvec: torch.Tensor
-    """(3,) rotation vector of R_world_obj."""
-    log_scale: torch.Tensor
-    """(3,) log half-extents."""
-    detail_sdf: torch.Tensor | None = None
-    """(R_s^3,) sdf residual grid, flat (None: zero, filled in by ``refine``)."""
-    detail_rgb: torch.Tensor | None = None
-    """(3 R_c^3,) colour residual grid, flat (None: zero)."""
-    base: str = "decoder"
-    """Base field under the residuals: "decoder" or "sphere" (``shape.detail.BASES``)."""
-
-    @staticmethod
-    def from_pose(pose: ObjectPose, z: torch.Tensor) -> "ObjectState":
-        f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32).clone()  # noqa: E731
-        return ObjectState(z.detach().to(torch.float32).clone(), f32(pose.t_world_obj),
-                           f32(so3_log(pose.R_world_obj)), f32(np.log(pose.scale)))
-
-    def pose(self) -> ObjectPose:
-        with torch.no_grad():
-            R = so3_exp_t(self.rotvec.to(torch.float64)).numpy()
-            return ObjectPose(R, self.t.detach().double().numpy(),
-                              np.exp(self.log_scale.detach().double().numpy()))
-
-    def tensors(self) -> list[torch.Tensor]:
-        """Every tensor of the state (the detail grids when present)."""
-        return [v for v in (self.z, self.t, self.rotvec, self.log_scale, self.detail_sdf,
-                            self.detail_rgb) if v is not None]
-
-    def detached(self) -> "ObjectState":
-        copy = lambda v: None if v is None else v.detach().clone()  # noqa: E731
-        return ObjectState(copy(self.z), copy(self.t), copy(self.rotvec), copy(self.log_scale),
-                           copy(self.detail_sdf), copy(self.detail_rgb), self.base)
-
-    def detail(self) -> torch.Tensor | None:
-        """The flat detail vector [sdf residual | colour residual], None without grids."""
-        if self.detail_sdf is None or self.detail_rgb is None:
-            return None
-        return torch.cat([self.detail_sdf, self.detail_rgb])
-
-    def is_finite(self) -> bool:
-        return all(bool(torch.isfinite(v).all()) for v in self.tensors())
 
 
 class ObjectMapper:
@@ -399,7 +359,7 @@ class ObjectMapper:
                            points_world: torch.Tensor,
                            generator: torch.Generator) -> dict[str, torch.Tensor]:
         """Unweighted loss terms of one random batch of rays and points."""
-        cfg = self.config
+        cfg, model = self.config, self.config.observation_model()
         idx = sample_rays(batch, cfg.rays_per_iteration, cfg.mask_fraction, generator)
         targets = losses.RayTargets(batch.depth[idx], batch.depth_valid[idx], batch.colour[idx],
                                     batch.in_mask[idx], batch.silhouette_valid[idx])
@@ -414,18 +374,15 @@ class ObjectMapper:
         sdf_points, _ = field(points_obj)
         metric = torch.exp(state.log_scale.mean()).detach()
         return {
-            "depth": losses.depth_loss(render, targets, cfg.depth_sigma, cfg.huber_delta),
-            "colour": losses.colour_loss(render, targets, cfg.colour_sigma, cfg.huber_delta),
-            "silhouette": losses.silhouette_loss(render, targets),
+            "depth": losses.depth_loss(render, targets, model),
+            "colour": losses.colour_loss(render, targets, model),
+            "silhouette": losses.silhouette_loss(render, targets, model),
             "miss": losses.miss_loss(render, targets, cfg.render.sharpness),
-            "points": losses.point_loss(sdf_points, metric, cfg.point_sigma, cfg.huber_delta),
+            "points": losses.point_loss(sdf_points, metric, model),
         }
 
     def total_loss(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
-        cfg = self.config
-        weights = {"depth": cfg.depth_weight, "colour": cfg.colour_weight,
-                   "silhouette": cfg.silhouette_weight, "miss": cfg.miss_weight,
-                   "points": cfg.points_weight}
+        weights = term_weights(self.config.observation_model())
         return sum(weights[name] * value for name, value in terms.items())
 
     def _optimiser(self, state: ObjectState, mode: Mode,

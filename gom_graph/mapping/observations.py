@@ -26,6 +26,7 @@ from scipy import ndimage
 
 from gom_graph.errors import InputError
 from gom_graph.geometry import backproject, pixel_rays_cam, transform_points
+from gom_graph.observation_model import ObservationModel, frame_regions, ray_shares
 from gom_graph.types import RGBDFrame
 
 
@@ -122,11 +123,10 @@ class ObservationBatch:
 def _frame_rays(obs: ObjectObservation, config: ObservationConfig) -> dict[str, np.ndarray]:
     frame, mask = obs.frame, obs.mask
     depth = np.nan_to_num(frame.depth, nan=0.0)
-    valid = frame.valid_depth
+    regions = frame_regions(depth, mask, ObservationModel(band_pixels=config.band_pixels,
+                                                          occluder_margin=config.occluder_margin))
+    valid, free_band = regions.depth_valid, regions.band
     band = ndimage.binary_dilation(mask, iterations=config.band_pixels) & ~mask
-    object_depths = depth[mask & valid]
-    near = float(object_depths.min()) if object_depths.size else 0.0
-    free = ~valid | (depth > near - config.occluder_margin)
     pixels = mask | band
     vs, us = np.nonzero(pixels)
     d_cam = pixel_rays_cam(us.astype(np.float64), vs.astype(np.float64), frame.intrinsics)
@@ -138,7 +138,7 @@ def _frame_rays(obs: ObjectObservation, config: ObservationConfig) -> dict[str, 
         "depth_valid": valid[vs, us],
         "colour": frame.colour[vs, us].astype(np.float64) / 255.0,
         "in_mask": mask[vs, us],
-        "silhouette_valid": mask[vs, us] | (band[vs, us] & free[vs, us]),
+        "silhouette_valid": mask[vs, us] | free_band[vs, us],
     }
 
 
@@ -210,7 +210,6 @@ def sample_rays(batch: ObservationBatch, n_rays: int, mask_fraction: float,
     """Indices of ``n_rays`` rays: ``mask_fraction`` of them from mask pixels, the rest from
     the free-space band (all from the mask when the band is empty), uniformly over all views."""
     mask_idx, band_idx = batch.mask_indices, batch.band_indices
-    n_band = int(round(n_rays * (1.0 - mask_fraction))) if len(band_idx) else 0
-    n_mask = n_rays - n_band
+    n_mask, n_band = ray_shares(n_rays, len(band_idx), ObservationModel(mask_fraction=mask_fraction))
     pick = lambda idx, n: idx[torch.randint(len(idx), (n,), generator=generator)]  # noqa: E731
     return torch.cat([pick(mask_idx, n_mask), pick(band_idx, n_band)])

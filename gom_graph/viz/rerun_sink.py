@@ -26,7 +26,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 if TYPE_CHECKING:
-    from gom_graph.mapping.result import MappedObject
+    from gom_graph.results import MappedObject
     from gom_graph.types import RGBDFrame
 
 FRAME_TIMELINE = "frame"

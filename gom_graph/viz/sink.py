@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
-    from gom_graph.mapping.result import MappedObject
+    from gom_graph.results import MappedObject
     from gom_graph.types import RGBDFrame
 
 

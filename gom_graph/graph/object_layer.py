@@ -1,4 +1,5 @@
-"""Plug-in API for a host SLAM pipeline that owns its own GTSAM graph and iSAM2.
+"""The object layer: objects for a host SLAM pipeline that owns its own GTSAM graph and iSAM2
+(and the object half of ``graph.incremental.IncrementalMapper``).
 
 The host keeps its keyframe keys (any Pose3 keys) and its optimiser. Per keyframe it hands the
 layer the key, the frame (with instance masks) and its current camera estimate, and gets back an
@@ -22,14 +23,21 @@ from typing import Any, Callable
 import gtsam
 import numpy as np
 
-from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, sample_pixels
+from gom_graph.errors import InputError
+from gom_graph.factors.rendering import (FactorBatch, RenderFactorConfig, sample_pixels,
+                                         weigh_samples)
+from gom_graph.factors.points import PointFactorBatch, sample_points, weighted_huber_noise
+from gom_graph.graph.observation_factors import (ObservationFactorConfig, factor_config,
+                                                 point_config)
+from gom_graph.observation_model import object_scale, point_weights
 from gom_graph.graph import keys
 from gom_graph.graph.association import AssociationConfig, Associator
-from gom_graph.graph.backend import (LatentRefiner, ObjectPriorConfig, ObjectRecord,
+from gom_graph.graph.objects import (LatentRefiner, ObjectPriorConfig, ObjectRecord,
                                      default_refiner, detail_spec, joint_covariance,
                                      make_observation, mapped_object, object_field, object_latent,
                                      object_prior_factors, object_values, with_camera, with_pose)
-from gom_graph.mapping.result import MappedObject
+from gom_graph.graph.refinement import Refinement
+from gom_graph.results import MappedObject
 from gom_graph.types import RGBDFrame
 from gom_graph.viz.sink import NullSink, Sink
 
@@ -41,7 +49,9 @@ class ObjectLayerConfig:
     """Settings of the object layer."""
 
     factor: RenderFactorConfig = RenderFactorConfig()
-    """How rendering factors are built."""
+    """How rendering factors are built (their observation model is the mapper's)."""
+    observation_factors: ObservationFactorConfig = ObservationFactorConfig()
+    """Which observation factors (rendering, point-to-surface) each view adds."""
     association: AssociationConfig = AssociationConfig()
     """Data association (``min_frames`` is not applied: objects enter the graph when first seen,
     held by weak priors)."""
@@ -62,44 +72,63 @@ class ObjectUpdate:
     """Initial values of the new object keys only (never keys the host already has)."""
     remove_indices: list[int] = field(default_factory=list)
     """iSAM2 factor indices the host should remove in the same update."""
-    owners: list[tuple[int, int | None]] = field(default_factory=list)
-    """Per factor: (object id, batch entry id or None for priors)."""
+    owners: list[tuple[int, tuple[Any, int] | None]] = field(default_factory=list)
+    """Per factor: (object id, (factor batch, entry id) of an observation factor, or None for
+    priors)."""
 
 
 @dataclass
 class _LayerObject:
     record: ObjectRecord
+    """The object's id, label, state and observations."""
     cameras: list[int] = field(default_factory=list)
     """Host camera key of each observation (aligned with record.observations)."""
     factor_indices: list[int] = field(default_factory=list)
-    """Host iSAM2 indices of this object's rendering factors."""
-    entry_ids: list[int] = field(default_factory=list)
+    """Host iSAM2 indices of this object's observation (rendering and point) factors."""
+    entries: list[tuple[Any, int]] = field(default_factory=list)
+    """(factor batch, entry id) of each observation factor (aligned with factor_indices)."""
 
 
 class ObjectLayer:
-    """Objects for a host pose graph: association, factors, latent refinement, covariances."""
+    """Objects for a host pose graph: association, factors, latent refinement, covariances.
+
+    ``refinement`` initialises and refines the objects (prompts, mode, local or on an
+    executor); ``mapper`` is the short form of ``Refinement(mapper)``; neither: the package's
+    ObjectMapper with ``mapper_config``, built on first use."""
 
     def __init__(self, prior: Any, config: ObjectLayerConfig = ObjectLayerConfig(),
                  mapper: LatentRefiner | None = None, sink: Sink = NullSink(),
-                 mapper_config: Any = None) -> None:
+                 mapper_config: Any = None, refinement: Refinement | None = None) -> None:
+        if mapper is not None and refinement is not None:
+            raise InputError("pass a mapper or a refinement, not both (a Refinement holds its mapper)")
         self.prior = prior
         self.config = config
         self.sink = sink
-        self._mapper = mapper
-        self._mapper_config = mapper_config
-        self.detail_spec = detail_spec(prior, mapper_config)
+        self._refinement = refinement if refinement is not None else (
+            None if mapper is None else Refinement(mapper, mapper_config=mapper_config))
+        self._mapper_config = (mapper_config if self._refinement is None
+                               else self._refinement.mapper_config)
+        self.detail_spec = detail_spec(prior, self._mapper_config)
         """Detail grid sizes of the objects' codes (None: raw latents)."""
-        self.batch = FactorBatch(object_field(prior, self.detail_spec), config.factor)
+        self.factor_config = factor_config(config.factor, self._mapper_config)
+        """The rendering factors' settings with the mapper's observation model."""
+        field_model = object_field(prior, self.detail_spec)
+        self.batch = FactorBatch(field_model, self.factor_config)
+        self.point_batch = PointFactorBatch(field_model, point_config(
+            self.factor_config.model, config.observation_factors.max_points, self.factor_config.seed))
         self.associator = Associator(config.association)
         self.objects: dict[int, _LayerObject] = {}
         self.frames: dict[int, RGBDFrame] = {}
         """Host camera key -> frame."""
+        self.refine_calls = 0
+        """How many times ``refine`` ran (the round index of its executor seeds)."""
 
     @property
-    def mapper(self) -> LatentRefiner:
-        if self._mapper is None:
-            self._mapper = default_refiner(self.prior, self.sink, self._mapper_config)
-        return self._mapper
+    def refinement(self) -> Refinement:
+        if self._refinement is None:
+            self._refinement = Refinement(default_refiner(self.prior, self.sink, self._mapper_config),
+                                          mapper_config=self._mapper_config)
+        return self._refinement
 
     def keys_of(self, object_id: int) -> tuple[int, int]:
         return self.config.pose_key(object_id), self.config.scale_key(object_id)
@@ -129,15 +158,15 @@ class ObjectLayer:
         """Record the host's iSAM2 indices of ``update.factors`` (same order)."""
         if len(indices) != len(update.owners):
             raise ValueError(f"commit got {len(indices)} indices for {len(update.owners)} factors")
-        for index, (object_id, entry_id) in zip(indices, update.owners):
-            if entry_id is not None:
+        for index, (object_id, entry) in zip(indices, update.owners):
+            if entry is not None:
                 self.objects[object_id].factor_indices.append(int(index))
-                self.objects[object_id].entry_ids.append(entry_id)
+                self.objects[object_id].entries.append(entry)
 
     def _new_object(self, track_id: int, frame: RGBDFrame, mask: np.ndarray,
                     update: ObjectUpdate) -> _LayerObject:
         label = self.associator.tracks[track_id].label
-        state = self.mapper.initialise([make_observation(frame, mask)], label)
+        state = self.refinement.initialise([make_observation(frame, mask)], label)
         record = ObjectRecord(track_id, label, state)
         obj = _LayerObject(record)
         self.objects[track_id] = obj
@@ -153,15 +182,29 @@ class ObjectLayer:
 
     def _add_render_factor(self, obj: _LayerObject, camera_key: int, frame: RGBDFrame,
                            mask: np.ndarray, update: ObjectUpdate) -> None:
-        sample = sample_pixels(frame, mask, self.config.factor)
+        sample = sample_pixels(frame, mask, self.factor_config)
         if sample is None:
             return
+        # views arrive one at a time: each is weighted on its own (its factor's error is
+        # observation_weight x its pixels x the mapper's objective of that view)
+        weigh_samples([sample], self.factor_config)
         pose_key, scale_key = self.keys_of(obj.record.object_id)
+        latent = object_latent(self.prior, obj.record.state, self.detail_spec)
         entry_id = len(self.batch)
-        factor = self.batch.add(pose_key, scale_key, camera_key, sample,
-                                object_latent(self.prior, obj.record.state, self.detail_spec))
-        update.factors.add(factor)
-        update.owners.append((obj.record.object_id, entry_id))
+        update.factors.add(self.batch.add(pose_key, scale_key, camera_key, sample, latent))
+        update.owners.append((obj.record.object_id, (self.batch, entry_id)))
+        if not (self.config.observation_factors.points and self.factor_config.model.points_weight > 0):
+            return
+        points = sample_points(frame, mask, self.point_batch.config)
+        if points is None:
+            return
+        # the view's points weighted as the batch back-end weighs one view (observation_model)
+        points.weight = point_weights([points.n_points], [points.n_points], self.factor_config.model,
+                                      object_scale(sample.n_pixels, self.factor_config.observation_weight))[0]
+        entry_id = len(self.point_batch)
+        noise = weighted_huber_noise(points.n_points, self.point_batch.config.robust_k, points.weight)
+        update.factors.add(self.point_batch.add(pose_key, scale_key, camera_key, points, latent, noise))
+        update.owners.append((obj.record.object_id, (self.point_batch, entry_id)))
 
     # -------------------------------------------------------------- latents
     def refine(self, estimate: gtsam.Values, iterations: int,
@@ -169,19 +212,19 @@ class ObjectLayer:
         """Refine latents with the host's poses fixed; returns the replacement rendering
         factors and the indices of the old ones to remove (pass both to one iSAM2 update)."""
         update = ObjectUpdate(gtsam.NonlinearFactorGraph(), gtsam.Values())
-        for object_id in object_ids if object_ids is not None else list(self.objects):
-            obj = self.objects[object_id]
+        chosen = [self.objects[i] for i in (object_ids if object_ids is not None else list(self.objects))]
+        for obj in chosen:
             self._sync_pose(obj, estimate)
-            observations = [make_observation(with_camera(self.frames[c], estimate.atPose3(c).matrix()), m)
-                            for c, (_, m) in zip(obj.cameras, obj.record.observations)]
-            obj.record.state, losses = self.mapper.refine(obj.record.state, observations,
-                                                          obj.record.label, iterations,
-                                                          optimise_pose=False)
-            obj.record.losses.extend(float(x) for x in losses)
+        observations = [[make_observation(with_camera(self.frames[c], estimate.atPose3(c).matrix()), m)
+                         for c, (_, m) in zip(obj.cameras, obj.record.observations)] for obj in chosen]
+        self.refinement.refine([obj.record for obj in chosen], observations, iterations,
+                               self.refine_calls)
+        self.refine_calls += 1
+        for obj in chosen:
             update.remove_indices.extend(obj.factor_indices)
-            for entry_id in obj.entry_ids:
-                self.batch.deactivate(entry_id)
-            obj.factor_indices, obj.entry_ids = [], []
+            for batch, entry_id in obj.entries:
+                batch.deactivate(entry_id)
+            obj.factor_indices, obj.entries = [], []
             for camera_key, (_, mask) in zip(obj.cameras, obj.record.observations):
                 frame = with_camera(self.frames[camera_key], estimate.atPose3(camera_key).matrix())
                 self._add_render_factor(obj, camera_key, frame, mask, update)
@@ -198,12 +241,16 @@ class ObjectLayer:
         return joint_covariance(source, *self.keys_of(object_id))
 
     def mapped_objects(self, estimate: gtsam.Values,
-                       covariance_source: gtsam.ISAM2 | gtsam.Marginals | None = None) -> list[MappedObject]:
+                       covariance_source: gtsam.ISAM2 | gtsam.Marginals | None = None,
+                       mesh_resolution: int = 0) -> list[MappedObject]:
+        """The objects at the host's estimate (covariances from ``covariance_source``, meshes
+        at ``mesh_resolution`` when > 0)."""
         out = []
         for object_id, obj in self.objects.items():
             self._sync_pose(obj, estimate)
             pose_key, scale_key = self.keys_of(object_id)
             cov = self.covariance(covariance_source, object_id) if covariance_source is not None else None
             out.append(mapped_object(obj.record, self.prior, estimate.atPose3(pose_key),
-                                     estimate.atVector(scale_key), cov, spec=self.detail_spec))
+                                     estimate.atVector(scale_key), cov, mesh_resolution,
+                                     self.detail_spec, self.refinement.prompt_of(obj.record.label)))
         return out

@@ -1,0 +1,411 @@
+"""Point-to-surface factor: an object's observed depth points against its SDF.
+
+The rendering factor compares what a camera would see with what it saw, pixel by pixel, so it
+only pulls while the rendered and observed silhouettes overlap. This factor has a wide basin:
+each observed depth point of the object's mask (back-projected in CAMERA coordinates when the
+factor is built) is mapped into the object's canonical frame through the current camera and
+object estimates, and its signed distance to the surface is the residual. A point off the
+surface is pulled towards it from any distance, so a drifted camera is pulled back even when
+its silhouette no longer overlaps the object's.
+
+Residual of point ``k`` (the per-object mapper's ``losses.point_loss``, before its Huber):
+
+    x_k = diag(1 / s) R_obj^T (T_world_cam p_k - t_obj)          canonical point
+    r_k = sdf(latent, x_k) * metric_scale / sigma                   whitened, metres / sigma
+
+with ``s = exp(log_scale)`` the half-extents and ``metric_scale`` their geometric mean, a
+constant of the linearisation (the mapper detaches it: a unit conversion must not reward
+shrinking the object). A view's points share one weight ``w`` (``PointSample.weight``: 1 by
+default; the back-end sets the observation model's ``point_weights``): the residual is scaled by
+``sqrt(w)`` and the Huber threshold of the Scalar-reweighted kernel by the same factor, so the
+factor's error is exactly ``w`` times the sum of the mapper's Huber penalties over its points.
+
+Keys and tangent convention are the rendering factor's (``factors/rendering.py``): ``[O(i),
+S(i), X(k)]`` and ``delta = [omega_obj, v_obj, d_log_scale, omega_cam, v_cam]``. Jacobians are
+``torch.func.jacfwd`` at ``delta = 0`` in float64; ``PointFactorBatch`` evaluates every factor
+of one linearisation with one ``vmap`` call and serves GTSAM's callbacks from a cache, like
+``FactorBatch``.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from functools import partial
+from typing import Callable
+
+import gtsam
+import numpy as np
+import torch
+from scipy import ndimage
+from torch.func import jacfwd, vmap
+
+from gom_graph.errors import InputError
+from gom_graph.factors.rendering import TANGENT_DIM, FieldModel, perturb_pose
+from gom_graph.geometry import backproject
+from gom_graph.factors.rendering import robust_unit_noise
+from gom_graph.observation_model import ObservationModel, point_residual as model_point_residual
+from gom_graph.types import RGBDFrame
+
+log = logging.getLogger(__name__)
+
+
+# ----------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class PointFactorConfig:
+    """How point-to-surface factors are built."""
+
+    max_points: int = 64
+    """Cap on the depth points of one (object, frame) factor (seeded random subset)."""
+    sigma: float = ObservationModel.point_sigma
+    """Expected point-to-surface distance, metres (the observation model's ``point_sigma``)."""
+    robust_k: float = ObservationModel.huber_delta
+    """Huber threshold in sigmas (the observation model's ``huber_delta``)."""
+    mask_erosion: int = 1
+    """Mask erosion (pixels) before back-projecting: mask borders carry mixed depths. When the
+    eroded mask keeps fewer than ``min_points`` depths the mask is used as it is (as the
+    mapper's point pool does)."""
+    min_points: int = 10
+    """Masks with fewer valid depth points give no factor (logged skip)."""
+    seed: int = 0
+    """Seed of the point subsampling."""
+    chunk_size: int = 64
+    """Factors per vmap call (bounds memory)."""
+
+    def __post_init__(self) -> None:
+        if self.max_points < 1 or self.min_points < 1:
+            raise InputError(f"max_points and min_points must be >= 1, got {self.max_points}, "
+                             f"{self.min_points}")
+        if self.min_points > self.max_points:
+            raise InputError(f"min_points ({self.min_points}) exceeds max_points ({self.max_points})")
+        if self.sigma <= 0 or self.robust_k <= 0:
+            raise InputError(f"sigma and robust_k must be positive, got {self.sigma}, {self.robust_k}")
+        if self.mask_erosion < 0:
+            raise InputError(f"mask_erosion must be >= 0, got {self.mask_erosion}")
+
+
+# ----------------------------------------------------------------------------- point sample
+@dataclass
+class PointSample:
+    """The fixed depth points of one (object, camera) observation, float64 tensors."""
+
+    points_cam: torch.Tensor
+    """(P, 3) back-projected depth points in the camera frame, metres."""
+    active: torch.Tensor = field(default=None)  # type: ignore[assignment]
+    """(P,) 1 for real points, 0 for padding added by a batch."""
+    weight: float = 1.0
+    """Weight of every point of this view in the objective (``observation_model.point_weights``)."""
+
+    def __post_init__(self) -> None:
+        self.points_cam = torch.as_tensor(self.points_cam, dtype=torch.float64)
+        if self.points_cam.ndim != 2 or self.points_cam.shape[1] != 3:
+            raise InputError(f"points_cam must be (P, 3), got {tuple(self.points_cam.shape)}")
+        if self.active is None:
+            self.active = torch.ones(self.points_cam.shape[0], dtype=torch.float64)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.points_cam.shape[0])
+
+    def padded(self, n: int) -> "PointSample":
+        """Copy with ``n`` points; the added ones repeat point 0 with weight 0."""
+        extra = n - self.n_points
+        if extra <= 0:
+            return self
+        rep = self.points_cam[:1].expand(extra, 3)
+        return PointSample(torch.cat([self.points_cam, rep]),
+                           torch.cat([self.active, torch.zeros(extra, dtype=torch.float64)]),
+                           self.weight)
+
+
+def sample_points(frame: RGBDFrame, mask: np.ndarray, config: PointFactorConfig = PointFactorConfig(),
+                  rng: np.random.Generator | None = None) -> PointSample | None:
+    """Depth points of ``mask`` in ``frame``'s camera frame: the mask eroded by
+    ``mask_erosion`` pixels, back-projected, then a seeded subset of at most ``max_points``.
+    Returns None (logged) when fewer than ``min_points`` valid depths remain."""
+    mask = np.asarray(mask, dtype=bool)
+    if mask.shape != frame.depth.shape:
+        raise InputError(f"frame {frame.index}: mask {mask.shape} does not match depth "
+                         f"{frame.depth.shape}")
+    valid = frame.valid_depth
+    use = mask
+    if config.mask_erosion > 0:
+        eroded = ndimage.binary_erosion(mask, iterations=config.mask_erosion)
+        if (eroded & valid).sum() >= config.min_points:
+            use = eroded
+    n_valid = int((use & valid).sum())
+    if n_valid < config.min_points:
+        log.info("frame %d: mask with %d valid depth points gives no point factor (min %d)",
+                 frame.index, n_valid, config.min_points)
+        return None
+    points = backproject(frame.depth, frame.intrinsics, use)
+    if len(points) > config.max_points:
+        rng = rng if rng is not None else np.random.default_rng(config.seed)
+        points = points[np.sort(rng.choice(len(points), config.max_points, replace=False))]
+    return PointSample(torch.as_tensor(points, dtype=torch.float64))
+
+
+# ----------------------------------------------------------------------------- pure error functions
+def canonical_points(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: torch.Tensor,
+                     T_world_cam: torch.Tensor, points_cam: torch.Tensor) -> torch.Tensor:
+    """(P, 3) camera points in the object's canonical frame at the perturbation ``delta`` (15,):
+    ``diag(1 / s) R_obj^T (R_cam p + t_cam - t_obj)`` (the convention of ``canonical_rays``)."""
+    R_obj, t_obj = perturb_pose(T_world_obj, delta[0:6])
+    scale = torch.exp(log_scale + delta[6:9])
+    R_cam, t_cam = perturb_pose(T_world_cam, delta[9:15])
+    return ((points_cam @ R_cam.T + t_cam - t_obj) @ R_obj) / scale
+
+
+def metric_scale(log_scale: torch.Tensor) -> torch.Tensor:
+    """Canonical sdf units -> metres: the geometric mean of the half-extents (detached)."""
+    return torch.exp(log_scale.detach().mean())
+
+
+def residual_from_points(points: torch.Tensor, latent: torch.Tensor, active: torch.Tensor,
+                         scale_to_metres: torch.Tensor, *, field_model: FieldModel,
+                         sigma: float, robust_k: float = ObservationModel.huber_delta
+                         ) -> torch.Tensor:
+    """Whitened residuals (P,) of canonical points (P, 3), times each point's weight ``active``
+    (the Huber is the noise model's); row k depends on point k only."""
+    sdf = field_model(latent, points)[0]
+    model = ObservationModel(point_sigma=sigma, huber_delta=robust_k)
+    return model_point_residual(sdf, scale_to_metres, model) * active
+
+
+def point_residual(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: torch.Tensor,
+                   T_world_cam: torch.Tensor, latent: torch.Tensor, points_cam: torch.Tensor,
+                   active: torch.Tensor, *, field_model: FieldModel, sigma: float,
+                   robust_k: float = ObservationModel.huber_delta) -> torch.Tensor:
+    """Robust residuals (P,) at the perturbation ``delta`` (15,). ``metric_scale`` is taken at
+    the linearisation point (``log_scale``), not at ``delta``: it is a constant of the
+    linearisation, as in the mapper."""
+    x = canonical_points(delta, T_world_obj, log_scale, T_world_cam, points_cam)
+    return residual_from_points(x, latent, active, metric_scale(log_scale),
+                                field_model=field_model, sigma=sigma, robust_k=robust_k)
+
+
+def point_residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
+                                T_world_cam: torch.Tensor, latent: torch.Tensor,
+                                points_cam: torch.Tensor, active: torch.Tensor, *,
+                                field_model: FieldModel, sigma: float,
+                                robust_k: float = ObservationModel.huber_delta
+                                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """(residual (P,), Jacobian (P, 15)) of ``point_residual`` at delta = 0.
+
+    Chain rule through the canonical points: ``jacfwd`` of the closed-form map delta -> x
+    (P, 3, 15), then 3 forward tangents through the field (row k depends on point k only, so
+    one tangent moving coordinate j of every point gives every row's derivative)."""
+    delta = torch.zeros(TANGENT_DIM, dtype=torch.float64)
+    point_fn = partial(canonical_points, T_world_obj=T_world_obj, log_scale=log_scale,
+                       T_world_cam=T_world_cam, points_cam=points_cam)
+    J_x, x = jacfwd(lambda d: (point_fn(d),) * 2, has_aux=True)(delta)  # (P, 3, 15)
+    tangents = torch.eye(3, dtype=torch.float64)[:, None, :].expand(3, *x.shape)
+    res_fn = partial(residual_from_points, latent=latent, active=active,
+                     scale_to_metres=metric_scale(log_scale), field_model=field_model, sigma=sigma,
+                     robust_k=robust_k)
+
+    def along(tangent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return torch.func.jvp(res_fn, (x,), (tangent,))
+
+    r, dr = vmap(along)(tangents)  # dr: (3, P); r repeats the primal 3 times
+    return r[0], torch.einsum("jp,pjd->pd", dr, J_x)
+
+
+def point_residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
+                        T_world_cam: torch.Tensor, latent: torch.Tensor, points_cam: torch.Tensor,
+                        active: torch.Tensor, *, field_model: FieldModel, sigma: float,
+                        robust_k: float = ObservationModel.huber_delta) -> torch.Tensor:
+    delta = torch.zeros(TANGENT_DIM, dtype=torch.float64)
+    return point_residual(delta, T_world_obj, log_scale, T_world_cam, latent, points_cam, active,
+                          field_model=field_model, sigma=sigma, robust_k=robust_k)
+
+
+# ----------------------------------------------------------------------------- the batch
+@dataclass
+class _Entry:
+    keys: tuple[int, int, int]
+    """(object pose, object log-scale, camera pose) keys."""
+    sample: PointSample
+    latent: torch.Tensor
+    active: bool = True
+
+
+@dataclass
+class _Cache:
+    index: dict[int, int]
+    """Entry id -> row in the cached arrays."""
+    inputs: np.ndarray
+    """(F, 35): flattened T_world_obj (16), log-scale (3), T_world_cam (16) of each row."""
+    residuals: np.ndarray
+    """(F, P_max)."""
+    jacobians: np.ndarray | None
+    """(F, P_max, 15), None for an error-only evaluation."""
+
+
+def _read_inputs(values: gtsam.Values, keys: tuple[int, int, int]) -> np.ndarray:
+    o, s, c = keys
+    return np.concatenate([values.atPose3(o).matrix().reshape(-1), values.atVector(s).reshape(3),
+                           values.atPose3(c).matrix().reshape(-1)])
+
+
+class PointFactorBatch:
+    """All point-to-surface factors that share one field model, linearised together.
+
+    The first GTSAM callback that finds no cached result for its inputs evaluates every active
+    factor whose keys are in the Values (one ``vmap`` per chunk) and caches the results; the
+    following callbacks read their rows, each only if that factor's inputs equal the cached ones
+    exactly (the caching of ``rendering.FactorBatch``).
+    """
+
+    def __init__(self, field_model: FieldModel, config: PointFactorConfig = PointFactorConfig(),
+                 batched: bool = True) -> None:
+        self.field_model = field_model
+        self.config = config
+        self.batched = batched
+        """False: every callback evaluates only its own factor (reference path, benchmarks)."""
+        self._entries: list[_Entry] = []
+        self._cache: _Cache | None = None
+        self.n_batched_calls = 0
+        """How many batched evaluations ran (for tests and benchmarks)."""
+        bound = dict(field_model=field_model, sigma=config.sigma, robust_k=config.robust_k)
+        self.residual_fn: Callable[..., torch.Tensor] = partial(point_residual, **bound)
+        """The pure error function ``(delta, *inputs) -> (P,)`` of this batch's factors."""
+        self._jac_fn = vmap(partial(point_residual_and_jacobian, **bound))
+        self._res_fn = vmap(partial(point_residual_only, **bound))
+
+    # -------------------------------------------------------------- building
+    def add(self, pose_key: int, scale_key: int, camera_key: int, sample: PointSample,
+            latent: torch.Tensor, noise: gtsam.noiseModel.Base | None = None) -> gtsam.CustomFactor:
+        """Register an observation and return its CustomFactor (unit noise by default)."""
+        entry = _Entry((pose_key, scale_key, camera_key), sample,
+                       torch.as_tensor(latent, dtype=torch.float64).detach())
+        if self._entries and entry.latent.shape != self._entries[0].latent.shape:
+            raise InputError(f"latent shape {tuple(entry.latent.shape)} differs from the batch's "
+                             f"{tuple(self._entries[0].latent.shape)}")
+        entry_id = len(self._entries)
+        self._entries.append(entry)
+        self._cache = None
+        if noise is None:
+            noise = weighted_huber_noise(sample.n_points, self.config.robust_k, sample.weight)
+        return gtsam.CustomFactor(noise, list(entry.keys), partial(self._callback, entry_id))
+
+    def deactivate(self, entry_id: int) -> None:
+        """Stop evaluating an entry in batches (its factor was removed from the graph)."""
+        self._entries[entry_id].active = False
+        self._cache = None
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def keys(self, entry_id: int) -> tuple[int, int, int]:
+        """(object pose, object log-scale, camera pose) keys of an entry."""
+        return self._entries[entry_id].keys
+
+    def residual_dim(self, entry_id: int) -> int:
+        return self._entries[entry_id].sample.n_points
+
+    # -------------------------------------------------------------- evaluation
+    def linearize_entry(self, entry_id: int, values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Residual (m,) and Jacobian blocks [(m, 6), (m, 3), (m, 6)] of one entry."""
+        return self._evaluate(entry_id, values, want_jacobian=True)
+
+    def error_entry(self, entry_id: int, values: gtsam.Values) -> np.ndarray:
+        return self._evaluate(entry_id, values, want_jacobian=False)[0]
+
+    def _callback(self, entry_id: int, this: gtsam.CustomFactor, values: gtsam.Values,
+                  H: list | None) -> np.ndarray:
+        r, blocks = self._evaluate(entry_id, values, want_jacobian=H is not None)
+        if H is not None:
+            for i, block in enumerate(blocks):
+                H[i] = block
+        return r
+
+    def _evaluate(self, entry_id: int, values: gtsam.Values,
+                  want_jacobian: bool) -> tuple[np.ndarray, list[np.ndarray]]:
+        inputs = _read_inputs(values, self._entries[entry_id].keys)
+        row = self._cached_row(entry_id, inputs, want_jacobian)
+        if row is None:
+            ids = self._batch_ids(values, entry_id) if self.batched else [entry_id]
+            self._cache = self._compute(ids, values, want_jacobian)
+            row = self._cache.index[entry_id]
+        return self._unpack(entry_id, row, want_jacobian)
+
+    def _cached_row(self, entry_id: int, inputs: np.ndarray, want_jacobian: bool) -> int | None:
+        cache = self._cache
+        if cache is None or entry_id not in cache.index:
+            return None
+        if want_jacobian and cache.jacobians is None:
+            return None
+        row = cache.index[entry_id]
+        return row if np.array_equal(cache.inputs[row], inputs) else None
+
+    def _batch_ids(self, values: gtsam.Values, entry_id: int) -> list[int]:
+        ids = [i for i, e in enumerate(self._entries)
+               if e.active and all(values.exists(k) for k in e.keys)]
+        return ids if entry_id in ids else ids + [entry_id]
+
+    def _compute(self, ids: list[int], values: gtsam.Values, want_jacobian: bool) -> _Cache:
+        inputs = np.stack([_read_inputs(values, self._entries[i].keys) for i in ids])
+        n_pts = max(self._entries[i].sample.n_points for i in ids)
+        res_chunks, jac_chunks = [], []
+        size = max(1, self.config.chunk_size)
+        for start in range(0, len(ids), size):
+            args = self._stack_args(ids[start:start + size], inputs[start:start + size], n_pts)
+            with torch.no_grad():
+                if want_jacobian:
+                    r, J = self._jac_fn(*args)
+                    jac_chunks.append(J.numpy())
+                else:
+                    r = self._res_fn(*args)
+            res_chunks.append(r.numpy())
+        if self.batched:
+            self.n_batched_calls += 1
+        return _Cache(index={i: row for row, i in enumerate(ids)}, inputs=inputs,
+                      residuals=np.concatenate(res_chunks),
+                      jacobians=np.concatenate(jac_chunks) if want_jacobian else None)
+
+    def _stack_args(self, ids: list[int], inputs: np.ndarray, n_pts: int) -> tuple[torch.Tensor, ...]:
+        x = torch.as_tensor(inputs, dtype=torch.float64)
+        samples = [self._entries[i].sample.padded(n_pts) for i in ids]
+        return (x[:, :16].reshape(-1, 4, 4), x[:, 16:19], x[:, 19:].reshape(-1, 4, 4),
+                torch.stack([self._entries[i].latent for i in ids]),
+                torch.stack([s.points_cam for s in samples]),
+                torch.stack([s.active * float(np.sqrt(s.weight)) for s in samples]))
+
+    def _unpack(self, entry_id: int, row: int,
+                want_jacobian: bool) -> tuple[np.ndarray, list[np.ndarray]]:
+        cache = self._cache
+        assert cache is not None
+        m = self._entries[entry_id].sample.n_points
+        r = np.ascontiguousarray(cache.residuals[row, :m])
+        if not want_jacobian:
+            return r, []
+        J = cache.jacobians[row, :m]
+        blocks = [np.ascontiguousarray(J[:, 0:6]), np.ascontiguousarray(J[:, 6:9]),
+                  np.ascontiguousarray(J[:, 9:15])]
+        for block, width in zip(blocks, (6, 3, 6)):
+            # GTSAM accepts wrongly shaped Jacobian blocks silently: check them here.
+            assert block.shape == (m, width), f"Jacobian block {block.shape}, expected {(m, width)}"
+        return r, blocks
+
+
+def weighted_huber_noise(dim: int, k: float, weight: float = 1.0) -> gtsam.noiseModel.Base:
+    """Unit noise with a Scalar-reweighted Huber kernel at ``k * sqrt(weight)``: on residuals
+    scaled by ``sqrt(weight)`` its loss is ``weight`` times the Huber loss at ``k``."""
+    if not weight > 0:
+        raise InputError(f"point weight must be positive, got {weight}")
+    return robust_unit_noise(dim, "huber", k * float(np.sqrt(weight)))
+
+
+# ----------------------------------------------------------------------------- builder
+def point_factor(batch: PointFactorBatch, pose_key: int, scale_key: int, camera_key: int,
+                 frame: RGBDFrame, mask: np.ndarray, latent: torch.Tensor,
+                 rng: np.random.Generator | None = None) -> gtsam.CustomFactor | None:
+    """The point-to-surface factor of one (object, camera) observation on ``[pose_key,
+    scale_key, camera_key]``, on unit noise; None (logged) when the mask
+    holds too few depth points. The frame's own pose is not used (points stay in camera
+    coordinates; the camera key carries the pose)."""
+    sample = sample_points(frame, mask, batch.config, rng)
+    if sample is None:
+        return None
+    return batch.add(pose_key, scale_key, camera_key, sample, latent)

@@ -1,0 +1,276 @@
+"""The observation model: one definition of how a rendered object is compared with an RGB-D view.
+
+Both halves of the alternation use it: the per-object mapper (``gom_graph.mapping``, Adam on
+random ray batches) and the graph's rendering and point factors (``gom_graph.factors``,
+Levenberg-Marquardt on fixed pixel samples). They share
+
+- which pixels count: the object's mask, and a ``band_pixels`` band around it whose pixels are
+  free-space evidence only where their depth lies behind the object's nearest observed depth
+  (minus ``occluder_margin``) or is missing (``frame_regions``);
+- how many of each: a ``mask_fraction`` of the rays from the mask, the rest from the band;
+- the terms, each divided by its noise level and (depth, colour, points) Huber-robust:
+
+  ====================  ==========================================  ===========================
+  term                  per-ray penalty                             rays
+  ====================  ==========================================  ===========================
+  depth                 huber((D_hat - D) / depth_sigma)            mask rays with a depth
+  colour                mean_rgb huber((I_hat - I) / colour_sigma)  mask rays
+  silhouette            ((opacity - mask) / silhouette_sigma)^2     mask and free band rays
+  miss                  softplus(k min_sdf) / k                     mask rays
+  points                huber(sdf(x) * scale / point_sigma)         observed depth points
+  ====================  ==========================================  ===========================
+
+- the objective: ``sum_term weight_term * mean over the term's rays of its penalty``. The mapper
+  estimates it on a fresh random batch per step; a factor of view ``v`` estimates its share of it
+  on a fixed sample, each pixel weighted by how many pool pixels it stands for
+  (``sample_weights``), so the graph's error is ``observation_weight`` times the same objective.
+
+A least-squares solver needs residuals, not penalties. ``robust_residual`` returns the signed
+``sqrt(2 huber(r))``, whose square is twice the Huber penalty; ``huber_irls`` linearises the
+Huber objective as GTSAM's robust noise models do (per element, each with its own threshold),
+so that a factor's error is the model's objective exactly while its Gauss-Newton steps are the
+iteratively reweighted ones (a Gauss-Newton step on ``sqrt(2 huber)`` itself would overshoot
+twofold on outliers).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from gom_graph.errors import InputError
+
+
+@dataclass(frozen=True)
+class ObservationModel:
+    """Noise levels, robust threshold, term weights and pixel rules of the observation model."""
+
+    depth_sigma: float = 0.02
+    """Expected depth error (metres)."""
+    colour_sigma: float = 0.1
+    """Expected colour error (RGB in [0, 1])."""
+    silhouette_sigma: float = 1.0
+    """Opacity error scale: the silhouette penalty is ``((opacity - mask) / silhouette_sigma)^2``."""
+    point_sigma: float = 0.01
+    """Expected point-to-surface distance (metres)."""
+    huber_delta: float = 1.0
+    """Huber threshold, in sigmas, of the depth, colour and point terms."""
+    depth_weight: float = 1.0
+    """Weight of the depth term."""
+    colour_weight: float = 0.5
+    """Weight of the colour term (0 drops it)."""
+    silhouette_weight: float = 1.0
+    """Weight of the silhouette term."""
+    miss_weight: float = 1.0
+    """Weight of the term pulling mask rays that miss the surface onto it."""
+    points_weight: float = 1.0
+    """Weight of the point-to-surface term."""
+    band_pixels: int = 4
+    """Width (pixels) of the band around the mask whose rays should miss the object."""
+    occluder_margin: float = 0.05
+    """A band pixel is free space if its depth is beyond the object's nearest observed depth
+    minus this margin (metres), or missing."""
+    mask_fraction: float = 0.75
+    """Share of the rays drawn from mask pixels; the rest come from the free-space band."""
+    min_mask_pixels: int = 50
+    """Views whose mask has fewer pixels are not used (logged skip)."""
+
+    def __post_init__(self) -> None:
+        for name in ("depth_sigma", "colour_sigma", "silhouette_sigma", "point_sigma",
+                     "huber_delta"):
+            if not getattr(self, name) > 0:
+                raise InputError(f"observation model: {name} must be positive, "
+                                 f"got {getattr(self, name)}")
+        if not 0.0 < self.mask_fraction <= 1.0:
+            raise InputError(f"observation model: mask_fraction must be in (0, 1], "
+                             f"got {self.mask_fraction}")
+        if self.band_pixels < 0 or self.min_mask_pixels < 0:
+            raise InputError("observation model: band_pixels and min_mask_pixels must be >= 0")
+
+
+def term_weights(model: ObservationModel) -> dict[str, float]:
+    """Weight of each term in the objective, by term name."""
+    return {"depth": model.depth_weight, "colour": model.colour_weight,
+            "silhouette": model.silhouette_weight, "miss": model.miss_weight,
+            "points": model.points_weight}
+
+
+# ----------------------------------------------------------------------------- pixels
+@dataclass
+class FrameRegions:
+    """The pixels of one view that the model uses (H x W bool arrays)."""
+
+    mask: np.ndarray
+    """The object's mask."""
+    band: np.ndarray
+    """Band pixels that are free-space evidence (silhouette target 0)."""
+    depth_valid: np.ndarray
+    """Pixels with a depth measurement."""
+
+
+def frame_regions(depth: np.ndarray, mask: np.ndarray, model: ObservationModel) -> FrameRegions:
+    """Mask, free band and valid-depth pixels of one view (``depth`` in metres, 0/NaN missing)."""
+    mask = np.asarray(mask, dtype=bool)
+    depth = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0)
+    if mask.shape != depth.shape:
+        raise InputError(f"mask {mask.shape} does not match depth {depth.shape}")
+    valid = depth > 0
+    band = ndimage.binary_dilation(mask, iterations=model.band_pixels) & ~mask \
+        if model.band_pixels > 0 else np.zeros_like(mask)
+    object_depths = depth[mask & valid]
+    near = float(object_depths.min()) if object_depths.size else 0.0
+    free = ~valid | (depth > near - model.occluder_margin)
+    return FrameRegions(mask, band & free, valid)
+
+
+def region_counts(regions: FrameRegions) -> np.ndarray:
+    """Pool sizes of one view: [mask, free band, mask with depth]."""
+    return np.array([regions.mask.sum(), regions.band.sum(),
+                     (regions.mask & regions.depth_valid).sum()], dtype=np.float64)
+
+
+def ray_shares(n_rays: int, n_band_pool: int, model: ObservationModel) -> tuple[int, int]:
+    """(mask rays, band rays) of a draw of ``n_rays`` (all from the mask without a band)."""
+    n_band = int(round(n_rays * (1.0 - model.mask_fraction))) if n_band_pool else 0
+    return n_rays - n_band, n_band
+
+
+# ----------------------------------------------------------------------------- penalties
+def huber(residual: torch.Tensor, delta: float) -> torch.Tensor:
+    """Elementwise Huber penalty: ``r^2 / 2`` inside ``|r| < delta``, linear outside."""
+    a = residual.abs()
+    return torch.where(a < delta, 0.5 * a * a, delta * (a - 0.5 * delta))
+
+
+def robust_residual(residual: torch.Tensor, delta: float) -> torch.Tensor:
+    """Signed ``sqrt(2 huber(r))``: ``r`` inside ``|r| < delta``; its square / 2 is the Huber
+    penalty, so least squares on it minimises the Huber objective."""
+    a = residual.abs()
+    linear = torch.sqrt(torch.clamp(2.0 * delta * a - delta * delta, min=delta * delta))
+    return torch.where(a < delta, residual, torch.sign(residual) * linear)
+
+
+def depth_residual(depth_hat: torch.Tensor, depth_obs: torch.Tensor,
+                   model: ObservationModel) -> torch.Tensor:
+    """Whitened z-depth residual (before the Huber)."""
+    return (depth_hat - depth_obs) / model.depth_sigma
+
+
+def colour_residual(colour_hat: torch.Tensor, colour_obs: torch.Tensor,
+                    model: ObservationModel) -> torch.Tensor:
+    """Whitened colour residual (..., 3) (before the Huber)."""
+    return (colour_hat - colour_obs) / model.colour_sigma
+
+
+def silhouette_penalty(opacity: torch.Tensor, target: torch.Tensor,
+                       model: ObservationModel) -> torch.Tensor:
+    """``((opacity - mask) / silhouette_sigma)^2`` (no Huber: it is bounded)."""
+    return ((opacity - target) / model.silhouette_sigma) ** 2
+
+
+def silhouette_residual(opacity: torch.Tensor, target: torch.Tensor,
+                        model: ObservationModel) -> torch.Tensor:
+    """The silhouette penalty as a least-squares residual (its square / 2 is the penalty)."""
+    return math.sqrt(2.0) * (opacity - target) / model.silhouette_sigma
+
+
+def miss_penalty(min_sdf: torch.Tensor, sharpness: float) -> torch.Tensor:
+    """``softplus(k min_sdf) / k``: a smooth ``relu(min_sdf)`` that pulls the surface onto a
+    mask ray that misses it, even where the opacity (and its gradient) has vanished."""
+    return torch.nn.functional.softplus(min_sdf * sharpness) / sharpness
+
+
+def miss_residual(min_sdf: torch.Tensor, sharpness: float) -> torch.Tensor:
+    """``sqrt(2 miss_penalty)``: the miss penalty as a least-squares residual."""
+    return torch.sqrt(torch.clamp(2.0 * miss_penalty(min_sdf, sharpness), min=1e-18))
+
+
+def point_residual(sdf_canonical: torch.Tensor, metric_scale: torch.Tensor,
+                   model: ObservationModel) -> torch.Tensor:
+    """Whitened point-to-surface residual (before the Huber). ``metric_scale`` converts canonical
+    sdf units to metres (the geometric mean of the half-extents, detached: a unit conversion
+    must not reward shrinking the object)."""
+    return sdf_canonical * metric_scale / model.point_sigma
+
+
+# ----------------------------------------------------------------------------- sample weights
+@dataclass
+class ViewSample:
+    """Pool sizes and sampled counts of one view's fixed pixel sample."""
+
+    pool: np.ndarray
+    """[mask, free band, mask with depth] pixels of the view (``region_counts``)."""
+    sampled_mask: int
+    """Mask pixels in the sample."""
+    sampled_band: int
+    """Band pixels in the sample."""
+
+
+def term_fractions(total_pool: np.ndarray, model: ObservationModel) -> dict[str, float]:
+    """Expected share of a mapper batch's rays that each term uses (its mean's denominator)."""
+    mask, band, mask_depth = total_pool
+    pi_mask = model.mask_fraction if band > 0 else 1.0
+    return {"depth": pi_mask * mask_depth / max(mask, 1.0), "silhouette": 1.0,
+            "miss": pi_mask, "colour": pi_mask}
+
+
+def object_scale(n_sampled_pixels: int, observation_weight: float = 1.0) -> float:
+    """The factor of the mapper's objective in the graph for one object: ``observation_weight``
+    times its number of sampled pixels (about ``observation_weight`` per pixel, as a unit-weight
+    residual would be)."""
+    return float(observation_weight) * max(int(n_sampled_pixels), 1)
+
+
+def sample_weights(views: list[ViewSample], model: ObservationModel,
+                   scale: float) -> list[dict[str, np.ndarray]]:
+    """Per view, the weight of each sampled pixel in each term: ``{term: (n_pixels,)}`` with the
+    mask pixels first, then the band pixels (take the square root for residuals).
+
+    A pixel of region r (mask / band) of view v stands for ``pool_{v,r} / sampled_{v,r}`` pool
+    pixels; divided by the object's pool of r, times the mapper's share of r-rays and the term's
+    weight over the term's expected ray share, the weighted sum over every view's sample is an
+    unbiased estimate of the mapper's objective, times ``scale`` (``object_scale``)."""
+    total = np.sum([v.pool for v in views], axis=0)
+    fractions = term_fractions(total, model)
+    pi_mask = model.mask_fraction if total[1] > 0 else 1.0
+    term_weight = {k: w for k, w in term_weights(model).items() if k != "points"}
+    out = []
+    for v in views:
+        per_mask = pi_mask * v.pool[0] / max(v.sampled_mask, 1) / max(total[0], 1.0)
+        per_band = (1.0 - pi_mask) * v.pool[1] / max(v.sampled_band, 1) / max(total[1], 1.0)
+        base = np.concatenate([np.full(v.sampled_mask, per_mask), np.full(v.sampled_band, per_band)])
+        out.append({term: scale * w * base / max(fractions[term], 1e-12)
+                    for term, w in term_weight.items()})
+    return out
+
+
+def point_weights(pool_sizes: list[int], sampled: list[int], model: ObservationModel,
+                  scale: float) -> list[float]:
+    """Weight of one sampled point of each view in the point term (as ``sample_weights``: the
+    weighted sum estimates ``scale * points_weight`` times the mean over the object's points)."""
+    total = max(float(sum(pool_sizes)), 1.0)
+    return [scale * model.points_weight * p / max(s, 1) / total
+            for p, s in zip(pool_sizes, sampled)]
+
+
+def huber_irls(residual: np.ndarray, thresholds: np.ndarray, jacobian: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Huber objective of residuals with per-element thresholds (``inf``: plain least squares).
+
+    Without a Jacobian: the signed ``sqrt(2 huber(r))`` (the error value). With one: the
+    reweighted residual and Jacobian ``sqrt(w) r``, ``sqrt(w) J`` with ``w = min(1, k / |r|)``,
+    the linearisation of iteratively reweighted least squares (``jacobian``'s first axes match
+    ``residual``'s)."""
+    a = np.abs(residual)
+    outside = a > thresholds
+    if jacobian is None:
+        k = np.where(outside, thresholds, 1.0)
+        linear = np.sqrt(np.maximum(2.0 * k * a - k * k, 0.0))
+        return np.where(outside, np.sign(residual) * linear, residual), None
+    w = np.where(outside, thresholds / np.maximum(a, 1e-300), 1.0)
+    root = np.sqrt(w)
+    return root * residual, jacobian * root[..., None]

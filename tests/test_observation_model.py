@@ -1,0 +1,130 @@
+"""One observation model for both halves of the alternation: the graph's observation factors
+(rendering + point-to-surface) estimate the per-object mapper's objective."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gtsam
+import numpy as np
+import pytest
+import torch
+from gtsam.symbol_shorthand import O, S, X
+
+from gom_graph.errors import InputError
+from gom_graph.factors.points import PointFactorBatch
+from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, float64_field, object_samples
+from gom_graph.geometry import rot_z
+from gom_graph.graph.objects import object_field, object_latent, state_pose
+from gom_graph.graph.observation_factors import (ObjectFactorKeys, ObservationFactorConfig,
+                                                 add_observation_factors, factor_config,
+                                                 point_config)
+from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
+from gom_graph.mapping.observations import prepare_observations
+from gom_graph.mapping.state import ObjectState
+from gom_graph.observation_model import (ObservationModel, huber, object_scale, robust_residual,
+                                         sample_weights, ViewSample)
+from gom_graph.shape.detail import DetailConfig
+from gom_graph.types import ObjectPose
+from test_initialisation import TRUE_POSE, scene, tiny_prior
+
+OFF_POSE = ObjectPose(TRUE_POSE.R_world_obj @ rot_z(0.15),
+                      TRUE_POSE.t_world_obj + np.array([0.05, -0.03, 0.0]), TRUE_POSE.scale * 1.2)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    observations = list(scene())
+    prior = tiny_prior()
+    config = MapperConfig(detail=DetailConfig(enabled=False), rays_per_iteration=4096,
+                          points_per_iteration=4096)
+    return observations, prior, config, ObjectMapper(prior, config)
+
+
+def mapper_objective(mapper: ObjectMapper, observations, state: ObjectState, n: int = 12) -> float:
+    """The mapper's total observation loss averaged over ``n`` large random batches."""
+    cfg = mapper.config
+    batch = prepare_observations(observations, dataclasses.replace(cfg.observations,
+                                                                   band_pixels=cfg.band_pixels))
+    points = torch.as_tensor(batch.points_world, dtype=torch.float32)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        return float(np.mean([float(mapper.total_loss(mapper.observation_losses(
+            state, batch, points, generator))) for _ in range(n)]))
+
+
+def factor_objective(prior, config: MapperConfig, observations, state: ObjectState,
+                     residual_model: str) -> float:
+    """The object's observation factors' graph error divided by its ``object_scale``."""
+    base = RenderFactorConfig(max_pixels=400, residual_model=residual_model)
+    render_config = factor_config(base, config)
+    field = float64_field(object_field(prior, None))
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    pose, log_scale = state_pose(state)
+    values.insert(O(1), pose)
+    values.insert(S(1), np.asarray(log_scale, dtype=np.float64))
+    for i, obs in enumerate(observations):
+        values.insert(X(i), gtsam.Pose3(obs.frame.T_world_cam))
+    views = [(obs.frame, obs.mask) for obs in observations]
+    keys = ObjectFactorKeys(O(1), S(1), [X(i) for i in range(len(observations))])
+    n = add_observation_factors(graph, keys, views, object_latent(prior, state, None),
+                                FactorBatch(field, render_config),
+                                PointFactorBatch(field, point_config(render_config.model, 256, 0)),
+                                ObservationFactorConfig())
+    assert n == 2 * len(observations), "a rendering and a point factor per view"
+    sampled = sum(s.n_pixels for s in object_samples(views, render_config) if s is not None)
+    return graph.error(values) / object_scale(sampled, render_config.observation_weight)
+
+
+def test_factor_error_estimates_the_mappers_objective(setup):
+    """At the true pose and at a pose 6 cm / 9 deg / 20 % off, the factors (volume rendering,
+    as the mapper renders) give the mapper's objective within 10 %; the cheaper surface model
+    agrees where the residuals are large and ranks the two poses the same way."""
+    observations, prior, config, mapper = setup
+    z = prior.mean_latent("chair")
+    near, off = (ObjectState.from_pose(p, z) for p in (TRUE_POSE, OFF_POSE))
+    m_near, m_off = (mapper_objective(mapper, observations, s) for s in (near, off))
+    f_near, f_off = (factor_objective(prior, config, observations, s, "volume") for s in (near, off))
+    assert m_off > 5 * m_near, "the test needs poses the objective tells apart"
+    assert abs(f_near - m_near) < 0.1 * m_near, (f_near, m_near)
+    assert abs(f_off - m_off) < 0.1 * m_off, (f_off, m_off)
+    s_near, s_off = (factor_objective(prior, config, observations, s, "surface") for s in (near, off))
+    assert abs(s_off - m_off) < 0.1 * m_off, (s_off, m_off)
+    assert s_off > 5 * s_near
+
+
+def test_robust_residual_squares_to_the_huber_penalty():
+    r = torch.linspace(-5, 5, 101, dtype=torch.float64)
+    for delta in (0.5, 1.0, 2.0):
+        np.testing.assert_allclose((0.5 * robust_residual(r, delta) ** 2).numpy(),
+                                   huber(r, delta).numpy(), rtol=1e-12, atol=1e-12)
+
+
+def test_sample_weights_sum_to_the_term_weights_times_the_scale():
+    """Each term's weights over all views sum to scale * weight / (expected ray share) times the
+    expected share of that term's rays: i.e. a constant penalty of 1 gives scale * weight."""
+    model = ObservationModel()
+    views = [ViewSample(np.array([400.0, 100.0, 380.0]), 84, 28),
+             ViewSample(np.array([100.0, 60.0, 100.0]), 84, 28)]
+    weights = sample_weights(views, model, scale=10.0)
+    mask_total = sum(w["silhouette"][:84].sum() for w in weights)
+    band_total = sum(w["silhouette"][84:].sum() for w in weights)
+    assert mask_total == pytest.approx(10.0 * model.mask_fraction)
+    assert band_total == pytest.approx(10.0 * (1 - model.mask_fraction))
+    miss_total = sum(w["miss"][:84].sum() for w in weights)
+    assert miss_total == pytest.approx(10.0 * model.miss_weight)
+    assert weights[0]["depth"][0] > weights[1]["depth"][0], "a bigger view's pixels stand for more"
+
+
+def test_bad_model_settings_are_clear_errors():
+    with pytest.raises(InputError, match="depth_sigma"):
+        ObservationModel(depth_sigma=0.0)
+    with pytest.raises(InputError, match="mask_fraction"):
+        ObservationModel(mask_fraction=1.5)
+
+
+def test_mapper_config_builds_the_shared_model():
+    config = MapperConfig(depth_sigma=0.03, band_pixels=6, mask_fraction=0.6)
+    model = config.observation_model()
+    assert (model.depth_sigma, model.band_pixels, model.mask_fraction) == (0.03, 6, 0.6)
+    assert ObservationModel().band_pixels == MapperConfig().band_pixels

@@ -1,0 +1,293 @@
+"""Point-to-surface factor: Jacobians against central differences through Values.retract, the
+mapper's point term, point sampling, batching, and the wide basin (a drifted camera pulled back
+with no silhouette overlap)."""
+
+from __future__ import annotations
+
+import logging
+
+import gtsam
+import numpy as np
+import pytest
+import torch
+from gtsam.symbol_shorthand import O, S, X
+
+from gom_graph.errors import InputError
+from gom_graph.factors.points import (PointFactorBatch, PointFactorConfig, PointSample,
+                                      canonical_points, point_factor, sample_points)
+from gom_graph.factors.priors import log_scale_prior, pose_prior
+from gom_graph.factors.rendering import ellipsoid_field
+from gom_graph.factors.synthetic import default_scene, raycast_frame
+from gom_graph.mapping.losses import huber
+
+
+def _dims(key: int) -> int:
+    return 3 if gtsam.Symbol(key).chr() == ord("s") else 6
+
+
+def _retract(values: gtsam.Values, key: int, delta: np.ndarray) -> gtsam.Values:
+    vv = gtsam.VectorValues()
+    for k in values.keys():
+        vv.insert(k, delta if k == key else np.zeros(_dims(k)))
+    return values.retract(vv)
+
+
+def numerical_blocks(error_fn, values: gtsam.Values, keys: list[int], h: float = 1e-6) -> list[np.ndarray]:
+    """Central differences of ``error_fn(values)`` on each key's tangent space."""
+    blocks = []
+    for key in keys:
+        cols = []
+        for j in range(_dims(key)):
+            e = np.zeros(_dims(key))
+            e[j] = h
+            cols.append((error_fn(_retract(values, key, e)) - error_fn(_retract(values, key, -e))) / (2 * h))
+        blocks.append(np.stack(cols, 1))
+    return blocks
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return default_scene(n_cameras=2, n_objects=1)
+
+
+def _true_values(frames, objects) -> gtsam.Values:
+    values = gtsam.Values()
+    for o in objects:
+        values.insert(O(o.instance_id), gtsam.Pose3(o.pose.rigid()))
+        values.insert(S(o.instance_id), o.pose.log_scale)
+    for f in frames:
+        values.insert(X(f.index), gtsam.Pose3(f.T_world_cam))
+    return values
+
+
+def _perturbed_values(frames, objects, seed: int = 3) -> gtsam.Values:
+    rng = np.random.default_rng(seed)
+    values = gtsam.Values()
+    for o in objects:
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.03, 3)])
+        values.insert(O(o.instance_id), gtsam.Pose3(o.pose.rigid()).compose(noise))
+        values.insert(S(o.instance_id), o.pose.log_scale + rng.normal(0, 0.05, 3))
+    for f in frames:
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.02, 3)])
+        values.insert(X(f.index), gtsam.Pose3(f.T_world_cam).compose(noise))
+    return values
+
+
+def _mlp_field():
+    from gom_graph.shape.field import LatentSpec, ShapeDecoder
+
+    torch.manual_seed(0)
+    decoder = ShapeDecoder(LatentSpec(channels=2, resolution=4), hidden=16, n_layers=2).double().eval()
+    latent = 0.5 * torch.randn(2, 4, 4, 4, dtype=torch.float64)
+    return decoder, latent
+
+
+def _batch(frames, objects, field=ellipsoid_field, latent=None, config=PointFactorConfig()):
+    batch = PointFactorBatch(field, config)
+    graph = gtsam.NonlinearFactorGraph()
+    latent = torch.ones(3, dtype=torch.float64) if latent is None else latent
+    for f in frames:
+        for o in objects:
+            factor = point_factor(batch, O(o.instance_id), S(o.instance_id), X(f.index), f,
+                                  f.instance_mask == o.instance_id, latent)
+            assert factor is not None
+            graph.add(factor)
+    return batch, graph
+
+
+# ----------------------------------------------------------------------------- Jacobians
+@pytest.mark.parametrize("field_name", ["ellipsoid", "mlp"])
+def test_point_jacobians_match_central_differences(scene, field_name):
+    """Pose blocks equal central differences of the factor's error. The scale block leaves out
+    the derivative of ``metric_scale`` (a constant of the linearisation, as in the mapper): the
+    full difference quotient exceeds it by exactly ``r / 3`` per log-scale component."""
+    frames, objects = scene
+    field, latent = (ellipsoid_field, None) if field_name == "ellipsoid" else _mlp_field()
+    batch, _ = _batch(frames, objects, field, latent)
+    values = _perturbed_values(frames, objects)
+    for entry in range(len(batch)):
+        r, blocks = batch.linearize_entry(entry, values)
+        assert np.abs(r).max() > 0.5, "the perturbed state should leave residuals"
+        numeric = numerical_blocks(lambda v: batch.error_entry(entry, v), values,
+                                   list(batch.keys(entry)))
+        numeric[1] = numeric[1] - r[:, None] / 3.0
+        for analytic, num, width in zip(blocks, numeric, (6, 3, 6)):
+            assert analytic.shape == (r.shape[0], width)
+            scale = max(1.0, np.abs(num).max())
+            assert np.abs(analytic - num).max() < 1e-4 * scale, np.abs(analytic - num).max()
+            assert np.abs(num).max() > 1e-1, "each key must influence the residual"
+
+
+def test_gtsam_linearisation_uses_the_blocks_in_key_order(scene):
+    """Through GTSAM's own linearize (unit noise, so no whitening) the A blocks are ours."""
+    frames, objects = scene
+    batch = PointFactorBatch(ellipsoid_field)
+    sample = sample_points(frames[0], frames[0].instance_mask == 1)
+    factor = batch.add(O(1), S(1), X(0), sample, torch.ones(3),
+                       gtsam.noiseModel.Unit.Create(sample.n_points))
+    values = _perturbed_values(frames, objects)
+    A, b = factor.linearize(values).jacobian()
+    r, blocks = batch.linearize_entry(0, values)
+    np.testing.assert_allclose(A, np.hstack(blocks), atol=1e-9)
+    np.testing.assert_allclose(b, -r, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- residual
+def _camera_points_of_canonical(x_canonical: np.ndarray, obj, T_world_cam: np.ndarray) -> np.ndarray:
+    world = (x_canonical * obj.pose.scale) @ obj.pose.R_world_obj.T + obj.pose.t_world_obj
+    return (world - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
+
+
+def test_residual_is_zero_on_the_surface_and_the_scaled_distance_off_it(scene):
+    frames, objects = scene
+    obj, frame = objects[0], frames[0]
+    rng = np.random.default_rng(0)
+    directions = rng.normal(size=(40, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    radii = np.r_[np.ones(20), np.full(20, 1.2)]  # on the unit sphere, then 0.2 outside
+    points = _camera_points_of_canonical(directions * radii[:, None], obj, frame.T_world_cam)
+    batch = PointFactorBatch(ellipsoid_field, PointFactorConfig(sigma=0.01))
+    batch.add(O(1), S(1), X(0), PointSample(torch.as_tensor(points)), torch.ones(3))
+    r = batch.error_entry(0, _true_values(frames, objects))
+    metric = float(np.exp(obj.pose.log_scale.mean()))
+    np.testing.assert_allclose(r[:20], 0.0, atol=1e-9)
+    np.testing.assert_allclose(r[20:], 0.2 * metric / 0.01, rtol=1e-9)
+
+
+def test_observed_points_lie_on_the_surface_at_the_true_poses(scene):
+    frames, objects = scene
+    batch, _ = _batch(frames, objects)
+    values = _true_values(frames, objects)
+    for entry in range(len(batch)):
+        r = batch.error_entry(entry, values)
+        assert len(r) == PointFactorConfig().max_points
+        assert np.abs(r).max() < 1e-3, np.abs(r).max()  # float32 depth rounding only
+
+
+def test_matches_the_mappers_point_term(scene):
+    """The mapper's canonical points ((p_world - t) @ R / s) and metric scale give the same
+    whitened residuals, and the factor's GTSAM error is the sum of their Huber penalties."""
+    frames, objects = scene
+    frame = frames[0]
+    batch, graph = _batch(frames[:1], objects)
+    values = _perturbed_values(frames, objects)
+    r = batch.error_entry(0, values)
+    pose, log_scale = values.atPose3(O(1)), values.atVector(S(1))
+    cam = values.atPose3(X(0)).matrix()
+    points_cam = batch._entries[0].sample.points_cam.numpy()
+    points_world = torch.as_tensor(points_cam @ cam[:3, :3].T + cam[:3, 3])
+    R, t = torch.tensor(pose.rotation().matrix()), torch.tensor(pose.translation())
+    ls = torch.as_tensor(log_scale)
+    sdf, _ = ellipsoid_field(torch.ones(3, dtype=torch.float64), ((points_world - t) @ R) / torch.exp(ls))
+    mapper_r = (sdf * torch.exp(ls.mean()) / 0.01).numpy()
+    np.testing.assert_allclose(r, mapper_r, rtol=1e-9, atol=1e-9)
+    assert np.abs(r).max() > 2.0, "some points must be in Huber's linear range"
+    penalty = huber(torch.as_tensor(r), 1.0).sum().item()
+    np.testing.assert_allclose(graph.at(0).error(values), penalty, rtol=1e-9)
+
+
+def test_canonical_points_follow_the_rendering_convention(scene):
+    """x = diag(1/s) R_obj^T (T_world_cam p - t_obj) at delta = 0 (the world point of a camera
+    point maps to its canonical point through ObjectPose.matrix())."""
+    frames, objects = scene
+    obj, frame = objects[0], frames[0]
+    p_cam = torch.tensor([[0.1, -0.2, 2.0], [0.0, 0.0, 1.5]], dtype=torch.float64)
+    x = canonical_points(torch.zeros(15, dtype=torch.float64), torch.as_tensor(obj.pose.rigid()),
+                         torch.as_tensor(obj.pose.log_scale), torch.as_tensor(frame.T_world_cam),
+                         p_cam).numpy()
+    world = p_cam.numpy() @ frame.T_world_cam[:3, :3].T + frame.T_world_cam[:3, 3]
+    back = x @ obj.pose.matrix()[:3, :3].T + obj.pose.t_world_obj
+    np.testing.assert_allclose(back, world, atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- sampling
+def test_sample_points_erodes_subsamples_and_is_seeded(scene):
+    from scipy import ndimage
+
+    from gom_graph.geometry import backproject
+
+    frame = scene[0][0]
+    mask = frame.instance_mask == 1
+    config = PointFactorConfig(max_points=30, mask_erosion=1, seed=5)
+    a, b = sample_points(frame, mask, config), sample_points(frame, mask, config)
+    assert a.n_points == 30
+    torch.testing.assert_close(a.points_cam, b.points_cam)
+    eroded = backproject(frame.depth, frame.intrinsics, ndimage.binary_erosion(mask))
+    border = backproject(frame.depth, frame.intrinsics, mask & ~ndimage.binary_erosion(mask))
+    assert len(border) > 0
+    d_eroded = np.linalg.norm(a.points_cam.numpy()[:, None] - eroded[None], axis=-1).min(1)
+    d_border = np.linalg.norm(a.points_cam.numpy()[:, None] - border[None], axis=-1).min(1)
+    assert np.all(d_eroded < 1e-9) and np.all(d_border > 1e-9), "points come from the eroded mask"
+    other = sample_points(frame, mask, PointFactorConfig(max_points=30, seed=6))
+    assert not torch.equal(a.points_cam, other.points_cam)
+
+
+def test_small_masks_give_no_factor_and_bad_input_raises(scene, caplog):
+    frame = scene[0][0]
+    tiny = np.zeros_like(frame.instance_mask, dtype=bool)
+    tiny[np.nonzero(frame.instance_mask == 1)[0][:5], np.nonzero(frame.instance_mask == 1)[1][:5]] = True
+    batch = PointFactorBatch(ellipsoid_field)
+    with caplog.at_level(logging.INFO, logger="gom_graph.factors.points"):
+        assert point_factor(batch, O(1), S(1), X(0), frame, tiny, torch.ones(3)) is None
+    assert "gives no point factor" in caplog.text and len(batch) == 0
+    with pytest.raises(InputError, match="does not match"):
+        sample_points(frame, np.ones((3, 3), dtype=bool))
+    for bad in (dict(sigma=0.0), dict(min_points=100, max_points=10), dict(robust_k=-1.0),
+                dict(mask_erosion=-1)):
+        with pytest.raises(InputError):
+            PointFactorConfig(**bad)
+    batch.add(O(1), S(1), X(0), sample_points(frame, frame.instance_mask == 1), torch.ones(3))
+    with pytest.raises(InputError, match="latent shape"):
+        batch.add(O(1), S(1), X(1), sample_points(frame, frame.instance_mask == 1), torch.ones(4))
+
+
+# ----------------------------------------------------------------------------- batching
+def test_batched_equals_per_factor_and_runs_once_per_linearisation():
+    frames, objects = default_scene(n_cameras=2, n_objects=2)
+    batch, graph = _batch(frames, objects)
+    values = _perturbed_values(frames, objects)
+    linear_batched = graph.linearize(values)
+    assert batch.n_batched_calls == 1, "one vmap evaluation for all factors of one linearisation"
+    reference, graph_ref = _batch(frames, objects)
+    reference.batched = False
+    linear_single = graph_ref.linearize(values)
+    assert reference.n_batched_calls == 0
+    for i in range(graph.size()):
+        A1, b1 = linear_batched.at(i).jacobian()
+        A2, b2 = linear_single.at(i).jacobian()
+        np.testing.assert_allclose(A1, A2, atol=1e-9)
+        np.testing.assert_allclose(b1, b2, atol=1e-9)
+
+
+# ----------------------------------------------------------------------------- wide basin
+def test_wide_basin_pulls_a_drifted_camera_back_without_silhouette_overlap():
+    """One analytic ellipsoid held by a tight prior; the camera's only prior is weak and drifted
+    by 15 cm and 8 degrees, so its rendered and observed masks hardly overlap. LM on the point
+    factor brings the camera back to within 2 cm."""
+    frames, objects = default_scene(n_cameras=1, n_objects=1)
+    frame, obj = frames[0], objects[0]
+    unit = lambda v: np.asarray(v) / np.linalg.norm(v)  # noqa: E731
+    xi = np.r_[np.deg2rad(8.0) * unit([0.3, 0.8, 0.52]), 0.15 * unit([0.6, -0.5, 0.62])]
+    T_true = gtsam.Pose3(frame.T_world_cam)
+    T_drift = T_true.compose(gtsam.Pose3.Expmap(xi))
+    seen = frame.instance_mask == 1
+    drifted = raycast_frame(0, T_drift.matrix(), frame.intrinsics, objects).instance_mask == 1
+    assert (seen & drifted).sum() / (seen | drifted).sum() < 0.05, "silhouettes should hardly overlap"
+    assert np.linalg.norm(T_true.between(T_drift).translation()) > 0.14
+
+    batch = PointFactorBatch(ellipsoid_field)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(point_factor(batch, O(1), S(1), X(0), frame, seen, torch.ones(3)))
+    graph.add(pose_prior(O(1), obj.pose.rigid(), 1e-4, 1e-4))
+    graph.add(log_scale_prior(S(1), obj.pose.log_scale, 1e-4))
+    graph.add(pose_prior(X(0), T_drift, 0.5, 1.0))
+    values = gtsam.Values()
+    values.insert(O(1), gtsam.Pose3(obj.pose.rigid()))
+    values.insert(S(1), obj.pose.log_scale)
+    values.insert(X(0), T_drift)
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    error = T_true.between(result.atPose3(X(0)))
+    assert np.linalg.norm(error.translation()) < 0.02, error.translation()
+    assert np.linalg.norm(gtsam.Rot3.Logmap(error.rotation())) < np.deg2rad(1.0)
