@@ -26,7 +26,6 @@ import torch
 
 from gom_graph.data import procedural
 from gom_graph.prior.bundled import BundledPrior
-from gom_graph.shape.mesh import extract_mesh
 from gom_graph.shape.sdf_samples import samples_at
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -70,7 +69,7 @@ def complete(prior: BundledPrior, obs: PartialShape, prior_lr: float, t_range: t
     optimiser = torch.optim.Adam([z], lr=lr)
     for it in range(iterations):
         pick = torch.randint(len(obs.points), (batch,), generator=generator)
-        sdf_hat, _ = prior.decoder(prior.denormalise(z), obs.points[pick])
+        sdf_hat, _ = prior.shape_model.decoder(prior.shape_model.denormalise(z), obs.points[pick])
         loss = (sdf_hat.clamp(-0.1, 0.1) - obs.sdf[pick].clamp(-0.1, 0.1)).abs().mean()
         optimiser.zero_grad()
         loss.backward()
@@ -83,7 +82,7 @@ def complete(prior: BundledPrior, obs: PartialShape, prior_lr: float, t_range: t
 
 
 def chamfer_of(prior: BundledPrior, obs: PartialShape, z: torch.Tensor, seed: int) -> float:
-    mesh = extract_mesh(prior.decoder, prior.denormalise(z), 48)
+    mesh = prior.shape_model.extract_mesh(prior.shape_model.denormalise(z), 48)
     truth = obs.shape.sample_surface(10000, np.random.default_rng(seed))
     return mesh_chamfer(mesh, truth, 10000, seed)
 
@@ -100,7 +99,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     prior = BundledPrior.load()
-    for p in prior.decoder.parameters():
+    for p in prior.shape_model.decoder.parameters():
         p.requires_grad_(False)
     rng = np.random.default_rng(0)
     observations = [one_sided_observation(c, s, rng) for c in procedural.CATEGORIES

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from bench_prior_sweep import parse_setting
-from gom_graph.bench.mapping import (benchmark_mapper_config, held_out_colour_error,
+from gom_graph_bench.mapping import (benchmark_mapper_config, held_out_colour_error,
                                      held_out_views, score, spread_views, visible_frames)
 from gom_graph.config import with_overrides
 from gom_graph.data.synthetic import SyntheticSequence

@@ -16,10 +16,10 @@ import numpy as np
 import torch
 from gtsam.symbol_shorthand import O, S, X
 
-from gom_graph.factors.rendering import (FactorBatch, RenderFactorConfig, ellipsoid_field,
-                                         float64_field, sample_pixels)
-from gom_graph.factors.synthetic import default_scene
+from gom_graph.factors.rendering import (FactorBatch, RenderFactorConfig, float64_field,
+                                         sample_pixels)
 from gom_graph.shape.field import LatentSpec, ShapeDecoder
+from gom_graph.testing import default_scene, ellipsoid_field
 
 
 def build(field, latent, n_factors: int, batched: bool, config: RenderFactorConfig):
@@ -91,9 +91,9 @@ def main() -> None:
 
 def solve_times(models: list[str]) -> None:
     """CPU seconds of a whole ``map_sequence`` (3 cameras, 2 objects, 2 rounds, analytic field)."""
-    from gom_graph.factors.synthetic import AnalyticPrior, StaticMapper
     from gom_graph.graph.backend_config import BackendConfig
     from gom_graph.graph.batch import map_sequence
+    from gom_graph.testing import AnalyticPrior, StaticMapper
 
     frames, _ = default_scene(n_cameras=3, n_objects=2, width=128, height=96)
     prior = AnalyticPrior()

@@ -51,7 +51,8 @@ def decode_points(prior: BundledPrior, z: torch.Tensor, n: int, resolution: int)
     """Surface points (B, n, 3) of normalised latents z (B, D); and how many had no surface."""
     clouds, empty = [], 0
     for i, zi in enumerate(z):
-        mesh = mesh_from_sdf_grid(decode_grid(prior.decoder, prior.denormalise(zi), resolution))
+        shape = prior.shape_model
+        mesh = mesh_from_sdf_grid(decode_grid(shape.decoder, shape.denormalise(zi), resolution))
         empty += mesh is None
         clouds.append(surface_points(mesh, n, seed=i))
     return np.stack(clouds), empty
@@ -141,7 +142,7 @@ def main() -> None:
         clouds, stds, empty = {}, [], 0
         for c in cats:
             idx = [i for i, k in enumerate(lat_cats) if k == c][: args.samples]
-            z = prior.normalise(latents[idx])
+            z = prior.shape_model.normalise(latents[idx])
             stds.append(float(z.std()))
             clouds[c], n_empty = decode_points(prior, z, args.points, args.resolution)
             empty += n_empty

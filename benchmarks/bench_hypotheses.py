@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from gom_graph import metrics
-from gom_graph.bench.mapping import benchmark_mapper_config, select_views
+from gom_graph_bench.mapping import benchmark_mapper_config, select_views
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.mapping.hypotheses import HypothesisConfig, candidate_poses, score_hypotheses
 from gom_graph.mapping.object_mapper import ObjectMapper

@@ -1,8 +1,10 @@
 """The mask stage against its targets; prints Markdown tables.
 
 Usage:
-  python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4]
+  python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4] [--sources dataset geometric]
+  python benchmarks/bench_masks.py segments --data DIR [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
+                                            [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
   python benchmarks/bench_masks.py timing [--frames 10]
   python benchmarks/bench_masks.py tum --run OUT [--side-run OUT10]
 
@@ -10,6 +12,9 @@ synthetic: each scene of DIR (``gom-graph generate``) mapped twice through the p
 the dataset masks and with the masks withheld (``masks.source=geometric``, ``--prompt auto``):
 objects found (the pipeline's matching, any category, box IoU >= 0.5), false objects per
 scene, and the CD of the objects both runs found.
+segments: the geometric source alone on the keyframes of each scene of DIR, against the
+dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
+half of its pixels (within ``max_depth``); every other instance is false. Seconds, not minutes.
 categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
 3 views each): confusion matrix and accuracy.
 timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
@@ -27,19 +32,25 @@ import tempfile
 import time
 from collections import Counter
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
 
 from gom_graph import metrics, pipeline
-from gom_graph.bench.mapping import select_views
+from gom_graph_bench.mapping import select_views
 from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
 from gom_graph.data.synthetic import SyntheticSequence
-from gom_graph.masks.base import CategoriseConfig, MaskConfig
+from gom_graph.masks.categorise import CategoriseConfig
+from gom_graph.masks.config import MaskConfig
+from gom_graph.stages.batch import sequence_folders
 
 TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
 FOUND_IOU = 0.5
 VISIBLE_PIXELS = 200
+SOURCES = {"dataset": ["masks.source=dataset"],
+           "geometric": ["masks.source=geometric", "masks.prompt=auto"]}
+"""The synthetic suite's runs: name -> config overrides."""
 """A ground-truth object counts when at least 2 frames show this many of its pixels."""
 
 
@@ -48,7 +59,7 @@ def command_line() -> str:
 
 
 def scenes_of(data: Path, n: int) -> list[Path]:
-    return (pipeline.sequence_folders(data) or [data])[:n]
+    return (sequence_folders(data) or [data])[:n]
 
 
 def map_scene(path: Path, out: Path, overrides: list[str]) -> pipeline.RunSummary:
@@ -79,8 +90,7 @@ def synthetic(args: argparse.Namespace) -> None:
         for path in scenes_of(args.data, args.scenes):
             visible = visible_objects(path)
             runs = {}
-            for name, overrides in (("dataset", ["masks.source=dataset"]),
-                                    ("geometric", ["masks.source=geometric", "masks.prompt=auto"])):
+            for name, overrides in [(n, o) for n, o in SOURCES.items() if n in args.sources]:
                 start = time.perf_counter()
                 summary = map_scene(path, Path(tmp) / f"{path.name}-{name}", overrides)
                 hits = {k: v for k, v in found(summary).items() if k in visible}
@@ -90,6 +100,8 @@ def synthetic(args: argparse.Namespace) -> None:
                              len(summary.result.objects), time.perf_counter() - start])
                 print(f"[{time.strftime('%H:%M:%S')}] {path.name} {name}: {len(hits)}/{len(visible)} "
                       f"found, {false} false", flush=True)
+            if set(SOURCES) - set(runs):
+                continue
             both = set(runs["dataset"]) & set(runs["geometric"])
             cd_pairs += [(runs["dataset"][k]["chamfer"], runs["geometric"][k]["chamfer"]) for k in both
                          if "chamfer" in runs["dataset"][k] and "chamfer" in runs["geometric"][k]]
@@ -98,7 +110,7 @@ def synthetic(args: argparse.Namespace) -> None:
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[6]:.0f} |")
-    for name in ("dataset", "geometric"):
+    for name in args.sources:
         sel = [r for r in rows if r[1] == name]
         print(f"\n{name}: found {sum(r[3] for r in sel)}/{sum(r[2] for r in sel)} "
               f"({sum(r[3] for r in sel) / max(sum(r[2] for r in sel), 1):.0%}), false objects per "
@@ -109,32 +121,93 @@ def synthetic(args: argparse.Namespace) -> None:
               f"geometric {100 * g.mean():.2f} cm, ratio {g.mean() / d.mean():.2f}")
 
 
-def categorise(args: argparse.Namespace) -> None:
+def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int]:
+    """Visible objects, objects segmented and false instances of one scene's keyframes."""
+    import dataclasses
+
+    from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
+    from gom_graph.odometry.keyframes import KeyframeConfig, select_keyframes
+
+    sequence = SyntheticSequence(path)
+    frames = [sequence[i] for i in range(len(sequence))]
+    frames = [frames[i] for i in select_keyframes([f.T_world_cam for f in frames], KeyframeConfig())]
+    config = GeometricMaskConfig(**geometric)
+    bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+    masked = geometric_masks(bare, SimpleNamespace(geometric=config))
+    pairs, truth = Counter(), Counter()
+    for f, m in zip(frames, masked):
+        near = f.valid_depth & (np.nan_to_num(f.depth) < config.max_depth)
+        truth.update(dict(zip(*[a.tolist() for a in np.unique(f.instance_mask[near], return_counts=True)])))
+        ids, n = np.unique(np.stack([m.instance_mask[near], f.instance_mask[near]], 1), axis=0,
+                           return_counts=True)
+        pairs.update({(int(a), int(b)): int(c) for (a, b), c in zip(ids, n) if a})
+    owner = {}
+    for (instance, gt), n in pairs.items():
+        if n > owner.get(instance, (0, 0))[1]:
+            owner[instance] = (gt, n)
+    visible, best = visible_objects(path), {}
+    for instance, (gt, n) in owner.items():
+        pure = n >= 0.5 * sum(c for (a, _), c in pairs.items() if a == instance)
+        if gt in visible and pure and n > best.get(gt, (0, 0))[1]:
+            best[gt] = (instance, n)
+    segmented = sum(n >= 0.5 * truth[gt] for gt, (_, n) in best.items())
+    false = len(owner) - len(best)
+    return len(visible), segmented, false
+
+
+def segments(args: argparse.Namespace) -> None:
+    import yaml
+
+    geometric = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    rows = [(path.name, *segment_scene(path, geometric)) for path in scenes_of(args.data, args.scenes)]
+    print(f"\nCommand: `{command_line()}`\n")
+    print("| scene | visible objects | segmented | false instances |\n|---|---|---|---|")
+    for name, visible, segmented, false in rows:
+        print(f"| {name} | {visible} | {segmented} | {false} |")
+    total = [sum(r[k] for r in rows) for k in (1, 2)]
+    print(f"\nsegmented {total[1]}/{total[0]}, false instances per scene "
+          f"{', '.join(str(r[3]) for r in rows)}")
+
+
+def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tuple[list, list]:
+    """The prior's categories, and (true category, every candidate's score) per object."""
     from gom_graph.mapping.object_mapper import ObjectMapper
     from gom_graph.mapping.observations import ObjectObservation
     from gom_graph.masks.categorise import choose_category
     from gom_graph.prior.bundled import BundledPrior
 
     config = load_config(layers=(DEFAULT_CONFIG, DEMO_CONFIG))
-    cat_config = CategoriseConfig(iterations=args.iterations, energy_weight=args.energy_weight)
     prior = BundledPrior.load()
     mapper = ObjectMapper(prior, config.mapper)
-    pairs = []
+    fits = []
     for path in scenes_of(args.data, 10_000):
         sequence = SyntheticSequence(path)
         for gt in sequence.ground_truth(load_meshes=False):
-            if len(pairs) >= args.max_objects:
+            if len(fits) >= args.max_objects:
                 break
             views = select_views(sequence, gt.object_id, cat_config.max_views, VISIBLE_PIXELS)
             if not views:
                 continue
             observations = [ObjectObservation.from_instance(sequence[i], gt.object_id) for i in views]
-            chosen, _ = choose_category(mapper, observations, cat_config)
-            pairs.append((gt.category, chosen))
+            chosen, scores = choose_category(mapper, observations, cat_config)
+            fits.append((gt.category, scores))
             print(f"[{time.strftime('%H:%M:%S')}] {path.name} object {gt.object_id}: "
                   f"{gt.category} -> {chosen}", flush=True)
-    categories = list(prior.categories)
-    print(f"\nCommand: `{command_line()}`\n\n{len(pairs)} objects, rows: true, columns: chosen\n")
+    return list(prior.categories), fits
+
+
+def chosen_with(scores: list, weight: float) -> str:
+    """The candidate an energy weight of ``weight`` chooses from the same fits."""
+    return min(scores, key=lambda s: s.observation_loss + weight * s.energy
+               if np.isfinite(s.observation_loss + weight * s.energy) else float("inf")).category
+
+
+def categorise(args: argparse.Namespace) -> None:
+    cat_config = CategoriseConfig(iterations=args.iterations, energy_weight=args.energy_weight)
+    categories, fits = category_fits(args, cat_config)
+    pairs = [(true, chosen_with(scores, cat_config.energy_weight)) for true, scores in fits]
+    print(f"\nCommand: `{command_line()}`\n\n{len(pairs)} objects, energy weight "
+          f"{cat_config.energy_weight:g}, rows: true, columns: chosen\n")
     print("| true \\ chosen | " + " | ".join(categories) + " |")
     print("|---" * (len(categories) + 1) + "|")
     for true in categories:
@@ -143,6 +216,12 @@ def categorise(args: argparse.Namespace) -> None:
     accuracy = np.mean([t == c for t, c in pairs]) if pairs else float("nan")
     print(f"\naccuracy {accuracy:.1%} ({sum(t == c for t, c in pairs)}/{len(pairs)}), "
           f"chance {1 / len(categories):.0%}")
+    if args.energy_weights:
+        print("\nThe same fits scored with other energy weights (the fit does not depend on it):\n")
+        print("| energy weight | accuracy |\n|---|---|")
+        for weight in args.energy_weights:
+            hits = sum(true == chosen_with(scores, weight) for true, scores in fits)
+            print(f"| {weight:g} | {hits / max(len(fits), 1):.1%} ({hits}/{len(fits)}) |")
 
 
 def timing(args: argparse.Namespace) -> None:
@@ -172,7 +251,7 @@ def timing(args: argparse.Namespace) -> None:
 
 
 def cabinet_reference(frames: list, config) -> tuple:
-    from gom_graph.bench.tum_cabinet import floor_plane, frame_points_world, fuse_reference, reference_box
+    from gom_graph_bench.tum_cabinet import floor_plane, frame_points_world, fuse_reference, reference_box
 
     sample = np.concatenate([frame_points_world(f, config.max_depth)[0][::97] for f in frames])
     plane = floor_plane(sample)
@@ -187,7 +266,7 @@ def read_objects(run: Path) -> list[dict]:
 def tum(args: argparse.Namespace) -> None:
     import trimesh
 
-    from gom_graph.bench.tum_cabinet import CabinetConfig
+    from gom_graph_bench.tum_cabinet import CabinetConfig
     from gom_graph.data.tum import TUMSequence
     from gom_graph.types import ObjectPose
 
@@ -218,11 +297,20 @@ def main() -> None:
     p = sub.add_parser("synthetic")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--scenes", type=int, default=4)
+    p.add_argument("--sources", nargs="+", choices=list(SOURCES), default=list(SOURCES),
+                   help="which runs (the CD ratio needs both)")
+    p = sub.add_parser("segments")
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--scenes", type=int, default=4)
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="GeometricMaskConfig overrides")
     p = sub.add_parser("categorise")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--max-objects", type=int, default=35)
     p.add_argument("--iterations", type=int, default=CategoriseConfig.iterations)
     p.add_argument("--energy-weight", type=float, default=CategoriseConfig.energy_weight)
+    p.add_argument("--energy-weights", type=float, nargs="*", default=[],
+                   help="also score the same fits with these energy weights")
     p = sub.add_parser("timing")
     p.add_argument("--frames", type=int, default=10)
     p = sub.add_parser("tum")
@@ -232,7 +320,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    {"synthetic": synthetic, "categorise": categorise, "timing": timing, "tum": tum}[args.suite](args)
+    {"synthetic": synthetic, "segments": segments, "categorise": categorise, "timing": timing, "tum": tum}[args.suite](args)
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ from gom_graph.data.trajectory import make_trajectory
 from gom_graph.errors import PriorUnavailableError
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
-from gom_graph.bench.surrogate import SurrogatePrior
+from gom_graph_bench.surrogate import SurrogatePrior
 from gom_graph.prior.base import ShapePrior
 from gom_graph.shape.renderer import RenderConfig
 

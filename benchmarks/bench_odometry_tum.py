@@ -15,7 +15,8 @@ import numpy as np
 
 from gom_graph import metrics
 from gom_graph.data.tum import TUMSequence
-from gom_graph.graph import frontend as fe
+from gom_graph.odometry.open3d_rgbd import Open3DRGBDConfig
+from gom_graph.odometry.track import track
 from gom_graph.registry import POSE_SOURCES
 
 DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
@@ -23,9 +24,9 @@ DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / 
 SOURCES = {
     "kiss-icp": lambda: POSE_SOURCES.create("kiss-icp"),
     "open3d-rgbd (point-to-plane)": lambda: POSE_SOURCES.create(
-        "open3d-rgbd", fe.Open3DRGBDConfig(method="point-to-plane")),
+        "open3d-rgbd", Open3DRGBDConfig(method="point-to-plane")),
     "open3d-rgbd (hybrid)": lambda: POSE_SOURCES.create(
-        "open3d-rgbd", fe.Open3DRGBDConfig(method="hybrid")),
+        "open3d-rgbd", Open3DRGBDConfig(method="hybrid")),
 }
 
 
@@ -43,7 +44,7 @@ def main() -> None:
           "| RPE rot (deg/frame) | unreliable steps | s/frame |")
     print("|---|---|---|---|---|---|---|")
     for name, make in SOURCES.items():
-        trajectory = fe.track(make(), frames)
+        trajectory = track(make(), frames)
         estimate = np.array(trajectory.T_world_cam)
         aligned = metrics.ate(estimate, truth).rmse
         unaligned = metrics.ate(estimate, truth, align=False).rmse

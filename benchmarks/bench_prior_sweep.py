@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gom_graph.bench.mapping import (MappingBenchConfig, Trial, benchmark_mapper_config,
+from gom_graph_bench.mapping import (MappingBenchConfig, Trial, benchmark_mapper_config,
                                      csv_text, read_trials, run)
 from gom_graph.config import with_overrides
 from gom_graph.io.atomic import atomic_write_text

@@ -25,7 +25,7 @@ import torch
 
 from gom_graph.executor import LocalExecutor, ObjectTask, RayExecutor, WorkerSpec
 from gom_graph.mapping.distributed import RefineJob, refine_spec, refine_task
-from gom_graph.bench.surrogate import SurrogatePrior
+from gom_graph_bench.surrogate import SurrogatePrior
 
 
 def make_jobs(n_objects: int, views: int, iterations: int, width: int) -> list[RefineJob]:

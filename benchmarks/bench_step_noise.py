@@ -5,7 +5,7 @@ Usage: python benchmarks/bench_step_noise.py [--scenes 4] [--frames 30] [--sourc
 Generates ``--scenes`` synthetic one-sided sequences (seed 0, split test, 320 x 240) into a
 temporary folder, runs each pose source with the default config (plus ``--set`` overrides) and
 prints, per source, the mean and median NEES ``e^T Sigma^-1 e`` of the keyframe steps, with ``e``
-the Log of (estimated step)^-1 (true step) in [rot, trans] order (``frontend.step_nees``). A
+the Log of (estimated step)^-1 (true step) in [rot, trans] order (``odometry.step_noise.step_nees``). A
 calibrated 6-dof Gaussian has mean NEES 6. The TUM sequence is evaluated the same way when
 present. About 1 minute on one CPU core (kiss-icp takes most of it).
 """
@@ -21,9 +21,11 @@ import numpy as np
 
 from gom_graph.config import load_config
 from gom_graph.data.generate import generate_dataset
-from gom_graph.graph import frontend as fe
-from gom_graph.pipeline import load_plugins
-from gom_graph.registry import DATASETS, POSE_SOURCES
+from gom_graph.odometry.config import pose_source
+from gom_graph.odometry.step_noise import step_nees
+from gom_graph.odometry.track import track
+from gom_graph.registry import DATASETS
+from gom_graph.stages.checks import load_plugins
 
 DEFAULT_TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
 
@@ -33,10 +35,10 @@ def nees_of(sequences: list[list], source: str, overrides: list[str]) -> tuple[n
     config = load_config(overrides=[f"odometry.source={source}", *overrides]).odometry
     values, unreliable = [], 0
     for frames in sequences:
-        trajectory = fe.track(POSE_SOURCES.create(source, config), frames, config.keyframes,
-                              config.step_noise)
+        trajectory = track(pose_source(config), frames, config.keyframes,
+                           config.step_noise)
         unreliable += sum(not step.reliable for step in trajectory.steps)
-        values.append(fe.step_nees(trajectory, [f.T_world_cam for f in frames]))
+        values.append(step_nees(trajectory, [f.T_world_cam for f in frames]))
     return np.concatenate(values), unreliable
 
 

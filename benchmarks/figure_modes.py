@@ -6,7 +6,7 @@
 One row per object (the first object of each of ``--objects`` different categories in the
 sequences): one input view, then the world-frame meshes of ``--modes`` and the ground-truth
 mesh, all rendered from the same virtual camera (``gom_graph.viz.report``'s helpers). The
-mapper uses the benchmark's settings (``bench.mapping.benchmark_mapper_config``).
+mapper uses the benchmark's settings (``gom_graph_bench.mapping.benchmark_mapper_config``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from matplotlib.figure import Figure
 
-from gom_graph.bench.mapping import (benchmark_mapper_config, paper_name, score, select_views)
+from gom_graph_bench.mapping import (benchmark_mapper_config, paper_name, score, select_views)
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.io.atomic import atomic_write_bytes
 from gom_graph.mapping.object_mapper import ObjectMapper

@@ -15,9 +15,9 @@ import gtsam
 import numpy as np
 import torch
 
-from gom_graph.factors.synthetic import AnalyticPrior, StaticMapper, default_scene
 from gom_graph.graph.incremental import isam2_params
 from gom_graph.graph.object_layer import ObjectLayer, ObjectLayerConfig
+from gom_graph.testing import AnalyticPrior, StaticMapper, default_scene
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ import argparse
 
 import torch
 
-from gom_graph import pipeline
+from gom_graph.stages.checks import load_plugins
 from gom_graph.errors import GomGraphError, PriorUnavailableError
 from gom_graph.registry import PRIORS
 
@@ -23,7 +23,7 @@ def main() -> None:
     parser.add_argument("--weights", default=None, help="local openai/shap-e folder")
     parser.add_argument("--prompt", default="a wooden chair")
     args = parser.parse_args()
-    pipeline.load_plugins()
+    load_plugins()
     try:
         prior = PRIORS.create("shap-e", path=args.weights)
     except PriorUnavailableError as err:

@@ -431,27 +431,6 @@ def residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor, T_world_ca
     return residual_fn(rays, latent, *observed)
 
 
-# ----------------------------------------------------------------------------- analytic fields
-def ellipsoid_field(latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Analytic field with the ``FieldModel`` API: an ellipsoid with semi-axes ``latent[:3]``
-    (canonical units; ones fill the object box). The sdf is the usual first-order approximation
-    ``(|p / a| - 1) * min(a)``; the colour varies with position so colour residuals see pose."""
-    axes = latent[:3]
-    q = points / axes
-    sdf = (torch.sqrt((q * q).sum(-1) + 1e-12) - 1.0) * axes.min()
-    rgb = torch.sigmoid(2.0 * points)
-    return sdf, rgb
-
-
-def box_field(latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Analytic rounded-box field: half-extents ``latent[:3]``, edge radius ``latent[3]``."""
-    half, radius = latent[:3], latent[3]
-    q = points.abs() - (half - radius)
-    outside = torch.sqrt((torch.clamp_min(q, 0.0) ** 2).sum(-1) + 1e-12)
-    inside = torch.clamp_max(q.amax(-1), 0.0)
-    return outside + inside - radius, torch.sigmoid(2.0 * points)
-
-
 # ----------------------------------------------------------------------------- the batch
 @dataclass
 class _Entry:

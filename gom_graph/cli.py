@@ -184,22 +184,29 @@ def executor_overrides(executor: str | None, ray_address: str | None) -> list[st
     return overrides + ([f"executor.ray_address={ray_address}"] if ray_address else [])
 
 
-MASK_SOURCE_NAMES = ("auto", "dataset", "geometric")
-"""``--masks`` values naming a source; anything else is a mask folder."""
 EMPTY_MAP_EXIT_CODE = 2
 """Exit code of a map run that mapped no object (without --allow-empty)."""
+
+
+def mask_source_names() -> list[str]:
+    """``--masks`` values naming a source: every registered mask source but ``folder`` (which
+    ``--masks DIR`` names); anything else is a mask folder."""
+    from gom_graph.masks import config  # noqa: F401  (fills MASK_SOURCES)
+    from gom_graph.registry import MASK_SOURCES
+
+    return [name for name in MASK_SOURCES.names() if name != "folder"]
 
 
 def mask_overrides(masks: str | None, prompt: str | None) -> list[str]:
     """Config overrides of the --masks / --prompt options."""
     import json
 
-    overrides = []
-    if masks in MASK_SOURCE_NAMES:
+    overrides, sources = [], mask_source_names()
+    if masks in sources:
         overrides.append(f"masks.source={masks}")
     elif masks is not None:
         if not Path(masks).is_dir():
-            raise InputError(f"--masks {masks}: neither a source ({', '.join(MASK_SOURCE_NAMES)}) "
+            raise InputError(f"--masks {masks}: neither a source ({', '.join(sources)}) "
                              "nor an existing mask folder")
         overrides += ["masks.source=folder", f"masks.folder={json.dumps(str(masks))}"]
     if prompt is not None:
@@ -240,14 +247,16 @@ def map_command(
     every sequence is mapped into OUTPUT/<name>, as Ray tasks with --executor ray."""
     from gom_graph import pipeline
     from gom_graph.config import load_config
+    from gom_graph.stages.batch import run_batch, sequence_folders
+    from gom_graph.stages.checks import check_names
 
     cfg = load_config(config, [*([f"dataset.format={format}"] if format else []),
                                *executor_overrides(executor, ray_address),
                                *mask_overrides(masks, prompt), *(set_ or [])])
-    pipeline.check_names(cfg)  # every plug-in name is known before any frame is read
-    batch = pipeline.sequence_folders(sequence)
+    check_names(cfg)  # every plug-in name is known before any frame is read
+    batch = sequence_folders(sequence)
     if batch is not None:
-        print_batch(pipeline.run_batch(batch, output, cfg, overwrite))
+        print_batch(run_batch(batch, output, cfg, overwrite))
         return
     summary = pipeline.run_map(sequence, output, cfg, overwrite, show_progress=_progress())
     print_summary(summary)
@@ -359,27 +368,58 @@ def train_prior_command(
     train_config = load_train_prior_config(config, set_ or [])
     prior = training.train_bundled(train_config)
     console.print(f"bundled prior ({len(prior.categories)} categories: {', '.join(prior.categories)}) "
-                  f"written to {train_config.output_dir}")
+                  f"written to {train_config.output_dir or 'the package weight folders'}")
 
 
 # ----------------------------------------------------------------------------- bench
-BENCH_SUITES: dict[str, str] = {
-    "mapping": "bench_mapping.py",
+BENCH_MODULES: dict[str, str] = {
+    "mapping": "gom_graph_bench.commands.mapping",
+    "graph": "gom_graph_bench.commands.graph",
+    "ood": "gom_graph_bench.commands.ood",
+    "tum-cabinet": "gom_graph_bench.commands.tum_cabinet",
+}
+"""Suites installed with the package (``gom_graph_bench``, beside the library): suite name ->
+entry-point module, run as ``python -m MODULE``."""
+BENCH_SCRIPTS: dict[str, str] = {
     "object-mapper": "bench_object_mapper.py",
     "factors": "bench_factors.py",
     "fitting": "bench_fitting.py",
     "generation": "bench_generation.py",
     "odometry-tum": "bench_odometry_tum.py",
     "render-speed": "bench_render_speed.py",
-    "tum-cabinet": "bench_tum_cabinet.py",
-    "graph": "bench_graph.py",
-    "ood": "bench_ood.py",
     "ray": "bench_ray.py",
     "generation-prior": "bench_generation_prior.py",
     "pose-init": "bench_pose_init.py",
     "masks": "bench_masks.py",
 }
-"""Benchmark suite name -> script in benchmarks/ (each prints what it measured)."""
+"""Suites that exist only as scripts in a source checkout's ``benchmarks/``: name -> script."""
+BENCH_SUITES: list[str] = [*BENCH_MODULES, *BENCH_SCRIPTS]
+"""Every suite of ``gom-graph bench`` (each prints what it measured)."""
+
+
+def bench_command_line(suite: str, args: list[str]) -> list[str]:
+    """The command that runs ``suite`` with ``args``: the installed entry point, or the script of
+    the source checkout (an InputError, with the path looked for, when there is none)."""
+    if suite in BENCH_MODULES:
+        import importlib.util
+
+        module = BENCH_MODULES[suite]
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except ModuleNotFoundError:
+            found = False
+        if not found:
+            raise InputError(f"benchmark '{suite}' needs the package gom_graph_bench ({module}), "
+                             "which is not installed; reinstall gom-graph (pip install .)")
+        return [sys.executable, "-m", module, *args]
+    if suite not in BENCH_SCRIPTS:
+        raise InputError(f"unknown benchmark suite '{suite}'; known: {', '.join(BENCH_SUITES)}")
+    script = REPO_ROOT / "benchmarks" / BENCH_SCRIPTS[suite]
+    if not script.is_file():
+        raise InputError(f"benchmark '{suite}' is a script of the source checkout and {script} is "
+                         f"missing: run it from a clone of the repository (installed suites: "
+                         f"{', '.join(BENCH_MODULES)})")
+    return [sys.executable, str(script), *args]
 
 
 @app.command("bench", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
@@ -388,13 +428,10 @@ def bench_command(
     ctx: typer.Context,
     suite: str = typer.Argument(..., help=f"Suite: {', '.join(BENCH_SUITES)}."),
 ) -> None:
-    """Run a benchmark suite from benchmarks/ (extra arguments are passed through)."""
-    if suite not in BENCH_SUITES:
-        raise InputError(f"unknown benchmark suite '{suite}'; known: {', '.join(BENCH_SUITES)}")
-    script = REPO_ROOT / "benchmarks" / BENCH_SUITES[suite]
-    if not script.is_file():
-        raise InputError(f"benchmark script {script} is missing (benchmarks run from a source checkout)")
-    code = subprocess.call([sys.executable, str(script), *ctx.args])
+    """Run a benchmark suite; extra arguments are passed through (`gom-graph bench SUITE -- --help`
+    lists a suite's options). mapping, graph, ood and tum-cabinet are installed with the package;
+    the others are scripts in a source checkout's benchmarks/."""
+    code = subprocess.call(bench_command_line(suite, list(ctx.args)))
     if code:
         fail(f"benchmark '{suite}' exited with code {code}", code)
 

@@ -32,10 +32,9 @@ import yaml
 from gom_graph.executor import ExecutorConfig
 from gom_graph.errors import InputError
 from gom_graph.graph.backend_config import BackendConfig
-from gom_graph.graph.frontend import KeyframeConfig, KissICPConfig, Open3DRGBDConfig, StepNoiseConfig
-from gom_graph.graph.host_odometry import HostDriftConfig, TrajectoryFileConfig
 from gom_graph.mapping.object_mapper import MapperConfig
-from gom_graph.masks.base import MaskConfig
+from gom_graph.masks.config import MaskConfig
+from gom_graph.odometry.config import OdometryConfig
 
 DEFAULT_CONFIG = Path(__file__).parent / "configs" / "default.yaml"
 DEMO_CONFIG = Path(__file__).parent / "configs" / "demo.yaml"
@@ -75,27 +74,6 @@ class InputConfig:
     """Frames with a smaller fraction of valid (finite, positive) depth pixels are skipped."""
     max_bad_frame_fraction: float = 0.5
     """Unreadable frames are skipped, but more than this fraction of them is an error."""
-
-
-@dataclass
-class OdometryConfig:
-    """Where the initial camera poses come from, and which frames become keyframes."""
-
-    source: str = "ground-truth"
-    """Pose source name in ``registry.POSE_SOURCES`` (kiss-icp, open3d-rgbd, trajectory,
-    host-drift, ground-truth). Each source reads the section of its own name (``-`` as ``_``)."""
-    kiss_icp: KissICPConfig = field(default_factory=KissICPConfig)
-    """Settings of the kiss-icp source."""
-    open3d_rgbd: Open3DRGBDConfig = field(default_factory=Open3DRGBDConfig)
-    """Settings of the open3d RGB-D odometry source."""
-    trajectory: TrajectoryFileConfig = field(default_factory=TrajectoryFileConfig)
-    """Settings of the trajectory source: a host SLAM's TUM trajectory file (``path``)."""
-    host_drift: HostDriftConfig = field(default_factory=HostDriftConfig)
-    """Settings of the host-drift source: ground truth plus a seeded random-walk drift."""
-    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
-    """Keyframe selection: only keyframes are mapped."""
-    step_noise: StepNoiseConfig = field(default_factory=StepNoiseConfig)
-    """How the uncertainty of each odometry step is estimated."""
 
 
 @dataclass
@@ -446,7 +424,7 @@ def load_train_prior_config(path: Path | None = None, overrides: list[str] | tup
     TrainPriorSections = dataclasses.make_dataclass("TrainPriorSections", [
         ("decoder", DecoderTrainConfig, field(default_factory=DecoderTrainConfig)),
         ("prior", PriorTrainConfig, field(default_factory=PriorTrainConfig)),
-        ("output_dir", Path, field(default=BundledTrainConfig.output_dir)),
+        ("output_dir", Path | None, field(default=BundledTrainConfig.output_dir)),
     ])
     sections = load_section(TrainPriorSections, path, overrides)
     return BundledTrainConfig(decoder=sections.decoder, prior=sections.prior,

@@ -55,3 +55,5 @@ class MapResult:
     timestamps: dict[int, float] = field(default_factory=dict)
     stats: dict[str, float] = field(default_factory=dict)
     """Timings and losses worth reporting (seconds, graph error, ...)."""
+    T_world_cam_odometry: dict[int, np.ndarray] = field(default_factory=dict)
+    """The front-end's pose of each keyframe before the graph (for ``ate_odometry_rmse``)."""

@@ -13,7 +13,10 @@ from PIL import Image
 from gom_graph.errors import PriorUnavailableError
 from gom_graph.geometry import make_T, rot_z
 from gom_graph.results import MappedObject, MapResult
-from gom_graph.pipeline import Components, LoadedSequence, Odometry, sequence_from_dataset
+from gom_graph.data.dataset import Dataset
+from gom_graph.pipeline import Components
+from gom_graph.stages.load import LoadedSequence, sequence_from_dataset
+from gom_graph.stages.odometry import Odometry
 from gom_graph.prior.base import Condition
 from gom_graph.types import CameraIntrinsics, GroundTruthObject, ObjectPose, RGBDFrame
 
@@ -51,25 +54,31 @@ def gt_pose(object_id: int) -> ObjectPose:
     return ObjectPose(rot_z(0.3 * object_id), [2.0, 0.5 * object_id, 0.4], [0.3, 0.25, 0.4])
 
 
-class FakeDataset:
+class FakeDataset(Dataset):
     """List-like dataset of frames with ground-truth objects (the loader protocol)."""
 
     def __init__(self, frames: list, ground_truth: bool = True) -> None:
         self.frames = frames
         ids = sorted({k for f in frames if isinstance(f, RGBDFrame) for k in f.instance_labels})
         labels = {k: v for f in frames if isinstance(f, RGBDFrame) for k, v in f.instance_labels.items()}
-        self.ground_truth_objects = [
+        self._ground_truth = [
             GroundTruthObject(k, labels[k], gt_pose(k), coloured_box(gt_pose(k), (90, 90, 200)))
             for k in ids] if ground_truth else []
 
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, i: int) -> RGBDFrame:
+    def read_frame(self, i: int) -> RGBDFrame:
         item = self.frames[i]
         if callable(item):  # a frame whose reading fails (raises InputError)
             return item()
         return item
+
+    def poses(self) -> list:
+        return [f.T_world_cam if isinstance(f, RGBDFrame) else None for f in self.frames]
+
+    def ground_truth(self) -> list[GroundTruthObject]:
+        return list(self._ground_truth)
 
 
 class FakePrior:
@@ -94,7 +103,8 @@ def fake_map_sequence(frames, odometry_poses, odometry_noise, prior, config, sin
                                     torch.zeros(4, 8, 8, 8),
                                     coloured_box(pose), [1.0, 0.5], seen))
     return MapResult(objects, {f.index: T for f, T in zip(frames, odometry_poses)},
-                     {f.index: f.timestamp for f in frames}, {"graph_error": 0.1})
+                     {f.index: f.timestamp for f in frames}, {"graph_error": 0.1},
+                     T_world_cam_odometry={f.index: T for f, T in zip(frames, odometry_poses)})
 
 
 def ground_truth_odometry(frames, config) -> Odometry:

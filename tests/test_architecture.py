@@ -13,7 +13,6 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ((ROOT / "gom_graph", "gom_graph"), (ROOT / "factors", "gom_graph.factors"))
@@ -164,6 +163,16 @@ def test_no_function_longer_than_the_limit():
 
 
 # ----------------------------------------------------------------------------- benchmarks
-@pytest.mark.xfail(strict=True, reason="benchmark code moves out of the package (issue 4/5)")
 def test_package_has_no_bench_subpackage():
     assert [name for name in module_files() if name.split(".")[:2] == ["gom_graph", "bench"]] == []
+
+
+def test_library_never_imports_the_benchmarks():
+    """``gom_graph_bench`` sits beside the library and uses it, never the other way round."""
+    found = []
+    for name, path in module_files().items():
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            imported = _imported_names(node, name, path.name == "__init__.py")
+            found += [f"{name} imports {i}" for i in imported
+                      if i.split(".")[0] == "gom_graph_bench"]
+    assert found == []

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from gom_graph.errors import InputError
-from gom_graph.factors.synthetic import EllipsoidObject, default_scene, raycast_frame
 from gom_graph.geometry import rot_z
 from gom_graph.graph.association import AssociationConfig, Associator, associate, overlap, voxel_codes
+from gom_graph.testing import EllipsoidObject, default_scene, raycast_frame
 from gom_graph.types import ObjectPose
 
 

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import torch
 
-from gom_graph.factors.synthetic import AnalyticPrior, AnalyticState, StaticMapper, default_scene
 from gom_graph.geometry import so3_log
 from gom_graph.errors import InputError
 from gom_graph.graph.backend_config import BackendConfig
@@ -21,6 +20,7 @@ from gom_graph.graph.odometry_noise import step_noise_models
 from gom_graph.graph.refinement import Refinement
 from gom_graph.graph.association import AssociationConfig
 from gom_graph.factors.rendering import RenderFactorConfig
+from gom_graph.testing import AnalyticPrior, AnalyticState, StaticMapper, default_scene
 from gom_graph.viz.sink import NullSink
 
 

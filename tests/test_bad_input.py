@@ -14,6 +14,11 @@ from typer.testing import CliRunner
 from fakes_io import (INTR, coloured_box, fake_components, gt_pose, make_frame, missing_prior,
                       write_tum_sequence)
 from gom_graph import cli, pipeline
+from gom_graph.stages import odometry as stage_odometry
+from gom_graph.stages.checks import check_options
+from gom_graph.stages.load import load_sequence
+from gom_graph.stages.mapping import backend_config
+from gom_graph.stages.prior import load_prior
 from gom_graph.config import load_config
 from gom_graph.errors import InputError
 from gom_graph.io import outputs
@@ -80,7 +85,7 @@ def test_one_corrupt_image_is_a_logged_skip(tmp_path, caplog, monkeypatch):
     seq = write_tum_sequence(tmp_path / "seq", n=4)
     (seq / "rgb" / "0002.png").write_bytes(b"not a png at all")
     monkeypatch.setattr(pipeline, "default_components",
-                        lambda: fake_components(load_sequence=pipeline.load_sequence))
+                        lambda: fake_components(load_sequence=load_sequence))
     with caplog.at_level(logging.WARNING, logger="gom_graph"):
         result = _map(tmp_path, "--format", "tum", "--allow-empty", seq=seq)  # TUM has no masks
     assert result.exit_code == 0, result.output
@@ -243,12 +248,12 @@ def test_ground_truth_poses_missing(tmp_path, use_frames):
     frames = [make_frame(i) for i in range(3)]
     for frame in frames:
         frame.T_world_cam = None
-    use_frames(frames, estimate_odometry=pipeline.estimate_odometry)
+    use_frames(frames, estimate_odometry=stage_odometry.estimate_odometry)
     assert_clean_failure(_map(tmp_path), tmp_path, "frame 0 has no ground-truth pose")
 
 
 def test_unknown_pose_source(tmp_path, use_frames):
-    use_frames(None, estimate_odometry=pipeline.estimate_odometry)
+    use_frames(None, estimate_odometry=stage_odometry.estimate_odometry)
     assert_clean_failure(_map(tmp_path, "--set", "odometry.source=vins"), tmp_path,
                          "unknown pose source 'vins'", "kiss-icp")
 
@@ -257,7 +262,7 @@ def test_odometry_with_non_rigid_pose(tmp_path, use_frames):
     bad = np.eye(4)
     bad[:3, :3] *= 2.0
     use_frames([make_frame(i) for i in range(3)],
-               estimate_odometry=lambda frames, config: pipeline.Odometry([bad] * len(frames)))
+               estimate_odometry=lambda frames, config: stage_odometry.Odometry([bad] * len(frames)))
     assert_clean_failure(_map(tmp_path), tmp_path, "not orthonormal")
 
 
@@ -325,7 +330,7 @@ def test_unknown_dataset_format(tmp_path):
 
 def test_unknown_prior_name(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "default_components",
-                        lambda: fake_components(load_prior=pipeline.load_prior))
+                        lambda: fake_components(load_prior=load_prior))
     assert_clean_failure(_map(tmp_path, "--set", "prior.name=dreamfusion"), tmp_path,
                          "unknown shape prior 'dreamfusion'")
 
@@ -432,7 +437,7 @@ def _synthetic_sequence(root, n=3):
 def real_loader(monkeypatch):
     """The real dataset loaders, then the instant fake odometry, prior and mapping."""
     monkeypatch.setattr(pipeline, "default_components",
-                        lambda: fake_components(load_sequence=pipeline.load_sequence))
+                        lambda: fake_components(load_sequence=load_sequence))
 
 
 def _save_8bit(path, value=200):
@@ -645,17 +650,17 @@ def test_single_keyframe_gets_a_noise_model():
     from gom_graph.config import load_config
 
     config = load_config()
-    noise = pipeline.step_noise(pipeline.Odometry([np.eye(4)]), 1, config)
+    noise = stage_odometry.step_noise(stage_odometry.Odometry([np.eye(4)]), 1, config)
     assert noise.shape == (6,) and (noise > 0).all()
-    assert pipeline.step_noise(pipeline.Odometry([np.eye(4)] * 2), 2, config) is None
+    assert stage_odometry.step_noise(stage_odometry.Odometry([np.eye(4)] * 2), 2, config) is None
 
 
 def test_min_views_1_lowers_the_association_minimum():
     from gom_graph.config import load_config
 
-    assert pipeline.backend_config(load_config()).association.min_frames == 2
+    assert backend_config(load_config()).association.min_frames == 2
     config = load_config(None, ["input.min_views=1"])
-    assert pipeline.backend_config(config).association.min_frames == 1
+    assert backend_config(config).association.min_frames == 1
 
 
 def test_prompt_recorded_apart_from_category(tmp_path, use_frames):
@@ -704,7 +709,7 @@ def test_view_web_checks_the_recording(tmp_path, monkeypatch, content):
 
 def test_unknown_prior_option(tmp_path, monkeypatch):
     monkeypatch.setattr(pipeline, "default_components",
-                        lambda: fake_components(load_prior=pipeline.load_prior))
+                        lambda: fake_components(load_prior=load_prior))
     assert_clean_failure(_map(tmp_path, "--set", "prior.options={foo: 1}"), tmp_path,
                          "bad prior.options for 'bundled'", "foo")
 
@@ -713,6 +718,6 @@ def test_options_are_checked_against_the_factory_signature():
     def factory(path, threshold: float = 0.5):
         return path
 
-    pipeline.check_options(factory, {"threshold": 0.2}, "x.options")
+    check_options(factory, {"threshold": 0.2}, "x.options")
     with pytest.raises(InputError, match="bad x.options: .*'thresold'.*known: path, threshold"):
-        pipeline.check_options(factory, {"thresold": 0.2}, "x.options")
+        check_options(factory, {"thresold": 0.2}, "x.options")

@@ -5,7 +5,9 @@ import json
 
 import pytest
 
-from gom_graph import pipeline
+from gom_graph.errors import InputError
+from gom_graph.stages import batch
+from gom_graph.stages.checks import load_plugins
 from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
 from gom_graph.data.generate import generate_dataset
 from gom_graph.errors import PriorUnavailableError
@@ -28,21 +30,21 @@ def dataset(tmp_path_factory):
 
 
 def test_sequence_folders_reads_the_dataset_index(dataset, tmp_path) -> None:
-    folders = pipeline.sequence_folders(dataset)
+    folders = batch.sequence_folders(dataset)
     assert [f.name for f in folders] == ["test_0000", "test_0001"]
-    assert pipeline.sequence_folders(folders[0]) is None  # a single sequence
+    assert batch.sequence_folders(folders[0]) is None  # a single sequence
     (tmp_path / "dataset.json").write_text("{}")
-    with pytest.raises(pipeline.InputError, match="not a dataset index"):
-        pipeline.sequence_folders(tmp_path)
+    with pytest.raises(InputError, match="not a dataset index"):
+        batch.sequence_folders(tmp_path)
 
 
 def test_batch_maps_each_sequence_and_reports_a_broken_one(dataset, tmp_path) -> None:
-    pipeline.load_plugins()
+    load_plugins()
     config = load_config(None, TINY, layers=(DEFAULT_CONFIG, DEMO_CONFIG))
     broken = tmp_path / "broken"
     broken.mkdir()
-    sequences = [*pipeline.sequence_folders(dataset), broken]
-    results = pipeline.run_batch(sequences, tmp_path / "out", config)
+    sequences = [*batch.sequence_folders(dataset), broken]
+    results = batch.run_batch(sequences, tmp_path / "out", config)
     assert [r.ok for _, r in results] == [True, True, False]
     assert results[2][1].error.startswith("InputError")
     for sequence, result in results[:2]:

@@ -1,4 +1,4 @@
-"""Smoke tests of the back-end benchmarks (gom_graph.bench.graph) at minimal sizes."""
+"""Smoke tests of the back-end benchmarks (gom_graph_bench.graph) at minimal sizes."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gom_graph.bench import graph as gb
 from gom_graph.data.generate import generate_dataset
 from gom_graph.graph.association import AssociationConfig
+from gom_graph_bench import graph as gb
 
 
 def test_loglog_slope_recovers_powers():
@@ -18,20 +18,47 @@ def test_loglog_slope_recovers_powers():
     assert gb.loglog_slope(x, [0.1 * v ** 2 for v in x]) == pytest.approx(2.0)
 
 
-def test_match_objects_gates_by_distance():
-    from gom_graph.results import MappedObject
-    from gom_graph.types import GroundTruthObject, ObjectPose
+def _pose(x):
+    from gom_graph.types import ObjectPose
 
-    def pose(x):
-        return ObjectPose(np.eye(3), np.array([x, 0.0, 0.3]), np.full(3, 0.2))
+    return ObjectPose(np.eye(3), np.array([x, 0.0, 0.3]), np.full(3, 0.2))
 
+
+def test_objects_are_scored_by_the_pipeline_evaluation():
+    """Matching is the pipeline's (``match_ground_truth``): gated by distance, and a mapped
+    object of another category never matches, however close."""
     import torch
 
-    mapped = [MappedObject(7, "chair", "chair", pose(0.05), torch.zeros(3)),
-              MappedObject(8, "box", "box", pose(5.0), torch.zeros(3))]
-    truth = [GroundTruthObject(1, "chair", pose(0.0), None), GroundTruthObject(2, "box", pose(2.0), None)]
-    matches = gb.match_objects(mapped, truth, max_distance=0.5)
-    assert list(matches) == [1] and matches[1].object_id == 7
+    from gom_graph.results import MappedObject, MapResult
+    from gom_graph.types import GroundTruthObject
+
+    mapped = [MappedObject(7, "chair", "chair", _pose(0.05), torch.zeros(3)),
+              MappedObject(8, "box", "box", _pose(2.1), torch.zeros(3)),
+              MappedObject(9, "sofa", "sofa", _pose(4.02), torch.zeros(3))]
+    truth = [GroundTruthObject(1, "chair", _pose(0.0), None),
+             GroundTruthObject(2, "box", _pose(3.0), None),
+             GroundTruthObject(3, "table", _pose(4.0), None)]
+    setup = gb.PriorSetup(None, None, lambda latent: None, "none")
+    scores = gb.evaluate_map(MapResult(mapped, {}), [], truth, setup, max_distance=0.5)
+    assert scores.n_truth == 3 and scores.n_matched == 1  # box too far, sofa is no table
+    assert scores.iou == pytest.approx((1 - 0.05 / 0.4) / (1 + 0.05 / 0.4) / 3)
+    assert np.isnan(scores.cd) and np.isnan(scores.ate)  # no meshes, no keyframes
+
+
+def test_odometry_is_the_pipeline_stage_with_fixed_keyframes(tmp_path: Path):
+    from gom_graph.data.synthetic import SyntheticSequence
+
+    [path] = generate_dataset(tmp_path, 1, "test", 0, trajectory="one-sided", n_frames=7,
+                              width=64, height=48)
+    frames = list(SyntheticSequence(path))
+    run = gb.run_odometry(frames, "ground-truth", 3)
+    assert run.odometry.keyframes == [0, 3, 6] and len(run.keyframe_poses) == 3
+    assert all(np.allclose(T, frames[k].T_world_cam) for T, k in zip(run.keyframe_poses, [0, 3, 6]))
+    assert isinstance(run.noise, list) and len(run.noise) == 2  # one covariance per keyframe step
+    assert all(c.shape == (6, 6) for c in run.noise) and gb.unreliable_steps(run) == 0
+    scaled = gb.run_odometry(frames, "ground-truth", 3, noise_scale=10.0)
+    assert np.allclose(scaled.noise[0], 100.0 * run.noise[0])
+    assert np.allclose(gb.median_sigmas(scaled.noise), 10.0 * gb.median_sigmas(run.noise))
 
 
 def test_run_solve_scaling_smoke():

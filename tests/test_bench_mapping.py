@@ -4,7 +4,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from gom_graph.bench.mapping import (MappingBenchConfig, Trial, prompt_for, run, select_views,
+from gom_graph_bench.mapping import (MappingBenchConfig, Trial, prompt_for, run, select_views,
                                      table_paired, train_half_extents, write_results,
                                      wrong_category)
 from gom_graph.data.generate import generate_dataset

@@ -55,7 +55,7 @@ def test_map_on_fakes_prints_summary_and_writes_outputs(tmp_path, fake_pipeline)
                     "--set", "evaluation.num_samples=500")
     assert result.exit_code == 0, result.output
     assert "chair" in result.stdout and "CD (cm)" in result.stdout
-    assert "ate_rmse" in result.stdout
+    assert "ate_rmse" in result.stdout and "ate_odometry_rmse" in result.stdout
     doc = json.loads((out / "map.json").read_text())
     assert doc["objects"][0]["category"] == "chair"
     saved = (out / "config.yaml").read_text()
@@ -170,10 +170,33 @@ def test_bench_dispatches_to_script(monkeypatch):
     calls = []
     monkeypatch.setattr(cli.subprocess, "call", lambda command: calls.append(command) or 0)
     monkeypatch.setattr(cli.Path, "is_file", lambda self: True)
-    result = invoke("bench", "mapping", "--quick")
+    result = invoke("bench", "factors", "--quick")
     assert result.exit_code == 0, result.output
-    assert calls[0][1].endswith("benchmarks/" + cli.BENCH_SUITES["mapping"])
+    assert calls[0][1].endswith("benchmarks/" + cli.BENCH_SCRIPTS["factors"])
     assert calls[0][2:] == ["--quick"]
+
+
+@pytest.mark.parametrize("suite", sorted(cli.BENCH_MODULES))
+def test_bench_runs_the_installed_entry_point(suite, monkeypatch):
+    calls = []
+    monkeypatch.setattr(cli.subprocess, "call", lambda command: calls.append(command) or 0)
+    monkeypatch.setattr(cli, "REPO_ROOT", cli.Path("/nonexistent"))  # no source checkout needed
+    result = invoke("bench", suite, "--scenes", "1")
+    assert result.exit_code == 0, result.output
+    assert calls[0][1:] == ["-m", cli.BENCH_MODULES[suite], "--scenes", "1"]
+
+
+def test_bench_script_suite_says_it_needs_a_source_checkout(tmp_path, monkeypatch):
+    monkeypatch.setattr(cli, "REPO_ROOT", tmp_path)
+    line = assert_one_line_error(invoke("bench", "factors"), "source checkout", "graph")
+    assert str(tmp_path / "benchmarks" / "bench_factors.py") in line
+
+
+def test_bench_passes_help_through_to_the_suite(capfd):
+    """``gom-graph bench graph -- --help`` runs the installed entry point for real."""
+    result = invoke("bench", "graph", "--", "--help")
+    assert result.exit_code == 0, result.output
+    assert "usage: gom-graph bench graph" in capfd.readouterr().out
 
 
 def test_verbose_logs_skips(tmp_path, monkeypatch):
@@ -204,8 +227,10 @@ def test_demo_end_to_end(tmp_path):
     except PriorUnavailableError as err:
         pytest.skip(str(err))
     out = tmp_path / "demo"
+    # ground-truth cameras: kiss-icp needs more than 6 frames of 96 x 72 to track (the demo's
+    # own 12 frames of 160 x 120 are tracked; benchmarks measure that path)
     result = invoke("demo", "--output", out, "--frames", 6, "--width", 96, "--height", 72,
-                    "--set", "backend.rounds=1", "--set", "backend.refine_iterations=4",
+                    "--set", "odometry.source=ground-truth", "--set", "backend.rounds=1", "--set", "backend.refine_iterations=4",
                     "--set", "mapper.iterations=4", "--set", "mapper.mesh_resolution=24",
                     "--set", "evaluation.num_samples=500")
     assert result.exit_code == 0, result.output
@@ -213,6 +238,7 @@ def test_demo_end_to_end(tmp_path):
     assert doc["objects"], "the demo mapped no object"
     assert all(len(o["pose"]["scale"]) == 3 for o in doc["objects"])
     assert "ate_rmse" in doc["metrics"]
+    assert "ate_odometry_rmse" in doc["metrics"], "the odometry's ATE next to the graph's"
     assert (out / "recording.rrd").is_file() and (out / "trajectory.txt").is_file()
 
 

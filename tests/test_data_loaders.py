@@ -225,3 +225,47 @@ def test_real_tum_cabinet_loads(shared_data):
     poses = np.array(seq.poses())
     path_length = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).sum()
     assert 6.0 < path_length < 10.0  # README: about 8 m of camera path
+
+
+# ----------------------------------------------------------------------------- the Dataset base
+def test_loaders_share_the_dataset_base(tmp_path):
+    """Every loader is a ``Dataset``: indexing (negative from the end, IndexError past it),
+    iteration and one way to get ground truth (``ground_truth()``, empty for TUM)."""
+    from gom_graph import plugins  # noqa: F401  (fills DATASETS)
+    from gom_graph.data.dataset import Dataset
+    from gom_graph.data.synthetic import SyntheticSequence
+    from gom_graph.data.scannet import ScanNetScene
+
+    assert {"synthetic", "tum", "scannet"} <= set(DATASETS.names())
+    for cls in (SyntheticSequence, TUMSequence, ScanNetScene):
+        assert issubclass(cls, Dataset)
+    make_tum_benchmark(tmp_path)
+    seq = DATASETS.create("tum", tmp_path)
+    assert isinstance(seq, Dataset)
+    np.testing.assert_array_equal(seq[-1].colour, seq[len(seq) - 1].colour)
+    assert seq[-1].index == len(seq) - 1
+    with pytest.raises(IndexError, match="frame 4 of a 4-frame sequence"):
+        seq[4]
+    assert [f.index for f in seq] == list(range(len(seq)))
+    assert seq.ground_truth() == []
+
+
+def test_a_new_loader_needs_only_the_frame_reader():
+    """A loader gives ``__len__``, ``read_frame`` and ``poses``; the base does the rest."""
+    from gom_graph.data.dataset import Dataset
+
+    class Tiny(Dataset):
+        def __len__(self) -> int:
+            return 2
+
+        def read_frame(self, index: int):
+            return ("frame", index)
+
+        def poses(self):
+            return [None, None]
+
+    tiny = Tiny()
+    assert list(tiny) == [("frame", 0), ("frame", 1)] and tiny[-2] == ("frame", 0)
+    assert tiny.ground_truth() == []
+    with pytest.raises(IndexError):
+        tiny[2]

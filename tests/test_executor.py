@@ -214,7 +214,6 @@ def test_ray_maps_a_tiny_scene_like_local(ray_executor) -> None:
     from gom_graph.viz.sink import NullSink
     from gom_graph.mapping.distributed import refine_spec
     from gom_graph.mapping.object_mapper import MapperConfig
-    from gom_graph.shape.mesh import extract_mesh
     from gom_graph.shape.renderer import RenderConfig
     from test_initialisation import TRUE_POSE, scene, tiny_prior
 
@@ -243,7 +242,7 @@ def test_ray_maps_a_tiny_scene_like_local(ray_executor) -> None:
     np.testing.assert_allclose(got.pose.R_world_obj, want.pose.R_world_obj, atol=1e-6)
     np.testing.assert_allclose(got.pose.scale, want.pose.scale, rtol=1e-6)
     assert np.linalg.norm(got.pose.t_world_obj - TRUE_POSE.t_world_obj) < 0.05
-    mesh_got, mesh_want = (extract_mesh(prior.decoder, o.latent, 16) for o in (got, want))
+    mesh_got, mesh_want = (prior.shape_model.extract_mesh(o.latent, 16) for o in (got, want))
     assert (mesh_got is None) == (mesh_want is None)
     if mesh_got is not None:
         np.testing.assert_allclose(mesh_got.vertices, mesh_want.vertices, atol=1e-5)
@@ -254,7 +253,7 @@ def test_ray_batch_maps_sequences_like_local(ray_executor, tmp_path) -> None:
     output; the outputs equal those of a local run."""
     import json
 
-    from gom_graph import pipeline
+    from gom_graph.stages import batch
     from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
     from gom_graph.data.generate import generate_dataset
     from gom_graph.errors import PriorUnavailableError
@@ -270,11 +269,11 @@ def test_ray_batch_maps_sequences_like_local(ray_executor, tmp_path) -> None:
                                 "mapper.iterations=2", "mapper.mesh_resolution=16",
                                 "evaluation.num_samples=300", "output.recording=false"],
                          layers=(DEFAULT_CONFIG, DEMO_CONFIG))
-    items = [pipeline.BatchItem(sequence, tmp_path / where / sequence.name, config, False)
+    items = [batch.BatchItem(sequence, tmp_path / where / sequence.name, config, False)
              for where in ("ray", "local")]
-    [remote] = ray_executor.map_sequences(pipeline.map_batch_item, items[:1])
+    [remote] = ray_executor.map_sequences(batch.map_batch_item, items[:1])
     with LocalExecutor() as local:
-        [expected] = local.map_sequences(pipeline.map_batch_item, items[1:])
+        [expected] = local.map_sequences(batch.map_batch_item, items[1:])
     assert remote.ok and expected.ok, (remote.error, expected.error)
     got, want = (json.loads((tmp_path / w / sequence.name / "map.json").read_text())
                  for w in ("ray", "local"))

@@ -9,14 +9,13 @@ import pytest
 import torch
 from gtsam.symbol_shorthand import O, S, X
 
-from gom_graph.factors import (FactorBatch, RenderFactorConfig, ellipsoid_field,
+from gom_graph.factors import (FactorBatch, RenderFactorConfig,
                                log_scale_prior, odometry_factor, pose_prior, robust_unit_noise,
                                sample_pixels,
                                up_axis_factor, yaw_prior_factor)
-from gom_graph.factors.rendering import box_field
-from gom_graph.factors.synthetic import default_scene
 from gom_graph.geometry import rot_z
 from gom_graph.observation_model import ObservationModel
+from gom_graph.testing import box_field, default_scene, ellipsoid_field
 
 
 def _config(pixels: int = 50, use_colour: bool = False, **kwargs) -> RenderFactorConfig:

@@ -9,7 +9,12 @@ from scipy.spatial.transform import Rotation
 from gom_graph import metrics
 from gom_graph.errors import InputError
 from gom_graph.geometry import invert_T, make_T, rot_z, so3_exp
-from gom_graph.graph import frontend as fe
+from gom_graph.odometry import config as odometry_config  # noqa: F401  (fills POSE_SOURCES)
+from gom_graph.odometry.keyframes import KeyframeConfig, select_keyframes
+from gom_graph.odometry.open3d_rgbd import Open3DRGBDConfig
+from gom_graph.odometry.step_noise import StepNoiseConfig, estimate_step_noise, step_nees
+from gom_graph.odometry.steps import RelativePose, Trajectory, compose_steps
+from gom_graph.odometry.track import track
 from gom_graph.registry import POSE_SOURCES
 from gom_graph.types import CameraIntrinsics, RGBDFrame
 
@@ -65,7 +70,7 @@ def room_frames() -> list[RGBDFrame]:
 # kiss-icp's accuracy is bounded by its voxel map (5 cm voxels; 3-4 cm voxels lose track here).
 @pytest.mark.parametrize("name, tolerance", [("kiss-icp", 0.06), ("open3d-rgbd", 0.02)])
 def test_odometry_tracks_known_motion(room_frames, name, tolerance):
-    trajectory = fe.track(POSE_SOURCES.create(name), room_frames)
+    trajectory = track(POSE_SOURCES.create(name), room_frames)
     truth = np.array([f.T_world_cam for f in room_frames])
     estimate = np.array(trajectory.T_world_cam)
     np.testing.assert_allclose(estimate[0], truth[0], atol=1e-9)  # anchored at frame 0's pose
@@ -81,35 +86,35 @@ def test_odometry_tracks_known_motion(room_frames, name, tolerance):
 
 
 def test_ground_truth_and_given_sources(room_frames):
-    gt = fe.track(POSE_SOURCES.create("ground-truth"), room_frames)
+    gt = track(POSE_SOURCES.create("ground-truth"), room_frames)
     for T, frame in zip(gt.T_world_cam, room_frames):
         np.testing.assert_allclose(T, frame.T_world_cam)
     given = {f.index: f.T_world_cam for f in room_frames}
-    tr = fe.track(POSE_SOURCES.create("given", poses=given), room_frames)
+    tr = track(POSE_SOURCES.create("given", poses=given), room_frames)
     np.testing.assert_allclose(tr.T_world_cam[-1], room_frames[-1].T_world_cam)
     np.testing.assert_allclose(tr.steps[0].T_prev_cur,
                                invert_T(room_frames[0].T_world_cam) @ room_frames[1].T_world_cam,
                                atol=1e-12)
     del given[3]
     with pytest.raises(InputError, match="frame 3"):
-        fe.track(POSE_SOURCES.create("given", poses=given), room_frames)
+        track(POSE_SOURCES.create("given", poses=given), room_frames)
     bare = [dataclasses.replace(f, T_world_cam=None) for f in room_frames[:2]]
     with pytest.raises(InputError, match="no ground-truth pose"):
-        fe.track(POSE_SOURCES.create("ground-truth"), bare)
+        track(POSE_SOURCES.create("ground-truth"), bare)
 
 
 def test_odometry_without_reference_pose_starts_at_identity(room_frames):
     bare = [dataclasses.replace(f, T_world_cam=None) for f in room_frames[:3]]
-    tr = fe.track(POSE_SOURCES.create("open3d-rgbd"), bare)
+    tr = track(POSE_SOURCES.create("open3d-rgbd"), bare)
     np.testing.assert_allclose(tr.T_world_cam[0], np.eye(4))
 
 
 def test_wrong_pose_misses_correspondences(room_frames):
-    cfg = fe.StepNoiseConfig()
+    cfg = StepNoiseConfig()
     prev, cur = room_frames[0], room_frames[1]
     T_true = invert_T(prev.T_world_cam) @ cur.T_world_cam
-    good = fe.estimate_step_noise(prev, cur, T_true, cfg)
-    bad = fe.estimate_step_noise(prev, cur, make_T(so3_exp([0, 0.3, 0]), [0.5, 0, 0]) @ T_true,
+    good = estimate_step_noise(prev, cur, T_true, cfg)
+    bad = estimate_step_noise(prev, cur, make_T(so3_exp([0, 0.3, 0]), [0.5, 0, 0]) @ T_true,
                                  cfg)
     assert good.reliable and good.fitness > 0.8 and good.inlier_rmse < 0.03
     assert not bad.reliable and bad.fitness < good.fitness
@@ -118,20 +123,20 @@ def test_wrong_pose_misses_correspondences(room_frames):
 
 def test_keyframe_selection_by_motion():
     poses = [make_T(np.eye(3), [0.04 * i, 0, 0]) for i in range(10)]  # 4 cm per frame
-    assert fe.select_keyframes(poses, fe.KeyframeConfig(min_translation=0.1)) == [0, 3, 6, 9]
+    assert select_keyframes(poses, KeyframeConfig(min_translation=0.1)) == [0, 3, 6, 9]
     turning = [make_T(rot_z(np.radians(4 * i)), [0, 0, 0]) for i in range(8)]  # 4 deg per frame
-    cfg = fe.KeyframeConfig(min_translation=1.0, min_rotation_deg=10.0)
-    assert fe.select_keyframes(turning, cfg) == [0, 3, 6]
+    cfg = KeyframeConfig(min_translation=1.0, min_rotation_deg=10.0)
+    assert select_keyframes(turning, cfg) == [0, 3, 6]
     still = [np.eye(4)] * 7
-    assert fe.select_keyframes(still, fe.KeyframeConfig(max_gap=3)) == [0, 3, 6]
-    assert fe.select_keyframes(still, fe.KeyframeConfig()) == [0]
+    assert select_keyframes(still, KeyframeConfig(max_gap=3)) == [0, 3, 6]
+    assert select_keyframes(still, KeyframeConfig()) == [0]
 
 
 def test_compose_steps_matches_poses_and_grows_covariance():
     rng = np.random.default_rng(0)
-    steps = [fe.RelativePose(make_T(so3_exp(rng.normal(0, 0.1, 3)), rng.normal(0, 0.2, 3)),
+    steps = [RelativePose(make_T(so3_exp(rng.normal(0, 0.1, 3)), rng.normal(0, 0.2, 3)),
                              np.diag([1e-4] * 3 + [1e-3] * 3), 1.0, 0.0, True) for _ in range(4)]
-    total = fe.compose_steps(steps)
+    total = compose_steps(steps)
     expected = steps[0].T_prev_cur @ steps[1].T_prev_cur @ steps[2].T_prev_cur @ steps[3].T_prev_cur
     np.testing.assert_allclose(total.T_prev_cur, expected, atol=1e-12)
     assert np.trace(total.covariance) > 4 * np.trace(steps[0].covariance) * 0.99
@@ -151,7 +156,7 @@ def test_compose_steps_matches_poses_and_grows_covariance():
 
 
 def test_trajectory_relative_between_keyframes(room_frames):
-    tr = fe.track(POSE_SOURCES.create("ground-truth"), room_frames)
+    tr = track(POSE_SOURCES.create("ground-truth"), room_frames)
     rel = tr.relative(2, 7)
     np.testing.assert_allclose(rel.T_prev_cur, invert_T(tr.T_world_cam[2]) @ tr.T_world_cam[7],
                                atol=1e-9)
@@ -161,7 +166,7 @@ def test_unknown_pose_source_and_method():
     with pytest.raises(InputError, match="unknown pose source"):
         POSE_SOURCES.create("slam-magic")
     with pytest.raises(InputError, match="open3d odometry method"):
-        POSE_SOURCES.create("open3d-rgbd", fe.Open3DRGBDConfig(method="magic"))
+        POSE_SOURCES.create("open3d-rgbd", Open3DRGBDConfig(method="magic"))
 
 
 # ----------------------------------------------------------------------------- calibration
@@ -176,7 +181,7 @@ def synthetic_frames(tmp_path_factory) -> list[RGBDFrame]:
     return [sequence[i] for i in range(len(sequence))]
 
 
-def _scaled(trajectory: fe.Trajectory, factor: float) -> fe.Trajectory:
+def _scaled(trajectory: Trajectory, factor: float) -> Trajectory:
     steps = [dataclasses.replace(s, covariance=s.covariance * factor) for s in trajectory.steps]
     return dataclasses.replace(trajectory, steps=steps)
 
@@ -185,24 +190,24 @@ def test_kiss_icp_step_covariances_are_calibrated(synthetic_frames):
     """Mean NEES of the keyframe steps near 6 (a 6-dof Gaussian); a 10x over-confident covariance
     (NEES x 100) and a 10x under-confident one (NEES / 100) both leave the band."""
     truth = [f.T_world_cam for f in synthetic_frames]
-    trajectory = fe.track(POSE_SOURCES.create("kiss-icp"), synthetic_frames)
+    trajectory = track(POSE_SOURCES.create("kiss-icp"), synthetic_frames)
     assert len(trajectory.keyframes) >= 8
-    nees = fe.step_nees(trajectory, truth)
+    nees = step_nees(trajectory, truth)
     assert 2.0 < nees.mean() < 30.0, nees
-    assert fe.step_nees(_scaled(trajectory, 0.01), truth).mean() > 30.0
-    assert fe.step_nees(_scaled(trajectory, 100.0), truth).mean() < 2.0
+    assert step_nees(_scaled(trajectory, 0.01), truth).mean() > 30.0
+    assert step_nees(_scaled(trajectory, 100.0), truth).mean() < 2.0
 
 
 def test_open3d_steps_use_the_information_matrix(room_frames):
     source = POSE_SOURCES.create("open3d-rgbd")
-    trajectory = fe.track(source, room_frames[:3])
+    trajectory = track(source, room_frames[:3])
     step = trajectory.steps[1]
-    noise = fe.Open3DRGBDConfig().noise
+    noise = Open3DRGBDConfig().noise
     # the same step without the floor has a full (not diagonal) covariance, in [rot, trans]
     floorless = dataclasses.replace(noise, min_sigma_rot_deg=0.0, min_sigma_trans=0.0,
                                     rot_sigma_per_rad=0.0)
     source.noise = floorless
-    bare = source.step_noise(room_frames[1], room_frames[2], step.T_prev_cur, fe.StepNoiseConfig())
+    bare = source.step_noise(room_frames[1], room_frames[2], step.T_prev_cur, StepNoiseConfig())
     np.testing.assert_allclose(step.covariance - bare.covariance, noise.floor(step.T_prev_cur),
                                rtol=1e-3, atol=1e-9)
     assert np.abs(bare.covariance[:3, 3:]).max() > 0  # rotation-translation coupling kept
@@ -211,7 +216,7 @@ def test_open3d_steps_use_the_information_matrix(room_frames):
     source.noise = dataclasses.replace(floorless,
                                        effective_measurements=10 * noise.effective_measurements)
     tighter = source.step_noise(room_frames[1], room_frames[2], step.T_prev_cur,
-                                fe.StepNoiseConfig())
+                                StepNoiseConfig())
     np.testing.assert_allclose(tighter.covariance, bare.covariance / 10, rtol=1e-2, atol=1e-11)
 
 
@@ -220,19 +225,19 @@ def test_step_nees_of_exact_errors():
     T = [make_T(np.eye(3), [0.0, 0, 0]), make_T(np.eye(3), [1.0, 0, 0])]
     estimate = make_T(np.eye(3), [0.9, 0, 0])  # 10 cm short
     cov = np.diag([1e-4] * 3 + [0.01] * 3)  # 10 cm translation sigma
-    steps = [fe.RelativePose(estimate, cov, 1, 0, True)]
-    trajectory = fe.Trajectory([T[0], T[0] @ estimate], steps, [0, 1])
-    np.testing.assert_allclose(fe.step_nees(trajectory, T), [1.0], rtol=1e-9)
+    steps = [RelativePose(estimate, cov, 1, 0, True)]
+    trajectory = Trajectory([T[0], T[0] @ estimate], steps, [0, 1])
+    np.testing.assert_allclose(step_nees(trajectory, T), [1.0], rtol=1e-9)
 
 
 # ----------------------------------------------------------------------------- host sources
 def test_host_drift_is_seeded_and_calibrated(room_frames):
-    from gom_graph.graph.host_odometry import HostDriftConfig
+    from gom_graph.odometry.host_drift import HostDriftConfig
 
     truth = [f.T_world_cam for f in room_frames]
-    a = fe.track(POSE_SOURCES.create("host-drift"), room_frames)
-    b = fe.track(POSE_SOURCES.create("host-drift"), room_frames)
-    c = fe.track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=1)), room_frames)
+    a = track(POSE_SOURCES.create("host-drift"), room_frames)
+    b = track(POSE_SOURCES.create("host-drift"), room_frames)
+    c = track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=1)), room_frames)
     np.testing.assert_allclose(a.T_world_cam[-1], b.T_world_cam[-1])
     assert not np.allclose(a.T_world_cam[-1], c.T_world_cam[-1])
     np.testing.assert_allclose(a.T_world_cam[0], truth[0])
@@ -246,21 +251,21 @@ def test_host_drift_is_seeded_and_calibrated(room_frames):
                                1.0 * distance + 0.05, rtol=1e-9)
     # many seeds: mean NEES of the frame steps of a chi-square with 6 dof
     frame_steps = dataclasses.replace(a, keyframes=list(range(len(room_frames))))
-    nees = [fe.step_nees(dataclasses.replace(
-        fe.track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=s)), room_frames),
+    nees = [step_nees(dataclasses.replace(
+        track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=s)), room_frames),
         keyframes=frame_steps.keyframes), truth) for s in range(20)]
     assert 5.0 < np.mean(nees) < 7.0
 
 
 def test_host_drift_grows_with_the_path():
-    from gom_graph.graph.host_odometry import HostDriftConfig
+    from gom_graph.odometry.host_drift import HostDriftConfig
 
     intr = CameraIntrinsics(50.0, 50.0, 16.0, 12.0, 32, 24)
     frames = [RGBDFrame(i, 0.1 * i, np.zeros((24, 32, 3), np.uint8), np.ones((24, 32), np.float32),
                         intr, make_T(np.eye(3), [0.1 * i, 0, 0])) for i in range(201)]
     errors = []
     for seed in range(10):
-        tr = fe.track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=seed)), frames)
+        tr = track(POSE_SOURCES.create("host-drift", HostDriftConfig(seed=seed)), frames)
         errors.append([np.linalg.norm(tr.T_world_cam[k][:3, 3] - frames[k].T_world_cam[:3, 3])
                        for k in (50, 200)])
     rms = np.sqrt(np.mean(np.square(errors), axis=0))
@@ -271,8 +276,8 @@ def test_host_drift_grows_with_the_path():
 def test_host_drift_needs_ground_truth(room_frames):
     bare = [dataclasses.replace(f, T_world_cam=None) for f in room_frames[:2]]
     with pytest.raises(InputError, match="no ground-truth pose"):
-        fe.track(POSE_SOURCES.create("host-drift"), bare)
-    from gom_graph.graph.host_odometry import HostDriftConfig
+        track(POSE_SOURCES.create("host-drift"), bare)
+    from gom_graph.odometry.host_drift import HostDriftConfig
 
     with pytest.raises(InputError, match="translation_drift"):
         POSE_SOURCES.create("host-drift", HostDriftConfig(translation_drift=-0.1))
@@ -289,22 +294,22 @@ def write_tum_trajectory(path, frames, offset: float = 0.0, world=np.eye(4)):
 
 
 def test_trajectory_file_source(room_frames, tmp_path):
-    from gom_graph.graph.host_odometry import TrajectoryFileConfig
+    from gom_graph.odometry.trajectory_file import TrajectoryFileConfig
 
     world = make_T(rot_z(0.7), [5.0, -2.0, 0.3])  # the host SLAM's own world frame
     path = write_tum_trajectory(tmp_path / "slam.txt", room_frames[::-1], offset=0.004, world=world)
-    tr = fe.track(POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path)), room_frames)
+    tr = track(POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path)), room_frames)
     for T, frame in zip(tr.T_world_cam, room_frames):  # placed at the sequence's first pose
         np.testing.assert_allclose(T, frame.T_world_cam, atol=1e-6)
     assert all(s.reliable for s in tr.steps) and not POSE_SOURCES.create(
         "trajectory", TrajectoryFileConfig(path)).exact
-    kept = fe.track(POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path, keep_world=True)),
+    kept = track(POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path, keep_world=True)),
                     room_frames)
     np.testing.assert_allclose(kept.T_world_cam[4], world @ room_frames[4].T_world_cam, atol=1e-6)
 
 
 def test_trajectory_file_bad_input(room_frames, tmp_path):
-    from gom_graph.graph.host_odometry import TrajectoryFileConfig
+    from gom_graph.odometry.trajectory_file import TrajectoryFileConfig
 
     def make(path, **kwargs):
         return POSE_SOURCES.create("trajectory", TrajectoryFileConfig(path, **kwargs))
@@ -329,48 +334,48 @@ def test_trajectory_file_bad_input(room_frames, tmp_path):
     gap = tmp_path / "gap.txt"
     gap.write_text("\n".join(lines[:5] + lines[6:]) + "\n")  # frame 4's pose is missing
     with pytest.raises(InputError, match=r"frame 4 \(timestamp 0.133333\) has no pose"):
-        fe.track(make(gap), room_frames)
+        track(make(gap), room_frames)
     late = write_tum_trajectory(tmp_path / "late.txt", room_frames, offset=0.05)
     with pytest.raises(InputError, match="max_time_diff"):
-        fe.track(make(late), room_frames)
-    fe.track(make(late, max_time_diff=0.06), room_frames)  # within a wider tolerance: fine
+        track(make(late), room_frames)
+    track(make(late, max_time_diff=0.06), room_frames)  # within a wider tolerance: fine
 
 
 # ----------------------------------------------------------------------------- pipeline, CLI
 def test_sources_read_their_own_section():
     from gom_graph.config import load_config
-    from gom_graph import pipeline
+    from gom_graph.stages.odometry import make_pose_source
 
     config = load_config(overrides=["odometry.source=open3d-rgbd",
                                     "odometry.open3d_rgbd.method=magic"])
     with pytest.raises(InputError, match="open3d odometry method 'magic'"):
-        pipeline._pose_source(config)
+        make_pose_source(config)
     config = load_config(overrides=["odometry.source=host-drift", "odometry.host_drift.seed=7"])
-    assert pipeline._pose_source(config).config.seed == 7
+    assert make_pose_source(config).config.seed == 7
     with pytest.raises(InputError, match="host program"):
-        pipeline._pose_source(load_config(overrides=["odometry.source=given"]))
+        make_pose_source(load_config(overrides=["odometry.source=given"]))
 
 
 def test_estimate_odometry_keeps_per_step_covariances(room_frames):
     from gom_graph.config import load_config
-    from gom_graph import pipeline
+    from gom_graph.stages import odometry as stage_odometry
 
     config = load_config(overrides=["odometry.source=host-drift",
                                     "odometry.keyframes.min_translation=0.05"])
-    odometry = pipeline.estimate_odometry(room_frames, config)
+    odometry = stage_odometry.estimate_odometry(room_frames, config)
     keyframes = odometry.keyframes
     assert 2 < len(keyframes) < len(room_frames)
     assert len(odometry.step_covariances) == len(keyframes) - 1
-    trajectory = fe.track(POSE_SOURCES.create("host-drift"), room_frames, config.odometry.keyframes)
+    trajectory = track(POSE_SOURCES.create("host-drift"), room_frames, config.odometry.keyframes)
     for (i, j), cov in zip(zip(keyframes[:-1], keyframes[1:]), odometry.step_covariances):
         np.testing.assert_allclose(cov, trajectory.relative(i, j).covariance)
-    noise = pipeline.step_noise(odometry, len(keyframes), config)
+    noise = stage_odometry.step_noise(odometry, len(keyframes), config)
     assert isinstance(noise, list) and len(noise) == len(keyframes) - 1
     assert noise[0].shape == (6, 6)
     np.testing.assert_allclose(odometry.noise, np.median(
         [np.sqrt(np.diag(c)) for c in odometry.step_covariances], axis=0))
     odometry.step_covariances = None  # without them: the median sigmas
-    np.testing.assert_allclose(pipeline.step_noise(odometry, len(keyframes), config),
+    np.testing.assert_allclose(stage_odometry.step_noise(odometry, len(keyframes), config),
                                odometry.noise)
 
 
@@ -379,11 +384,12 @@ def _cli_map(tmp_path, monkeypatch, frames, *options):
 
     from fakes_io import fake_components
     from gom_graph import cli, pipeline
+    from gom_graph.stages.odometry import estimate_odometry
 
     seen = {}
 
     def estimate(frames, config):
-        seen["odometry"] = pipeline.estimate_odometry(frames, config)
+        seen["odometry"] = estimate_odometry(frames, config)
         return seen["odometry"]
 
     monkeypatch.setattr(pipeline, "default_components",
@@ -426,3 +432,49 @@ def test_cli_trajectory_bad_input(tmp_path, monkeypatch, content, message):
     assert "Traceback" not in result.output
     assert f"error: " in result.stderr and message in result.stderr, result.stderr
     assert not (tmp_path / "out").exists()
+
+
+# ----------------------------------------------------------------------------- the registry
+def test_the_odometry_section_is_built_from_the_registry():
+    """One sub-section per pose source with a config type, and nothing else per source: the
+    section's fields are ``source``, the registry's sections, ``keyframes``, ``step_noise``."""
+    import dataclasses
+
+    from gom_graph.odometry.config import OdometryConfig, pose_source
+    from gom_graph.odometry.host_drift import HostDriftConfig
+    from gom_graph.registry import section_name
+
+    configs = POSE_SOURCES.configs()
+    assert set(configs) == {"kiss-icp", "open3d-rgbd", "trajectory", "host-drift"}
+    assert {"ground-truth", "given"} <= set(POSE_SOURCES.names())
+    fields = {f.name: f.type for f in dataclasses.fields(OdometryConfig)}
+    assert set(fields) == {"source", "keyframes", "step_noise", *map(section_name, configs)}
+    for name, cls in configs.items():
+        assert fields[section_name(name)] is cls
+    section = OdometryConfig(source="host-drift", host_drift=HostDriftConfig(seed=3))
+    assert pose_source(section).config.seed == 3
+
+
+def test_a_new_pose_source_is_one_registration():
+    """A plug-in with a config type gets its section and is built from it (a fresh registry
+    standing for POSE_SOURCES)."""
+    import dataclasses
+
+    from gom_graph.registry import Registry, stage_config
+
+    @dataclasses.dataclass
+    class WheelConfig:
+        """Settings of a wheel-odometry source."""
+        slip: float = 0.1
+        """Slip fraction."""
+
+    registry = Registry("pose source")
+    registry.register("wheel-odometry", config=WheelConfig)(lambda config: ("wheel", config.slip))
+    registry.register("fixed")(lambda: "fixed")
+    Section = stage_config("Section", __name__, "A test section.", registry,
+                           head=[("source", str, dataclasses.field(default="fixed"))], tail=[])
+    section = Section(source="wheel-odometry", wheel_odometry=WheelConfig(slip=0.3))
+    assert registry.from_section(section) == ("wheel", 0.3)
+    assert registry.from_section(Section()) == "fixed"
+    with pytest.raises(InputError, match="unknown pose source 'rail'; known: fixed, wheel-odometry"):
+        registry.from_section(Section(source="rail"))

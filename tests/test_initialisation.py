@@ -24,6 +24,7 @@ from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation, prepare_observations, sample_rays
 from gom_graph.prior.base import Condition, NoiseSchedule, ShapePrior
 from gom_graph.shape.field import LatentSpec, ShapeDecoder
+from gom_graph.shape.model import ShapeModel
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
 
 # ----------------------------------------------------------------------------- the test object
@@ -142,8 +143,7 @@ class GaussianTestPrior(ShapePrior):
     noise prediction is ``sigma_t (z_t - alpha_t mu) / (alpha_t^2 std^2 + sigma_t^2)``."""
 
     def __init__(self, decoder: ShapeDecoder, means: dict[str, torch.Tensor], std: float) -> None:
-        self.decoder = decoder
-        self.latent_spec = decoder.spec
+        self.shape_model = ShapeModel(decoder, decoder.spec)
         self.schedule = make_schedule()
         self.means = means
         self.std = std
@@ -287,8 +287,8 @@ def test_one_sided_view_is_completed_away_from_the_camera() -> None:
 
 def test_template_points_lie_on_the_decoded_surface() -> None:
     prior = tiny_prior()
-    latent = prior.denormalise(prior.mean_latent("chair"))
-    points, normals = latent_surface_points(prior.decoder, latent, 500, 24)
+    latent = prior.shape_model.denormalise(prior.mean_latent("chair"))
+    points, normals = latent_surface_points(prior.shape_model.decoder, latent, 500, 24)
     assert points.shape == (500, 3) and normals.shape == (500, 3)
     assert np.percentile(np.abs(chair_sdf(points)), 90) < 0.1
     # normals point outward: a step along them increases the true sdf
@@ -332,7 +332,7 @@ def test_typical_aspect_prefers_the_prior_hook_then_the_table() -> None:
         def typical_half_extents(self, prompt: str):
             return (0.5, 0.2, 0.1) if "chair" in prompt else None
 
-    hooked = WithHook(prior.decoder, prior.means, prior.std)
+    hooked = WithHook(prior.shape_model.decoder, prior.means, prior.std)
     assert np.allclose(typical_aspect(hooked, "a chair", table), (0.5, 0.2, 0.1))
     assert np.allclose(typical_aspect(hooked, "a table", table), 1.0)
 

@@ -22,11 +22,13 @@ from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.data.trajectory import make_trajectory
 from gom_graph.errors import InputError
 from gom_graph.geometry import rot_z
-from gom_graph.masks import MASK_SOURCES, run_mask_stage
-from gom_graph.masks import geometric
+from gom_graph.masks import geometric, run_mask_stage
 from gom_graph.masks.auto import auto_choice
-from gom_graph.masks.base import UNLABELLED, CategoriseConfig, GeometricMaskConfig, MaskConfig
-from gom_graph.masks.categorise import CandidateScore, choose_category
+from gom_graph.masks.base import UNLABELLED
+from gom_graph.masks.categorise import CandidateScore, CategoriseConfig, choose_category
+from gom_graph.masks.config import MaskConfig
+from gom_graph.masks.geometric import GeometricMaskConfig
+from gom_graph.registry import MASK_SOURCES
 from gom_graph.types import GroundTruthObject, ObjectPose
 
 MIN_PIXELS = 150
@@ -162,6 +164,46 @@ def test_flat_and_small_clusters_are_rejected():
     assert geometric.rejection(poster, config) == "too flat"
     assert geometric.rejection(poster[:20], config) == "too small"
     assert geometric.rejection(box_surface([0, 0, 0], [0.5, 0.4, 0.6], v), config) is None
+
+
+def test_a_piece_of_wall_is_rejected_and_a_low_bed_is_not():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    wall = box_surface([0, 0, 0], [2.4, 0.1, 2.0], v)
+    bed = box_surface([0, 0, 0], [2.1, 1.6, 0.35], v)
+    assert geometric.rejection(wall, config) == "a piece of wall"
+    assert geometric.rejection(bed, config) is None
+
+
+def test_weak_links_split_two_objects_but_not_one():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    table = box_surface([0, 0, 0], [0.9, 0.6, 0.75], v)
+    shelf = box_surface([1.2, 0, 0], [1.5, 0.6, 1.0], v)
+    xs = np.arange(0.9 + v, 1.2 - v / 2, v)              # mixed-depth voxels between them
+    bridge = np.stack([xs, np.full(len(xs), 0.3), np.full(len(xs), 0.6)], 1)
+    points = np.concatenate([table, shelf, bridge])
+    counts = np.concatenate([np.full(len(table) + len(shelf), 10), np.ones(len(bridge), int)])
+    assert len(np.unique(geometric.connected_clusters(points, v))) == 1  # one cluster by contact
+    parts = geometric.split_weak_links(points, counts, config)
+    assert len(parts) == 2 and sum(len(p) for p in parts) == len(points)
+    in_table = [np.isin(np.arange(len(table)), p).sum() for p in parts]
+    in_shelf = [np.isin(np.arange(len(table), len(table) + len(shelf)), p).sum() for p in parts]
+    assert sorted(in_table) == [0, len(table)] and sorted(in_shelf) == [0, len(shelf)]
+    weak_spots = np.where(np.arange(len(table)) % 7 == 0, 1, 10)
+    assert len(geometric.split_weak_links(table, weak_spots, config)) == 1
+
+
+def test_remnants_next_to_the_floor_are_room_structure():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    plane = geometric.Plane(np.array([0.0, 0.0, 1.0, 0.0]), np.arange(len(floor(3.0, v))))
+    structure = [(plane, geometric.cKDTree(floor(3.0, v)))]
+    bump = box_surface([0.5, 0.5, v], [1.1, 0.9, 0.11], v)       # a floor bump, 11 cm high
+    chair = box_surface([0.5, 0.5, v], [1.0, 1.0, 0.8], v)
+    assert geometric.hugs_structure(bump, structure, config)
+    assert not geometric.hugs_structure(chair, structure, config)
+    assert not geometric.hugs_structure(bump, structure, GeometricMaskConfig(structure_band=0.0))
 
 
 # ----------------------------------------------------------------------------- folder, dataset, auto
@@ -312,3 +354,17 @@ def test_geometric_masks_find_the_tum_cabinet(shared_data):
         geometric.frame_points(f, 4.0)[1]] == largest)] for f in masked])
     extents = np.percentile(points, 98, 0) - np.percentile(points, 2, 0)
     assert 0.3 < extents[2] < 1.5 and extents[:2].max() < 2.0  # cabinet-sized, not the room
+
+
+def test_the_masks_section_is_built_from_the_registry():
+    """Mask sources are registered in MASK_SOURCES; a source with a config type (geometric) gets
+    its own sub-section of ``masks``, and the CLI's ``--masks NAME`` knows every source."""
+    import dataclasses
+
+    assert set(MASK_SOURCES.names()) == {"auto", "dataset", "folder", "geometric"}
+    assert MASK_SOURCES.configs() == {"geometric": GeometricMaskConfig}
+    fields = [f.name for f in dataclasses.fields(MaskConfig)]
+    assert fields == ["source", "folder", "prompt", "geometric", "categorise"]
+    assert MaskConfig(geometric=GeometricMaskConfig(voxel_size=0.05)).geometric.voxel_size == 0.05
+    assert cli.mask_source_names() == ["auto", "dataset", "geometric"]
+    assert cli.mask_overrides("geometric", None) == ["masks.source=geometric"]

@@ -128,3 +128,38 @@ def test_mapper_config_builds_the_shared_model():
     model = config.observation_model()
     assert (model.depth_sigma, model.band_pixels, model.mask_fraction) == (0.03, 6, 0.6)
     assert ObservationModel().band_pixels == MapperConfig().band_pixels
+
+
+def test_alternation_never_raises_the_objective():
+    """Round after round of (latent refinement, graph solve), the graph's error with the new
+    latents never rises above the previous solve's (within sampling noise): the refinement
+    descends the objective the solve descends. Observation-only mode: the prior step follows
+    another term."""
+    from gom_graph.graph.backend_config import BackendConfig
+    from gom_graph.graph.batch import map_sequence
+    from gom_graph.graph.objects import default_refiner
+    from gom_graph.graph.refinement import Refinement
+    from gom_graph.shape.renderer import RenderConfig
+    from gom_graph.viz.sink import NullSink
+
+    frames = [o.frame for o in scene()]
+    prior = tiny_prior()
+    mapper_config = MapperConfig(iterations=24, rays_per_iteration=256, points_per_iteration=256,
+                                 mesh_resolution=0, render=RenderConfig(n_samples=16),
+                                 detail=DetailConfig(enabled=False))
+    rounds = 4
+    config = BackendConfig(rounds=rounds, refine_iterations=10, round_relative_tol=0.0,
+                           round_pose_tol=0.0, compute_covariances=False,
+                           refine_accept_tolerance=0.0)
+    refinement = Refinement(default_refiner(prior, NullSink(), mapper_config), mode="no-prior")
+    rng = np.random.default_rng(0)
+    odometry = [f.T_world_cam for f in frames]
+    result = map_sequence(frames, odometry, (0.01, 0.02), prior, config, refinement=refinement)
+    stats = result.stats
+    assert stats["rounds"] == rounds
+    for k in range(1, rounds):
+        previous, start = stats[f"graph_error_round{k - 1}"], stats[f"graph_error_round{k}_start"]
+        assert start <= previous * (1 + 1e-9), (k, start, previous)
+        assert stats[f"graph_error_round{k}"] <= start, "LM never raises its error"
+    assert stats[f"graph_error_round{rounds - 1}"] < 0.8 * stats["graph_error_initial"]
+    del rng

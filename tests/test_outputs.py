@@ -13,6 +13,8 @@ import trimesh
 
 from fakes_io import fake_components, fake_map_sequence, make_frame
 from gom_graph import pipeline
+from gom_graph.stages.evaluation import match_ground_truth
+from gom_graph.stages.outputs import crop_views
 from gom_graph.config import config_from_dict, config_to_yaml, load_config, read_yaml
 from gom_graph.errors import InputError
 from gom_graph.io import outputs
@@ -165,7 +167,7 @@ def test_ground_truth_matching_ignores_ids():
     mapped = [MappedObject(10, "table", "table", gt_pose(2), torch.zeros(1)),
               MappedObject(11, "chair", "chair", gt_pose(1), torch.zeros(1)),
               MappedObject(12, "bed", "bed", gt_pose(9), torch.zeros(1))]  # far from everything
-    matches = pipeline.match_ground_truth(mapped, truth, max_distance=0.5)
+    matches = match_ground_truth(mapped, truth, max_distance=0.5)
     assert {k: v.object_id for k, v in matches.items()} == {10: 2, 11: 1}
 
 
@@ -179,7 +181,7 @@ def test_view_crops_without_instance_masks_use_the_projected_box():
     # a box 2 m in front of the camera (camera looks along world +x from y = 0, z = 0.5)
     pose = ObjectPose(np.eye(3), [2.0, 0.0, 0.5], [0.2, 0.2, 0.2])
     obj = MappedObject(5, "box", "box", pose, torch.zeros(1), coloured_box(pose), [], [0])
-    crops = pipeline.crop_views([frame], obj, n=2)
+    crops = crop_views([frame], obj, n=2)
     assert len(crops) == 1
     h, w = crops[0].shape[:2]
     assert 4 < w < 32 and 4 < h < 24  # a crop around the box, not the whole frame

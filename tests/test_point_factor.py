@@ -16,9 +16,8 @@ from gom_graph.errors import InputError
 from gom_graph.factors.points import (PointFactorBatch, PointFactorConfig, PointSample,
                                       canonical_points, point_factor, sample_points)
 from gom_graph.factors.priors import log_scale_prior, pose_prior
-from gom_graph.factors.rendering import ellipsoid_field
-from gom_graph.factors.synthetic import default_scene, raycast_frame
 from gom_graph.mapping.losses import huber
+from gom_graph.testing import default_scene, ellipsoid_field, raycast_frame
 
 
 def _dims(key: int) -> int:

@@ -14,6 +14,7 @@ from gom_graph.prior.text import category_prompt
 from gom_graph.prior.training import BundledTrainConfig, PriorTrainConfig, train_bundled, train_prior
 from gom_graph.registry import PRIORS
 from gom_graph.shape.field import LatentSpec, ShapeDecoder
+from gom_graph.shape.model import ShapeModel
 
 TOY_SPEC = LatentSpec(channels=1, resolution=2)  # D = 8
 
@@ -22,9 +23,8 @@ class GaussianPrior(ShapePrior):
     """Data ~ N(mu, s^2 I): eps_hat(z_t) = E[eps | z_t] is known in closed form."""
 
     def __init__(self, mu: torch.Tensor, s: float) -> None:
-        self.latent_spec = TOY_SPEC
+        self.shape_model = ShapeModel(ShapeDecoder(TOY_SPEC), TOY_SPEC)
         self.schedule = CosineSchedule(1000)
-        self.decoder = ShapeDecoder(TOY_SPEC)
         self.mu, self.s = mu, s
 
     def encode_prompt(self, prompt: str) -> Condition:
@@ -126,9 +126,9 @@ def test_normaliser_floors_std():
 
 def test_normalise_round_trip(trained):
     lat, _ = two_category_latents()
-    z = trained.normalise(lat)
+    z = trained.shape_model.normalise(lat)
     assert z.shape == (len(lat), SPEC.size)
-    torch.testing.assert_close(trained.denormalise(z), lat, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(trained.shape_model.denormalise(z), lat, atol=1e-5, rtol=1e-5)
     assert abs(float(z[:, :-8].std()) - 1.0) < 0.1
 
 
@@ -191,7 +191,7 @@ def test_predicted_noise_passes_identity_through(trained):
 
 def test_mean_latent_by_category(trained):
     lat, cats = two_category_latents()
-    z = trained.normalise(lat)
+    z = trained.shape_model.normalise(lat)
     torch.testing.assert_close(trained.mean_latent("a table"), z[48:].mean(0))
     torch.testing.assert_close(trained.mean_latent("a thing"), z.mean(0), atol=1e-5, rtol=0)
 
@@ -242,22 +242,29 @@ def test_train_bundled_writes_both_files(tmp_path, monkeypatch):
     prior = train_bundled(cfg)
     loaded = BundledPrior.load(tmp_path / "weights", encoder=fake_encoder)
     assert loaded.categories == prior.categories == CATS
-    torch.testing.assert_close(loaded.decoder.sdf_head.weight, decoder.sdf_head.weight)
+    torch.testing.assert_close(loaded.shape_model.decoder.sdf_head.weight, decoder.sdf_head.weight)
 
 
 def test_shipped_weights_if_present():
     from gom_graph.prior.bundled import WEIGHTS_DIR
+    from gom_graph.shape.model import WEIGHTS_DIR as SHAPE_WEIGHTS_DIR
 
-    if not (WEIGHTS_DIR / PRIOR_FILE).is_file() or not (WEIGHTS_DIR / DECODER_FILE).is_file():
+    if not (WEIGHTS_DIR / PRIOR_FILE).is_file() or not (SHAPE_WEIGHTS_DIR / DECODER_FILE).is_file():
         pytest.skip("the bundled weights are not built (gom-graph train-prior)")
+    assert not (WEIGHTS_DIR / DECODER_FILE).exists()  # the decoder belongs to the shape model
     prior = BundledPrior.load()
     assert prior.latent_spec.size == prior.denoiser.dim
+    assert prior.shape_model.normaliser is prior.normaliser and prior.shape_model.is_network
+    named = BundledPrior.load(WEIGHTS_DIR / PRIOR_FILE)  # the shipped prior by path: same decoder
+    assert torch.equal(named.shape_model.decoder.sdf_head.weight,
+                       prior.shape_model.decoder.sdf_head.weight)
     cat = prior.categories[0]
     cond = prior.encode_prompt(category_prompt(cat))
     assert cond.category == cat and not prior.prompt_encoder.encoder_used
     z = prior.sample(category_prompt(cat), n=8, steps=20, generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(z).all() and 0.3 < float(z.std()) < 3.0
-    assert math.isfinite(float(prior.decoder(prior.denormalise(z[0]), torch.zeros(4, 3))[0].sum()))
+    shape = prior.shape_model
+    assert math.isfinite(float(shape.decoder(shape.denormalise(z[0]), torch.zeros(4, 3))[0].sum()))
 
 
 def test_energy_is_lower_near_the_data_and_deterministic(toy):

@@ -108,7 +108,9 @@ def test_map_after_a_killed_run_leaves_no_staging_folder(tmp_path, monkeypatch):
 
 
 # ----------------------------------------------------------------------------- kill -9
-TINY_RUN = ["-c", "gom_graph/configs/demo.yaml", "--set", "mapper.iterations=5",
+# ground-truth cameras: kiss-icp needs more than a handful of tiny frames to track
+TINY_RUN = ["-c", "gom_graph/configs/demo.yaml", "--set", "odometry.source=ground-truth",
+            "--set", "mapper.iterations=5",
             "--set", "backend.rounds=1", "--set", "backend.refine_iterations=5",
             "--set", "mapper.mesh_resolution=16", "--set", "evaluation.num_samples=300"]
 TIMING_STATS = ("seconds",)

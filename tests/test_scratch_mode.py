@@ -5,7 +5,8 @@ import json
 import pytest
 import torch
 
-from gom_graph import pipeline
+from gom_graph.stages.batch import run_batch
+from gom_graph.stages.checks import load_plugins
 from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
 from gom_graph.data.generate import generate_dataset
 from gom_graph.errors import PriorUnavailableError
@@ -28,9 +29,9 @@ def sequence(tmp_path_factory):
 
 
 def test_map_in_scratch_mode_saves_sphere_codes(sequence, tmp_path) -> None:
-    pipeline.load_plugins()
+    load_plugins()
     config = load_config(None, TINY + ["mode=scratch"], layers=(DEFAULT_CONFIG, DEMO_CONFIG))
-    results = pipeline.run_batch([sequence], tmp_path / "out", config)
+    results = run_batch([sequence], tmp_path / "out", config)
     assert [r.ok for _, r in results] == [True], results[0][1].error
     out = tmp_path / "out" / sequence.name
     doc = json.loads((out / "map.json").read_text())

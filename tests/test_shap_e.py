@@ -63,8 +63,8 @@ def test_latent_spec_and_schedule(shap_e):
     assert shap_e.latent_spec.shape == (TOKENS, DIM) and shap_e.latent_spec.size == TOKENS * DIM
     assert isinstance(shap_e.schedule, ExpSchedule) and shap_e.schedule.num_train_steps == 1024
     lat = torch.randn(2, TOKENS, DIM)
-    z = shap_e.normalise(lat)
-    assert z.shape == (2, TOKENS * DIM) and torch.equal(shap_e.denormalise(z), lat)
+    z = shap_e.shape_model.normalise(lat)
+    assert z.shape == (2, TOKENS * DIM) and torch.equal(shap_e.shape_model.denormalise(z), lat)
 
 
 def test_prompt_embedding_matches_pipeline(shap_e, parts):
@@ -130,7 +130,7 @@ def test_noise_predict_gradient_and_sample_run(shap_e):
 
 
 def test_decoder_is_differentiable_and_side_effect_free(shap_e):
-    dec = shap_e.decoder
+    dec = shap_e.shape_model.decoder
     before = {k: v.clone() for k, v in dec.renderer.mlp.state_dict().items()}
     latent = (0.1 * torch.randn(TOKENS, DIM)).requires_grad_(True)
     points = torch.rand(5, 7, 3) * 2 - 1

@@ -184,7 +184,7 @@ def test_write_read_round_trip(tmp_path: Path) -> None:
         np.testing.assert_allclose(loaded.T_world_cam, original.T_world_cam, atol=1e-8)
         assert loaded.timestamp == pytest.approx(original.timestamp, abs=1e-6)
         assert loaded.instance_labels == {1: "chair", 2: "table"}
-    objects = sequence.ground_truth_objects()
+    objects = sequence.ground_truth()
     assert [o.category for o in objects] == ["chair", "table"]
     np.testing.assert_allclose(objects[0].pose.scale, [0.3, 0.2, 0.4])
     np.testing.assert_allclose(objects[0].mesh_world.bounds, [[-0.3, -0.2, 0.0], [0.3, 0.2, 0.8]])

@@ -1,7 +1,8 @@
-# `gom-graph demo`: one small synthetic test scene mapped on CPU in a few minutes.
+# `gom-graph demo`: one small synthetic test scene mapped on CPU in a few minutes, on the
+# design card's path: kiss-icp odometry, then the graph with the objects, then the meshes.
 # Applied on top of default.yaml; --config and --set still override it.
 odometry:
-  source: ground-truth
+  source: kiss-icp
 backend:
   rounds: 2
   refine_iterations: 20

@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import logging
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -26,6 +25,7 @@ from gom_graph.data.image_io import (check_depth_scale, check_depth_scale_value,
                                      read_depth_png, read_label_png)
 from gom_graph.errors import InputError
 from gom_graph.geometry import check_rigid
+from gom_graph.data.dataset import Dataset
 from gom_graph.registry import DATASETS
 from gom_graph.types import CameraIntrinsics, RGBDFrame
 
@@ -78,7 +78,7 @@ def read_pose(path: Path) -> np.ndarray | None:
         return None
 
 
-class ScanNetScene:
+class ScanNetScene(Dataset):
     """One exported ScanNet scene; frames are read from disk only when asked for.
 
     Args:
@@ -130,10 +130,7 @@ class ScanNetScene:
     def __len__(self) -> int:
         return len(self.frame_ids)
 
-    def __getitem__(self, index: int) -> RGBDFrame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(f"frame {index} of a {len(self)}-frame scene")
-        index %= len(self)
+    def read_frame(self, index: int) -> RGBDFrame:
         frame_id = self.frame_ids[index]
         size = (self.intrinsics.width, self.intrinsics.height)
         depth_path = self.root / "depth" / f"{frame_id}.png"
@@ -157,9 +154,6 @@ class ScanNetScene:
         mask = read_label_png(mask_path, size=size)
         present = [int(i) for i in np.unique(mask) if i != 0]
         return mask, {i: self.labels.get(i, "unknown") for i in present}
-
-    def __iter__(self) -> Iterator[RGBDFrame]:
-        return (self[i] for i in range(len(self)))
 
     def poses(self) -> list[np.ndarray]:
         return list(self._poses)

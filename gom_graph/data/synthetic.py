@@ -23,7 +23,7 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Iterable
 
 import numpy as np
 import trimesh
@@ -33,6 +33,7 @@ from gom_graph.data.image_io import (check_depth_scale_value, read_colour, read_
                                      read_label_png, read_text_rows)
 from gom_graph.errors import InputError
 from gom_graph.io.atomic import atomic_output_dir
+from gom_graph.data.dataset import Dataset
 from gom_graph.registry import DATASETS
 from gom_graph.types import CameraIntrinsics, GroundTruthObject, ObjectPose, RGBDFrame
 
@@ -175,7 +176,7 @@ def read_poses(path: Path) -> list[_PoseRecord]:
     return records
 
 
-class SyntheticSequence:
+class SyntheticSequence(Dataset):
     """A synthetic sequence folder, read lazily: images are loaded when a frame is requested."""
 
     def __init__(self, root: str | Path) -> None:
@@ -225,10 +226,7 @@ class SyntheticSequence:
     def __len__(self) -> int:
         return len(self.records)
 
-    def __getitem__(self, index: int) -> RGBDFrame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(f"frame {index} of a {len(self)}-frame sequence")
-        index %= len(self)
+    def read_frame(self, index: int) -> RGBDFrame:
         name = frame_name(index)
         size = (self.intrinsics.width, self.intrinsics.height)
         colour = read_colour(self.root / "colour" / name)
@@ -246,9 +244,6 @@ class SyntheticSequence:
         return RGBDFrame(index=index, timestamp=record.timestamp, colour=colour, depth=depth,
                          intrinsics=self.intrinsics, T_world_cam=record.T_world_cam,
                          instance_mask=mask, instance_labels={i: self.labels[i] for i in present})
-
-    def __iter__(self) -> Iterator[RGBDFrame]:
-        return (self[i] for i in range(len(self)))
 
     def poses(self) -> list[np.ndarray]:
         """Camera-to-world poses of all frames, without reading any image."""
@@ -274,10 +269,6 @@ class SyntheticSequence:
             mesh = _load_mesh(self.root / "gt" / mesh_file) if load_meshes else None
             objects.append(GroundTruthObject(object_id, category, pose, mesh))
         return objects
-
-    def ground_truth_objects(self) -> list[GroundTruthObject]:
-        """Ground-truth objects with their world meshes (the name the pipeline looks for)."""
-        return self.ground_truth()
 
 
 def _load_mesh(path: Path) -> trimesh.Trimesh:

@@ -18,7 +18,6 @@ import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -27,6 +26,7 @@ from gom_graph.data.image_io import (check_depth_scale, check_depth_scale_value,
                                      read_depth_png, read_text_rows)
 from gom_graph.errors import InputError
 from gom_graph.geometry import make_T
+from gom_graph.data.dataset import Dataset
 from gom_graph.registry import DATASETS
 from gom_graph.types import CameraIntrinsics, RGBDFrame
 
@@ -166,7 +166,7 @@ def default_intrinsics(root: Path) -> CameraIntrinsics:
     return TUM_INTRINSICS[camera]
 
 
-class TUMSequence:
+class TUMSequence(Dataset):
     """A TUM RGB-D sequence; frames are read from disk only when asked for.
 
     Args:
@@ -204,10 +204,7 @@ class TUMSequence:
     def __len__(self) -> int:
         return len(self.records)
 
-    def __getitem__(self, index: int) -> RGBDFrame:
-        if not -len(self) <= index < len(self):
-            raise IndexError(f"frame {index} of a {len(self)}-frame sequence")
-        index %= len(self)
+    def read_frame(self, index: int) -> RGBDFrame:
         record = self.records[index]
         size = (self.intrinsics.width, self.intrinsics.height)
         colour = read_colour(record.colour_path)
@@ -222,9 +219,6 @@ class TUMSequence:
             check_depth_scale(depth, self.depth_scale, record.depth_path)
         return RGBDFrame(index=index, timestamp=record.timestamp, colour=colour, depth=depth,
                          intrinsics=self.intrinsics, T_world_cam=record.T_world_cam)
-
-    def __iter__(self) -> Iterator[RGBDFrame]:
-        return (self[i] for i in range(len(self)))
 
     def poses(self) -> list[np.ndarray | None]:
         """Ground-truth camera-to-world poses of all frames, without reading any image."""

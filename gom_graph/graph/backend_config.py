@@ -37,6 +37,11 @@ class BackendConfig:
     """Which observation factors (rendering, point-to-surface) link objects and cameras."""
     odometry_robust_k: float | None = 3.0
     """Huber threshold (Mahalanobis, in sigmas) of the odometry factors; None: Gaussian."""
+    refine_accept_tolerance: float | None = 0.1
+    """A latent refinement that raises its object's observation error (the graph's objective)
+    by more than this fraction is undone, so the alternation does not undo its own steps; the
+    slack lets the prior step trade a little data fit for a likelier shape. 0: strictly
+    monotone; None: keep every refinement."""
     reanchor: ReanchorConfig = ReanchorConfig()
     """Offer objects their cameras' correction after each solve (``graph.reanchor``)."""
     association: AssociationConfig = AssociationConfig()

@@ -10,6 +10,7 @@ Each round: (a) every object's latent is refined with poses fixed (``graph.refin
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from typing import Any
@@ -63,6 +64,8 @@ class BatchProblem:
         self.last_graph: gtsam.NonlinearFactorGraph | None = None
         self.last_values: gtsam.Values | None = None
         self.n_reanchored = 0
+        self.n_refinements_undone = 0
+        """Latent refinements undone because they raised the objective (``keep_better``)."""
         """Objects that took their re-anchored pose, over all solves."""
 
     def observations_of(self, record: ObjectRecord) -> list:
@@ -156,6 +159,32 @@ class BatchProblem:
             log.info("%d object(s) re-anchored to their corrected cameras", taken)
         return taken
 
+    def snapshot(self, records: list[ObjectRecord]) -> dict[int, tuple[Any, float]]:
+        """Each record's state (a copy) and its observation error, before a refinement."""
+        return {r.object_id: (copy.deepcopy(r.state), self.observation_error(r, *state_pose(r.state)))
+                for r in records}
+
+    def keep_better(self, records: list[ObjectRecord], saved: dict[int, tuple[Any, float]],
+                    tolerance: float | None) -> int:
+        """Undo a refinement that raised an object's observation error (the graph's objective,
+        on its fixed samples) by more than ``tolerance`` (a fraction; None: keep every
+        refinement). Returns how many were undone."""
+        if tolerance is None:
+            return 0
+        undone = 0
+        for record in records:
+            state, error_before = saved[record.object_id]
+            if getattr(state, "base", None) != getattr(record.state, "base", None):
+                continue  # the mode switched the shape's base (scratch): not comparable
+            error_after = self.observation_error(record, *state_pose(record.state))
+            if error_after > (1.0 + tolerance) * error_before:
+                log.info("object %d: refinement raised its observation error %.4g -> %.4g; "
+                         "undone", record.object_id, error_before, error_after)
+                record.state = state
+                undone += 1
+        self.n_refinements_undone += undone
+        return undone
+
     def observation_error(self, record: ObjectRecord, pose: gtsam.Pose3,
                           log_scale: np.ndarray) -> float:
         """The object's observation factors' error at ``pose`` under the current cameras."""
@@ -233,14 +262,17 @@ def run_rounds(problem: BatchProblem, refinement: Refinement, config: BackendCon
     previous = None
     for round_index in range(config.rounds):
         records = list(problem.objects.values())
+        saved = problem.snapshot(records)
         refinement.refine(records, [problem.observations_of(r) for r in records],
                           config.refine_iterations, round_index)
+        problem.keep_better(records, saved, config.refine_accept_tolerance)
         before, after, moved = problem.solve()
         sink.log_scalar("graph/error", after, round_index)
         log.info("round %d: graph error %.4g -> %.4g, largest move %.2e", round_index, before, after, moved)
         stats.update({"graph_error_initial": stats.get("graph_error_initial", before),
                       "graph_error": after, "rounds": float(round_index + 1),
-                      "reanchored": float(problem.n_reanchored)})
+                      "reanchored": float(problem.n_reanchored),
+                      "refinements_undone": float(problem.n_refinements_undone)})
         stats[f"graph_error_round{round_index}"] = after
         stats[f"graph_error_round{round_index}_start"] = before
         converged = previous is not None and (previous - after) <= config.round_relative_tol * max(previous, 1e-12)
@@ -267,4 +299,5 @@ def batch_result(problem: BatchProblem, frames: list[RGBDFrame], config: Backend
         objects.append(mapped_object(record, problem.prior, pose, log_scale, cov, resolution,
                                      problem.detail_spec, refinement.prompt_of(record.label)))
     return MapResult(objects=objects, T_world_cam=dict(problem.cameras),
-                     timestamps={f.index: f.timestamp for f in frames})
+                     timestamps={f.index: f.timestamp for f in frames},
+                     T_world_cam_odometry=dict(problem.odometry))

@@ -62,6 +62,8 @@ class IncrementalMapper:
         """(frame index, odometry T_world_cam) of the previous frame."""
         self.n_frames = 0
         self.timestamps: dict[int, float] = {}
+        self.odometry: dict[int, np.ndarray] = {}
+        """The front-end's pose of each keyframe (before the graph)."""
         """Frame index -> timestamp of every frame added."""
 
     def add_frame(self, frame: RGBDFrame, T_world_cam_odometry: np.ndarray,
@@ -90,6 +92,7 @@ class IncrementalMapper:
         self.layer.commit(update, list(result.getNewFactorsIndices())[n_host:])
         self._last = (frame.index, T_odom)
         self.timestamps[frame.index] = frame.timestamp
+        self.odometry[frame.index] = T_odom
         self.n_frames += 1
         if self.config.refine_every and self.n_frames % self.config.refine_every == 0:
             result = self._refine_latents()
@@ -111,7 +114,8 @@ class IncrementalMapper:
                    for k in values.keys() if gtsam.Symbol(k).chr() == ord("x")}
         cov_source = self.isam if self.config.compute_covariances else None
         return MapResult(objects=self.layer.mapped_objects(values, cov_source, mesh_resolution),
-                         T_world_cam=cameras, timestamps=dict(self.timestamps))
+                         T_world_cam=cameras, timestamps=dict(self.timestamps),
+                         T_world_cam_odometry=dict(self.odometry))
 
     def graph_error(self) -> float:
         """Error of iSAM2's factors at the current estimate."""

@@ -123,8 +123,8 @@ def with_camera(frame: RGBDFrame, T_world_cam: np.ndarray) -> RGBDFrame:
 # ----------------------------------------------------------------------------- fields and codes
 def detail_spec(prior: Any, mapper_config: Any = None) -> DetailSpec | None:
     """Detail grid sizes of the objects' codes: the mapper config's (or the default), or None
-    when the prior's decoder is not a network (analytic stand-ins read their raw latents)."""
-    if not isinstance(getattr(prior, "decoder", None), torch.nn.Module):
+    when the prior's shape model is not a network (analytic stand-ins read their raw latents)."""
+    if not prior.shape_model.is_network:
         return None
     return getattr(mapper_config, "detail", DetailConfig()).spec
 
@@ -132,8 +132,9 @@ def detail_spec(prior: Any, mapper_config: Any = None) -> DetailSpec | None:
 def object_field(prior: Any, spec: DetailSpec | None) -> Any:
     """The float64 field model of the rendering factors: the combined field
     (``shape.detail.DetailField``) over object codes, or the decoder alone without a spec."""
-    decoder = float64_field(prior.decoder)
-    return decoder if spec is None else DetailField(decoder, prior.latent_spec.shape, spec)
+    shape = prior.shape_model
+    decoder = float64_field(shape.decoder)
+    return decoder if spec is None else DetailField(decoder, shape.latent_spec.shape, spec)
 
 
 def state_detail(state: Any) -> torch.Tensor | None:
@@ -148,7 +149,7 @@ def object_latent(prior: Any, state: Any, spec: DetailSpec | None = None) -> tor
     """What the factors' field reads for a state, float64 and detached (held fixed): with a
     detail ``spec`` the code [latent | base | detail] (zero detail for a state without grids),
     else the raw latent of the decoder."""
-    latent = prior.denormalise(torch.as_tensor(state.z).detach()).detach().double()
+    latent = prior.shape_model.denormalise(torch.as_tensor(state.z).detach()).detach().double()
     if spec is None:
         return latent
     detail = state_detail(state)
@@ -195,7 +196,7 @@ def mapped_object(record: ObjectRecord, prior: Any, pose: gtsam.Pose3, log_scale
     its world mesh (marching cubes of the combined field at that grid resolution).
     ``prompt``: the text its shape was conditioned on (default: its label)."""
     object_pose = ObjectPose(pose.rotation().matrix(), pose.translation(), np.exp(log_scale))
-    latent = prior.denormalise(torch.as_tensor(record.state.z).detach())
+    latent = prior.shape_model.denormalise(torch.as_tensor(record.state.z).detach())
     detail = state_detail(record.state)
     mapped = MappedObject(
         object_id=record.object_id, category=record.label,
@@ -217,9 +218,10 @@ def world_mesh(prior: Any, mapped: MappedObject, resolution: int,
         return None
     from gom_graph.shape.mesh import extract_mesh, mesh_to_world
 
+    shape = prior.shape_model
     if mapped.detail is None:
-        mesh = extract_mesh(prior.decoder, mapped.latent, resolution)
+        mesh = shape.extract_mesh(mapped.latent, resolution)
     else:
-        field = DetailField(prior.decoder, prior.latent_spec.shape, spec or DetailConfig().spec)
+        field = DetailField(shape.decoder, shape.latent_spec.shape, spec or DetailConfig().spec)
         mesh = extract_mesh(field, mapped.code(), resolution)
     return None if mesh is None else mesh_to_world(mesh, mapped.pose)

@@ -364,7 +364,7 @@ def mean_latent_init(prior: ShapePrior, prompt: str, generator: torch.Generator)
 
 def gaussian_latent_init(prior: ShapePrior, prompt: str, generator: torch.Generator) -> torch.Tensor:
     """z ~ N(0, I) in the normalised latent space (a random, usually meaningless shape)."""
-    return torch.randn(prior.latent_spec.size, generator=generator)
+    return torch.randn(prior.shape_model.latent_spec.size, generator=generator)
 
 
 def sampled_latent_init(prior: ShapePrior, prompt: str, generator: torch.Generator) -> torch.Tensor:

@@ -158,15 +158,17 @@ class ObjectMapper:
         self._obs_config = replace(config.observations, band_pixels=config.band_pixels)
         # The decoder is shared and frozen: call it on detached weights so no gradient is
         # accumulated into it.
-        decoder = prior.decoder
+        self.shape = prior.shape_model
+        """The prior's shape model: decoder, latent layout, normalisation."""
+        decoder = self.shape.decoder
         self._decoder_weights = {**{k: v.detach() for k, v in decoder.named_parameters()},
                                  **dict(decoder.named_buffers())}
         weights = self._decoder_weights
         self.code_field = DetailField(
             lambda latent, points: functional_call(decoder, weights, (latent, points)),
-            prior.latent_spec.shape, config.detail.spec)
+            self.shape.latent_spec.shape, config.detail.spec)
         """The combined field ``(object code, points) -> (sdf, rgb)`` (``shape.detail``)."""
-        self._sphere_field = DetailField(None, prior.latent_spec.shape, config.detail.spec)
+        self._sphere_field = DetailField(None, self.shape.latent_spec.shape, config.detail.spec)
         """The same for codes on the sphere base, without evaluating the decoder."""
 
     # ------------------------------------------------------------------ public API
@@ -206,9 +208,9 @@ class ObjectMapper:
                         template_z: torch.Tensor) -> list[PoseHypothesis]:
         """ICP's yaw hypotheses for the shape of ``template_z``, best ICP score first."""
         batch = self.prepare(observations)
-        latent = self.prior.denormalise(template_z.to(torch.float32))
+        latent = self.shape.denormalise(template_z.to(torch.float32))
         points_obj, normals_obj = latent_surface_points(
-            self.prior.decoder, latent, self._icp_config.template_points,
+            self.shape.decoder, latent, self._icp_config.template_points,
             self._icp_config.template_resolution, seed=self.config.seed)
         typical = typical_half_extents(self.prior, prompt, self._icp_config)
         aspect = typical_aspect(self.prior, prompt, self._icp_config)
@@ -267,7 +269,7 @@ class ObjectMapper:
         if not state.is_finite():
             raise InputError(f"object {object_id}: refinement diverged (non-finite state)")
         cond = self.prior.encode_prompt(prompt)
-        latent = self.prior.denormalise(state.z).detach()
+        latent = self.shape.denormalise(state.z).detach()
         pose = state.pose()
         detail = state.detail()
         mapped = MappedObject(
@@ -303,8 +305,8 @@ class ObjectMapper:
     def field(self, z: torch.Tensor):
         """The decoded neural field of normalised latent ``z`` alone (no detail grids):
         canonical points -> (sdf, rgb)."""
-        latent = self.prior.denormalise(z)
-        decoder, weights = self.prior.decoder, self._decoder_weights
+        latent = self.shape.denormalise(z)
+        decoder, weights = self.shape.decoder, self._decoder_weights
         return lambda points: functional_call(decoder, weights, (latent, points))
 
     def state_field(self, state: ObjectState):
@@ -314,7 +316,7 @@ class ObjectMapper:
         if detail is None and state.base == "decoder":
             return self.field(state.z)
         detail = zero_detail(self.config.detail.spec) if detail is None else detail
-        code = object_code(self.prior.denormalise(state.z), detail, state.base)
+        code = object_code(self.shape.denormalise(state.z), detail, state.base)
         field = self._sphere_field if state.base == "sphere" else self.code_field
         return lambda points: field(code, points)
 
@@ -328,7 +330,7 @@ class ObjectMapper:
 
     def state_of(self, mapped: MappedObject) -> ObjectState:
         """The state of a mapped object (pose, normalised latent, detail grids, base)."""
-        state = ObjectState.from_pose(mapped.pose, self.prior.normalise(mapped.latent))
+        state = ObjectState.from_pose(mapped.pose, self.shape.normalise(mapped.latent))
         if mapped.detail is None:
             return replace(state, base=mapped.base)
         sdf, rgb = split_detail(mapped.detail.to(torch.float32), self.config.detail.spec)
@@ -434,7 +436,7 @@ class ObjectMapper:
             with torch.no_grad():
                 points_obj = ((points_world - state.t) @ so3_exp_t(state.rotvec)
                               ) / torch.exp(state.log_scale)
-            delta = delta * coverage_weights(points_obj, self.prior.latent_spec,
+            delta = delta * coverage_weights(points_obj, self.shape.latent_spec,
                                              cfg.prior_observed_weight)
         with torch.no_grad():
             state.z -= cfg.prior_lr * delta.to(state.z.dtype)
@@ -447,9 +449,9 @@ class ObjectMapper:
             raise InputError(f"unknown latent initialisation '{how}'; known: {sorted(LATENT_INITS)}")
         generator = torch.Generator().manual_seed(self.config.seed)
         z = LATENT_INITS[how](self.prior, prompt, generator)
-        if z.shape != (self.prior.latent_spec.size,):
+        if z.shape != (self.shape.latent_spec.size,):
             raise InputError(f"latent initialisation '{how}' gave shape {tuple(z.shape)}, "
-                             f"expected ({self.prior.latent_spec.size},)")
+                             f"expected ({self.shape.latent_spec.size},)")
         return z
 
     def _world_mesh(self, latent: torch.Tensor, pose: ObjectPose,
@@ -460,7 +462,7 @@ class ObjectMapper:
             log.warning("gom_graph.shape.mesh is unavailable; the object gets no mesh")
             return None
         if detail is None and base == "decoder":
-            mesh = extract_mesh(self.prior.decoder, latent, self.config.mesh_resolution)
+            mesh = self.shape.extract_mesh(latent, self.config.mesh_resolution)
         else:
             detail = zero_detail(self.config.detail.spec) if detail is None else detail
             mesh = extract_mesh(self.code_field, object_code(latent, detail, base),

@@ -1,8 +1,8 @@
 """The mask stage: instance masks for the keyframes, between odometry and association.
 
-Sources (``MASK_SOURCES``): ``dataset`` (the format's masks), ``folder`` (the user's instance
-PNGs), ``geometric`` (class-agnostic, from depth and poses) and ``auto`` (dataset masks where
-they exist, else geometric). Unlabelled instances then get their category from the prior
+Sources (``registry.MASK_SOURCES``, listed in ``gom_graph.masks.config``): ``dataset`` (the
+format's masks), ``folder`` (the user's instance PNGs), ``geometric`` (class-agnostic, from depth
+and poses) and ``auto`` (dataset masks where they exist, else geometric). Unlabelled instances then get their category from the prior
 (``categorise``) or from ``masks.prompt``.
 """
 
@@ -14,10 +14,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gom_graph.masks import auto, dataset, folder, geometric  # noqa: F401  (fill MASK_SOURCES)
-from gom_graph.masks.base import (MASK_SOURCES, UNLABELLED, CategoriseConfig, GeometricMaskConfig,
-                                  MaskConfig)
-from gom_graph.masks.categorise import choose_category, spread
+from gom_graph.masks.base import UNLABELLED
+from gom_graph.masks.categorise import CategoriseConfig, choose_category, spread
+from gom_graph.masks.config import MaskConfig
+from gom_graph.registry import MASK_SOURCES
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -69,12 +69,17 @@ def choose_labels(frames: list[RGBDFrame], instances: list[int], mapper,
     return labels
 
 
+def resolve_source(name: str, frames: list[RGBDFrame]) -> str:
+    """The source that makes the masks of ``frames``: ``name``, or the one it hands them to
+    when it only chooses (its ``choose(frames)``, e.g. ``auto``)."""
+    choose = getattr(MASK_SOURCES.get(name), "choose", None)
+    return choose(frames) if choose is not None else name
+
+
 def run_mask_stage(frames: list[RGBDFrame], prior, mapper_config, config: MaskConfig
                    ) -> MaskStageResult:
     """Masks from the configured source, then categories for the unlabelled instances."""
-    from gom_graph.masks.auto import auto_choice
-
-    source = auto_choice(frames) if config.source == "auto" else config.source
+    source = resolve_source(config.source, frames)
     frames = MASK_SOURCES.get(source)(frames, config)
     ids = instance_ids(frames)
     unlabelled = sorted({i for f in frames for i, c in f.instance_labels.items() if c == UNLABELLED})
@@ -110,5 +115,4 @@ def drop_unlabelled(frames: list[RGBDFrame]) -> list[RGBDFrame]:
     return out
 
 
-__all__ = ["MASK_SOURCES", "CategoriseConfig", "GeometricMaskConfig", "MaskConfig",
-           "MaskStageResult", "run_mask_stage"]
+__all__ = ["MaskStageResult", "run_mask_stage"]

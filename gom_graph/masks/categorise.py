@@ -18,9 +18,33 @@ import numpy as np
 from gom_graph.errors import GomGraphError, InputError
 from gom_graph.mapping.hypotheses import observation_score
 from gom_graph.mapping.observations import ObjectObservation
-from gom_graph.masks.base import CategoriseConfig
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class CategoriseConfig:
+    """Choosing a category with the prior: a short fit per candidate, scored by the posterior."""
+
+    candidates: tuple[str, ...] = ()
+    """Candidate categories; empty = every category the prior knows."""
+    iterations: int = 30
+    """Observation + prior iterations of each candidate's fit."""
+    energy_weight: float = 3.0
+    """Weight of the prior's energy against the final observation loss (3 and 10 scored best
+    of 0-1000 on the tuning objects, benchmarks/RESULTS.md)."""
+    energy_t_range: tuple[int, int] = (200, 800)
+    """Diffusion steps the energy is averaged over."""
+    energy_steps: int = 8
+    """Diffusion steps of the energy."""
+    energy_noise: int = 2
+    """Noise draws per step of the energy."""
+    loss_batches: int = 4
+    """Random ray batches the final observation loss is averaged over (same seed for all)."""
+    max_views: int = 3
+    """Views of the object used for the fits (evenly spread over those that see it)."""
+    seed: int = 0
+    """Seed of the energy's noise and the loss batches (shared by every candidate)."""
 
 
 @dataclass(frozen=True)

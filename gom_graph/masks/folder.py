@@ -15,6 +15,8 @@ dataset format.
 
 from __future__ import annotations
 
+from typing import Any
+
 import json
 from pathlib import Path
 
@@ -23,7 +25,8 @@ import numpy as np
 from gom_graph.data.image_io import read_label_png
 from gom_graph.data.synthetic import frame_name
 from gom_graph.errors import InputError
-from gom_graph.masks.base import MASK_SOURCES, UNLABELLED, MaskConfig, with_masks
+from gom_graph.masks.base import UNLABELLED, with_masks
+from gom_graph.registry import MASK_SOURCES
 from gom_graph.types import RGBDFrame
 
 LABELS_FILE = "labels.json"
@@ -49,7 +52,7 @@ def mask_path(folder: Path, frame: RGBDFrame) -> Path:
 
 
 @MASK_SOURCES.register("folder")
-def folder_masks(frames: list[RGBDFrame], config: MaskConfig) -> list[RGBDFrame]:
+def folder_masks(frames: list[RGBDFrame], config: Any) -> list[RGBDFrame]:
     """Frames with the folder's masks (their own masks are replaced)."""
     folder = config.folder
     if folder is None or not Path(folder).is_dir():

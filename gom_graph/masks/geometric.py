@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -23,12 +24,87 @@ from scipy.spatial import cKDTree
 
 from gom_graph.errors import InputError
 from gom_graph.geometry import backproject, transform_points
-from gom_graph.masks.base import MASK_SOURCES, UNLABELLED, GeometricMaskConfig, MaskConfig, with_masks
+from gom_graph.masks.base import UNLABELLED, with_masks
+from gom_graph.registry import MASK_SOURCES
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
 _BITS = 21
 _OFFSET = 1 << (_BITS - 1)
+
+
+@dataclass(frozen=True)
+class GeometricMaskConfig:
+    """The class-agnostic segmenter: support planes out, world-frame voxel clusters in."""
+
+    voxel_size: float = 0.03
+    """Edge of the world voxels the keyframes' points are accumulated in, metres."""
+    max_depth: float = 6.0
+    """Depth beyond this (metres) is ignored."""
+    max_points_per_frame: int = 80_000
+    """Pixels of a keyframe accumulated into the voxel map: every k-th pixel along both axes,
+    k the smallest step giving at most this many (k = 2 at 640 x 480, 1 at 320 x 240)."""
+    min_voxel_points: int = 1
+    """Voxels with fewer points (over all keyframes) are left out."""
+    link_min_points: int = 3
+    """Voxels with fewer points (over all keyframes) do not link clusters: they join the
+    cluster of a neighbouring voxel afterwards. Mixed depth at the edge of a surface in front
+    of another (a bookshelf beside a table) leaves chains of such voxels between them."""
+    plane_distance: float = 0.025
+    """RANSAC inlier distance of a plane, metres."""
+    plane_iterations: int = 300
+    """RANSAC iterations per plane."""
+    max_planes: int = 10
+    """Most planes extracted (support or not)."""
+    min_plane_voxels: int = 300
+    """Planes with fewer inlier voxels end the plane search."""
+    horizontal_deg: float = 15.0
+    """A plane whose normal is this close to world z is horizontal (floor, table top)."""
+    floor_margin: float = 0.03
+    """Voxels less than this above the floor plane (or below it) are floor."""
+    floor_band: float = 0.12
+    """Horizontal plane pieces this close (metres) to the floor's height are floor too (a
+    real floor is not quite flat in the depth: distortion at range, pose errors)."""
+    support_min_side: float = 1.5
+    """A plane spanning at least this (metres) along its shorter in-plane axis and
+    ``support_min_length`` along the longer one is room structure (floor, ceiling, wall)."""
+    support_min_length: float = 2.2
+    """See ``support_min_side``; larger than any object (a bed is about 2 m long)."""
+    holding_height: float = 0.3
+    """A horizontal plane above the floor holds objects when at least ``min_cluster_voxels``
+    voxels lie up to this far above its own footprint (a table top)."""
+    side_gap: float = 0.2
+    side_depth: float = 0.15
+    """A table top's rim has free space from ``side_gap`` to ``side_gap + side_depth`` below
+    it (an apron may hang higher); a solid body's top face has its sides there."""
+    max_side_fraction: float = 0.3
+    """A horizontal plane whose rim has sides below it for more than this fraction is the top
+    of a solid body (a mattress, a cabinet), which holds nothing."""
+    min_held_height: float = 0.08
+    """What a plane holds rises at least this far above it (a thinner layer is the plane's
+    own depth noise)."""
+    holding_min_voxels: int = 30
+    """Voxels above a table top's footprint that make it a support."""
+    stack_gap: float = 0.2
+    """Clusters stacked closer than this (metres), one's footprint within the other's, are one
+    object (a table top over its legs)."""
+    min_cluster_voxels: int = 120
+    """Clusters with fewer voxels are dropped."""
+    min_extent: float = 0.15
+    """Clusters whose largest extent is below this (metres) are dropped."""
+    min_thickness: float = 0.05
+    """Clusters thinner than this along their least principal axis or in height (metres) are
+    flat (posters, rugs, wall or floor remnants) and dropped."""
+    max_extent: float = 3.0
+    """Clusters larger than this along any axis (metres) are room structure and dropped."""
+    wall_ratio: float = 0.2
+    """A vertical cluster longer than ``support_min_length`` whose thickness is below this
+    fraction of its width is a piece of wall and dropped."""
+    structure_band: float = 0.15
+    """Clusters with 90% of their voxels this close (metres) to a room-structure plane (floor,
+    wall), next to its voxels, are what the plane fit left of it and dropped (0: kept)."""
+    structure_reach: float = 0.3
+    """"Next to": the median distance (metres) from a cluster's voxels to the plane's own."""
 
 
 @dataclass
@@ -40,6 +116,8 @@ class VoxelMap:
     centres: np.ndarray
     """(V, 3) voxel centres, metres."""
     size: float
+    counts: np.ndarray | None = None
+    """(V,) points of all keyframes in each voxel."""
 
 
 def encode(points: np.ndarray, size: float) -> np.ndarray:
@@ -80,8 +158,9 @@ def build_voxel_map(frames: list[RGBDFrame], config: GeometricMaskConfig) -> Vox
     codes = np.concatenate([encode(frame_points(f, config.max_depth, pixel_step(f, config))[0],
                                    config.voxel_size) for f in frames])
     unique, counts = np.unique(codes, return_counts=True)
-    unique = unique[counts >= config.min_voxel_points]
-    return VoxelMap(unique, decode_centres(unique, config.voxel_size), config.voxel_size)
+    keep = counts >= config.min_voxel_points
+    return VoxelMap(unique[keep], decode_centres(unique[keep], config.voxel_size),
+                    config.voxel_size, counts[keep])
 
 
 # ----------------------------------------------------------------------------- support planes
@@ -120,10 +199,15 @@ def fit_planes(centres: np.ndarray, config: GeometricMaskConfig) -> list[Plane]:
 
 def principal_extents(points: np.ndarray) -> np.ndarray:
     """Extents (2nd to 98th percentile) along the principal axes, largest first."""
+    return principal_axes(points)[0]
+
+
+def principal_axes(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``principal_extents`` and the (3, 3) principal axes (rows, largest extent first)."""
     centred = points - points.mean(0)
     _, _, axes = np.linalg.svd(centred, full_matrices=False)
     projected = centred @ axes.T
-    return np.percentile(projected, 98, axis=0) - np.percentile(projected, 2, axis=0)
+    return np.percentile(projected, 98, axis=0) - np.percentile(projected, 2, axis=0), axes
 
 
 def is_horizontal(plane: Plane, config: GeometricMaskConfig) -> bool:
@@ -203,12 +287,19 @@ def plane_pieces(planes: list[Plane], centres: np.ndarray, size: float) -> list[
 
 def support_mask(centres: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
     """(V,) True for the voxels of support planes, and of everything at or below the floor."""
+    return support_and_structure(centres, config)[0]
+
+
+def support_and_structure(centres: np.ndarray, config: GeometricMaskConfig
+                          ) -> tuple[np.ndarray, list[Plane]]:
+    """``support_mask`` and the room-structure plane pieces (floor, walls, ceiling)."""
     planes = plane_pieces(fit_planes(centres, config), centres, config.voxel_size)
     support = np.zeros(len(centres), bool)
-    floors = []
+    floors, structure = [], []
     for plane in planes:
         if is_room_structure(plane, centres, config):
             support[plane.inliers] = True
+            structure.append(plane)
             if is_horizontal(plane, config):
                 floors.append(plane)
     if floors:
@@ -225,7 +316,7 @@ def support_mask(centres: np.ndarray, config: GeometricMaskConfig) -> np.ndarray
             others = np.setdiff1d(np.flatnonzero(~support), plane.inliers)
             if holds_objects(plane, centres, others, config):
                 support[plane.inliers] = True
-    return support
+    return support, structure
 
 
 # ----------------------------------------------------------------------------- clusters
@@ -247,6 +338,28 @@ def connected_clusters(centres: np.ndarray, size: float) -> np.ndarray:
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
                        shape=(len(centres), len(centres)))
     return connected_components(graph, directed=False)[1]
+
+
+def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMaskConfig
+                     ) -> list[np.ndarray]:
+    """An accepted cluster split where only voxels with fewer than ``link_min_points`` points
+    join its parts: when its other voxels fall into two or more parts that are objects by
+    themselves (``rejection``), each voxel goes to the part of its nearest such voxel.
+    Returns index arrays into ``points``, one per instance (the whole cluster when unsplit)."""
+    strong = np.flatnonzero(counts >= config.link_min_points)
+    whole = [np.arange(len(points))]
+    if len(strong) == len(points) or len(strong) < 2 * config.min_cluster_voxels:
+        return whole
+    labels = connected_clusters(points[strong], config.voxel_size)
+    labels = merge_stacked(points[strong], labels, config)
+    parts = [strong[labels == k] for k in np.unique(labels)]
+    parts = [part for part in parts if rejection(points[part], config) is None]
+    if len(parts) < 2:
+        return whole
+    seeds = np.concatenate(parts)
+    owner = np.concatenate([np.full(len(part), k) for k, part in enumerate(parts)])
+    nearest = owner[cKDTree(points[seeds]).query(points, k=1)[1]]
+    return [np.flatnonzero(nearest == k) for k in range(len(parts))]
 
 
 def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
@@ -287,28 +400,66 @@ def rejection(points: np.ndarray, config: GeometricMaskConfig) -> str | None:
     height = np.percentile(points[:, 2], 98) - np.percentile(points[:, 2], 2)
     if min(extents[2], height) < config.min_thickness:
         return "too flat"
+    if is_wall_like(points, config):
+        return "a piece of wall"
     return None
+
+
+def is_wall_like(points: np.ndarray, config: GeometricMaskConfig) -> bool:
+    """A vertical slab longer than any object (``support_min_length``) and thinner than
+    ``wall_ratio`` of its width: a wall the plane fit missed (noisy at range)."""
+    extents, axes = principal_axes(points)
+    vertical = abs(axes[2, 2]) < np.sin(np.deg2rad(config.horizontal_deg))
+    return bool(vertical and extents[0] >= config.support_min_length
+                and extents[2] < config.wall_ratio * extents[1])
+
+
+def hugs_structure(points: np.ndarray, structure: list[tuple[Plane, cKDTree]],
+                   config: GeometricMaskConfig) -> bool:
+    """Whether a cluster lies within ``structure_band`` of a room-structure plane, next to
+    that plane's own voxels: what the plane fit left of a wall or floor (depth noise at range,
+    a skirting board, a bump of the floor), not an object standing there."""
+    if config.structure_band <= 0:
+        return False
+    for plane, tree in structure:
+        distance = np.abs(points @ plane.coefficients[:3] + plane.coefficients[3])
+        if np.percentile(distance, 90) < config.structure_band and \
+                float(np.median(tree.query(points, k=1)[0])) < config.structure_reach:
+            return True
+    return False
+
+
+def object_clusters(vmap: VoxelMap, free: np.ndarray, structure: list[tuple[Plane, cKDTree]],
+                    config: GeometricMaskConfig) -> list[np.ndarray]:
+    """The clusters of the voxels ``free`` that may be objects (voxel indices), each split at
+    its weak links (``split_weak_links``)."""
+    labels = connected_clusters(vmap.centres[free], config.voxel_size)
+    labels = merge_stacked(vmap.centres[free], labels, config) if len(labels) else labels
+    out = []
+    for cluster in np.unique(labels):
+        members = free[labels == cluster]
+        why = rejection(vmap.centres[members], config)
+        if why is None and hugs_structure(vmap.centres[members], structure, config):
+            why = "remnant of room structure"
+        if why is not None:
+            log.debug("geometric masks: dropped a cluster of %d voxels (%s)", len(members), why)
+            continue
+        counts = vmap.counts[members] if vmap.counts is not None else np.full(len(members), 1 << 30)
+        out += [members[part] for part in split_weak_links(vmap.centres[members], counts, config)]
+    return out
 
 
 def segment(frames: list[RGBDFrame], config: GeometricMaskConfig) -> VoxelInstances:
     """World-frame instances of the keyframes: voxel map, support planes out, clusters."""
     vmap = build_voxel_map(frames, config)
-    free = np.flatnonzero(~support_mask(vmap.centres, config))
-    labels = connected_clusters(vmap.centres[free], config.voxel_size)
-    labels = merge_stacked(vmap.centres[free], labels, config) if len(labels) else labels
-    order = np.argsort(-np.bincount(labels), kind="stable") if len(labels) else []
-    codes, ids = [], []
-    for cluster in order:
-        members = free[labels == cluster]
-        why = rejection(vmap.centres[members], config)
-        if why is not None:
-            log.debug("geometric masks: dropped a cluster of %d voxels (%s)", len(members), why)
-            continue
-        codes.append(vmap.codes[members])
-        ids.append(np.full(len(members), len(codes), np.int32))
-    if not codes:
+    support, planes = support_and_structure(vmap.centres, config)
+    structure = [(plane, cKDTree(vmap.centres[plane.inliers])) for plane in planes]
+    clusters = object_clusters(vmap, np.flatnonzero(~support), structure, config)
+    clusters.sort(key=len, reverse=True)
+    if not clusters:
         return VoxelInstances(np.zeros(0, np.int64), np.zeros(0, np.int32))
-    codes, ids = np.concatenate(codes), np.concatenate(ids)
+    codes = np.concatenate([vmap.codes[c] for c in clusters])
+    ids = np.concatenate([np.full(len(c), k + 1, np.int32) for k, c in enumerate(clusters)])
     order = np.argsort(codes)
     return VoxelInstances(codes[order], ids[order])
 
@@ -326,9 +477,10 @@ def project(frame: RGBDFrame, instances: VoxelInstances, config: GeometricMaskCo
     return mask
 
 
-@MASK_SOURCES.register("geometric")
-def geometric_masks(frames: list[RGBDFrame], config: MaskConfig) -> list[RGBDFrame]:
-    """Frames with class-agnostic instance masks (their own masks are replaced)."""
+@MASK_SOURCES.register("geometric", config=GeometricMaskConfig)
+def geometric_masks(frames: list[RGBDFrame], config: Any) -> list[RGBDFrame]:
+    """Frames with class-agnostic instance masks (their own masks are replaced); ``config``
+    is the ``masks`` section (its ``geometric`` settings)."""
     if not frames:
         return frames
     instances = segment(frames, config.geometric)

@@ -1,8 +1,10 @@
 """The one shape-prior interface every downstream module uses.
 
 A prior works on *normalised* latents ``z`` (flat vectors of size ``latent_spec.size``); the
-field decoder works on raw latents ``(C, R, R, R)``. ``normalise`` / ``denormalise`` map between
-them (identity for priors trained on raw latents, such as Shap-E).
+field decoder works on raw latents ``(C, R, R, R)``. The decoder, the latent layout and the map
+between the two (``normalise`` / ``denormalise``: the reshape alone for priors trained on raw
+latents, such as Shap-E) belong to the prior's shape model, ``prior.shape_model``
+(``gom_graph.shape.model.ShapeModel``).
 
 Diffusion maths (DDPM, variance preserving): ``z_t = alpha_t z + sigma_t eps`` with
 ``alpha_t = sqrt(abar_t)``, ``sigma_t = sqrt(1 - abar_t)``. The network predicts ``eps``; a model
@@ -21,7 +23,8 @@ from dataclasses import dataclass
 
 import torch
 
-from gom_graph.shape.field import LatentSpec, ShapeDecoder
+from gom_graph.shape.field import LatentSpec
+from gom_graph.shape.model import ShapeModel
 
 log = logging.getLogger(__name__)
 
@@ -54,9 +57,15 @@ class Condition:
 class ShapePrior(ABC):
     """A diffusion model over shape latents, conditioned on a text prompt."""
 
-    latent_spec: LatentSpec
+    shape_model: ShapeModel
+    """The decoder, latent layout and normalisation the prior's latents belong to."""
     schedule: NoiseSchedule
-    decoder: ShapeDecoder
+
+    @property
+    def latent_spec(self) -> LatentSpec:
+        """The shape model's latent layout; the prior works on flat latents of
+        ``latent_spec.size`` values."""
+        return self.shape_model.latent_spec
 
     # ------------------------------------------------------------------ to implement
     @abstractmethod
@@ -72,14 +81,6 @@ class ShapePrior(ABC):
     def mean_latent(self, prompt: str) -> torch.Tensor:
         """Normalised mean latent (D,) of the prompt's category (the unconditional mean when
         the prompt matches none): used for ICP initialisation and as a starting latent."""
-
-    def normalise(self, latent: torch.Tensor) -> torch.Tensor:
-        """Raw latent (..., C, R, R, R) -> normalised flat (..., D)."""
-        return latent.reshape(*latent.shape[:-4], -1)
-
-    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
-        """Normalised flat (..., D) -> raw latent (..., C, R, R, R)."""
-        return z.reshape(*z.shape[:-1], *self.latent_spec.shape)
 
     # ------------------------------------------------------------------ shared maths
     def add_noise(self, z: torch.Tensor, eps: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -16,7 +16,10 @@
   training weights the per-step loss by the truncated signal-to-noise ratio (see training.py).
 - Guidance: classifier-free, ``eps = eps_u + w (eps_c - eps_u)`` (``w = 1``: no guidance); the
   network is trained with the condition dropped 15% of the time.
-- Weights: EMA of the training weights, stored in float16.
+- Weights: EMA of the training weights, stored in float16, in ``prior/weights/prior.pt``. The
+  decoder the latents belong to is the bundled shape model (``gom_graph.shape.model``, weights in
+  ``shape/weights/decoder.pt``); the normalisation statistics are stored with the prior and set
+  on its shape model (``prior.shape_model``).
 """
 
 from __future__ import annotations
@@ -35,13 +38,16 @@ from gom_graph.prior.base import Condition, NoiseSchedule, ShapePrior
 from gom_graph.prior.schedule import CosineSchedule, eps_from_x0
 from gom_graph.prior.text import EMBEDDING_DIM, PromptEncoder, TextEncoderFn
 from gom_graph.registry import PRIORS
-from gom_graph.shape.field import LatentSpec, ShapeDecoder, load_decoder, save_decoder
+from gom_graph.shape.field import save_decoder
+from gom_graph.shape.model import (DECODER_FILE, BundledShapeConfig, LatentNormaliser, ShapeModel,
+                                   ShapeModelConfig, load_shape_model)
+from gom_graph.shape.model import WEIGHTS_DIR as SHAPE_WEIGHTS_DIR
 
 log = logging.getLogger(__name__)
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+"""The package folder of the prior's own weights (the decoder's: ``SHAPE_WEIGHTS_DIR``)."""
 PRIOR_FILE = "prior.pt"
-DECODER_FILE = "decoder.pt"
 FORMAT = "gom-graph-bundled-prior"
 FORMAT_VERSION = 1
 TRAIN_COMMAND = "gom-graph train-prior"
@@ -125,42 +131,26 @@ class Denoiser(nn.Module):
         return self.proj_out(self.norm_out(h))
 
 
-@dataclass
-class LatentNormaliser:
-    """Per-dimension affine normalisation of flat latents."""
-
-    mean: torch.Tensor
-    """(D,)"""
-    std: torch.Tensor
-    """(D,), already floored."""
-
-    @staticmethod
-    def fit(flat: torch.Tensor, floor_ratio: float = 0.1) -> "LatentNormaliser":
-        """Mean/std over the rows of ``flat`` (N, D); std floored at ``floor_ratio`` x median."""
-        mean = flat.mean(0)
-        std = flat.std(0) if len(flat) > 1 else torch.ones_like(mean)
-        floor = floor_ratio * std.median().clamp_min(1e-12)
-        return LatentNormaliser(mean.to(torch.float32), std.clamp_min(floor).to(torch.float32))
-
-
 class BundledPrior(ShapePrior):
     """The CPU-trained category-conditioned prior shipped with gom-graph."""
 
-    def __init__(self, denoiser: Denoiser, decoder: ShapeDecoder, prompt_encoder: PromptEncoder,
-                 normaliser: LatentNormaliser, category_means: dict[str, torch.Tensor],
+    def __init__(self, denoiser: Denoiser, shape_model: ShapeModel, prompt_encoder: PromptEncoder,
+                 category_means: dict[str, torch.Tensor],
                  schedule: NoiseSchedule | None = None, guidance_scale: float = 1.5,
                  metadata: dict | None = None) -> None:
-        """``category_means``: normalised mean latent (D,) per category."""
-        self.latent_spec: LatentSpec = decoder.spec
+        """``shape_model``: the decoder of the latents with the prior's normalisation
+        (``shape_model.normaliser``, the training latents' statistics); ``category_means``:
+        normalised mean latent (D,) per category."""
+        if shape_model.normaliser is None:
+            raise InputError("the bundled prior's shape model needs the latent normaliser")
+        self.shape_model = shape_model
         if denoiser.dim != self.latent_spec.size:
             raise InputError(f"denoiser works on {denoiser.dim} values but the decoder's latent "
                              f"has {self.latent_spec.size}")
         self.denoiser = denoiser.eval()
         for p in self.denoiser.parameters():
             p.requires_grad_(False)
-        self.decoder = decoder
         self.prompt_encoder = prompt_encoder
-        self.normaliser = normaliser
         self.category_means = {k: v.to(torch.float32) for k, v in category_means.items()}
         self.schedule = schedule if schedule is not None else CosineSchedule(
             denoiser.config.num_train_steps)
@@ -203,17 +193,15 @@ class BundledPrior(ShapePrior):
             return self.category_means[cond.category].clone()
         return torch.stack(list(self.category_means.values())).mean(0)
 
-    def normalise(self, latent: torch.Tensor) -> torch.Tensor:
-        flat = latent.reshape(*latent.shape[:-4], -1)
-        return (flat - self.normaliser.mean) / self.normaliser.std
-
-    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
-        flat = z * self.normaliser.std + self.normaliser.mean
-        return flat.reshape(*z.shape[:-1], *self.latent_spec.shape)
+    @property
+    def normaliser(self) -> LatentNormaliser:
+        """The normalisation statistics of the training latents (held by the shape model)."""
+        return self.shape_model.normaliser
 
     # ------------------------------------------------------------------ persistence
     def state(self) -> dict:
-        """Everything ``from_state`` needs, with the network weights in float16."""
+        """Everything ``from_state`` needs (the normaliser's statistics included, not the
+        decoder), with the network weights in float16."""
         return {
             "format": FORMAT, "version": FORMAT_VERSION,
             "denoiser_config": asdict(self.denoiser.config), "dim": self.denoiser.dim,
@@ -230,8 +218,9 @@ class BundledPrior(ShapePrior):
         }
 
     @staticmethod
-    def from_state(state: dict, decoder: ShapeDecoder, encoder: TextEncoderFn | None = None
+    def from_state(state: dict, shape_model: ShapeModel, encoder: TextEncoderFn | None = None
                    ) -> "BundledPrior":
+        """The prior of ``state`` on ``shape_model`` (given the state's normalisation)."""
         if state.get("format") != FORMAT:
             raise InputError(f"not a bundled-prior weight file (format {state.get('format')!r})")
         config = DenoiserConfig(**state["denoiser_config"])
@@ -242,7 +231,7 @@ class BundledPrior(ShapePrior):
                                 margin=float(state["prompt_margin"]))
         normaliser = LatentNormaliser(state["latent_mean"].to(torch.float32),
                                       state["latent_std"].to(torch.float32))
-        return BundledPrior(denoiser, decoder, prompts, normaliser, state["category_means"],
+        return BundledPrior(denoiser, shape_model.with_normaliser(normaliser), prompts, state["category_means"],
                             guidance_scale=float(state["guidance_scale"]),
                             metadata=state.get("metadata", {}))
 
@@ -254,20 +243,23 @@ class BundledPrior(ShapePrior):
     def load(path: Path | str | None = None, decoder_path: Path | str | None = None,
              encoder: TextEncoderFn | None = None, guidance_scale: float | None = None
              ) -> "BundledPrior":
-        """Load ``prior.pt`` (default: the shipped weights) and the decoder next to it."""
+        """Load ``prior.pt`` and its shape model's decoder: by default the shipped weights
+        (``prior/weights/prior.pt`` and ``shape/weights/decoder.pt``); for a ``path`` outside the
+        package, the ``decoder.pt`` next to it; ``decoder_path`` names another."""
         prior_path = Path(path) if path is not None else WEIGHTS_DIR / PRIOR_FILE
         if prior_path.is_dir():
             prior_path = prior_path / PRIOR_FILE
-        dec_path = Path(decoder_path) if decoder_path is not None else prior_path.parent / DECODER_FILE
+        dec_dir = SHAPE_WEIGHTS_DIR if prior_path.parent.resolve() == WEIGHTS_DIR else prior_path.parent
+        dec_path = Path(decoder_path) if decoder_path is not None else dec_dir / DECODER_FILE
         for needed in (prior_path, dec_path):
             if not needed.is_file():
                 raise PriorUnavailableError(
                     f"the bundled prior needs {needed}, which does not exist; create the weights "
                     f"with `{TRAIN_COMMAND}` (trains the decoder and the prior on CPU)")
         try:
-            decoder = load_decoder(dec_path)
+            shape_model = load_shape_model(ShapeModelConfig(bundled=BundledShapeConfig(dec_path)))
             state = torch.load(prior_path, map_location="cpu", weights_only=True)
-            prior = BundledPrior.from_state(state, decoder, encoder)
+            prior = BundledPrior.from_state(state, shape_model, encoder)
         except (InputError, KeyError, TypeError, ValueError, RuntimeError, EOFError, OSError,
                 pickle.UnpicklingError) as err:
             raise PriorUnavailableError(
@@ -290,12 +282,14 @@ def save_state(state: dict, path: Path) -> Path:
     return path
 
 
-def save_bundled(prior: BundledPrior, directory: Path = WEIGHTS_DIR) -> tuple[Path, Path]:
-    """Write ``decoder.pt`` and ``prior.pt`` into ``directory`` (each atomically)."""
-    directory = Path(directory)
-    dec = directory / DECODER_FILE
-    save_decoder(prior.decoder, dec, {"written_with_prior": True})
-    return dec, prior.save(directory / PRIOR_FILE)
+def save_bundled(prior: BundledPrior, directory: Path | None = None) -> tuple[Path, Path]:
+    """Write ``decoder.pt`` and ``prior.pt`` (each atomically) into ``directory``, or, for None,
+    into the package's weight folders (``shape/weights`` and ``prior/weights``)."""
+    dec_dir = SHAPE_WEIGHTS_DIR if directory is None else Path(directory)
+    prior_dir = WEIGHTS_DIR if directory is None else Path(directory)
+    dec = dec_dir / DECODER_FILE
+    save_decoder(prior.shape_model.decoder, dec, {"written_with_prior": True})
+    return dec, prior.save(prior_dir / PRIOR_FILE)
 
 
 @PRIORS.register("bundled")

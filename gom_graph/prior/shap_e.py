@@ -15,10 +15,10 @@ mesh paths:
 - Condition: ``CLIPTextModelWithProjection`` text embeddings, normalised and scaled by
   ``sqrt(dim)`` (``proj_embedding``); the unconditional embedding is zero. Guidance is applied to
   x0 (equivalently to eps, the map is affine): ``x0 = x0_u + w (x0_c - x0_u)``.
-- Decoder: ``ShapERenderer.params_proj`` maps the latent to the weights of the first layers of the
-  NeRF/STF MLP; the MLP is queried with ``torch.func.functional_call`` on those weights, so the
-  field is differentiable in the latent, no module weight is written in place and the global RNG is
-  untouched (the renderer's own ``decode_to_*`` paths copy weights under ``no_grad`` and call
+- Decoder (of the prior's shape model, ``prior.shape_model``): ``ShapERenderer.params_proj``
+  maps the latent to the weights of the first layers of the NeRF/STF MLP; the MLP is queried
+  with ``torch.func.functional_call`` on those weights, so the field is differentiable in the
+  latent, no module weight is written in place and the global RNG is untouched (the renderer's own ``decode_to_*`` paths copy weights under ``no_grad`` and call
   ``torch.manual_seed(0)``). Shap-E's STF signed distance is positive *inside* and tanh-squashed;
   the adapter negates it so that, as everywhere in gom-graph, ``sdf < 0`` is inside.
 
@@ -46,6 +46,7 @@ from gom_graph.prior.schedule import ExpSchedule, TabulatedSchedule, eps_from_x0
 from gom_graph.prior.text import normalise_prompt
 from gom_graph.registry import PRIORS
 from gom_graph.shape.field import LatentSpec
+from gom_graph.shape.model import ShapeModel
 
 log = logging.getLogger(__name__)
 
@@ -140,11 +141,12 @@ class ShapEPrior(ShapePrior):
         self.tokenizer = tokenizer
         self.tokenizer.pad_token_id = 0  # as ShapEPipeline._encode_prompt
         cfg = prior_model.config
-        self.latent_spec = TokenLatentSpec(tokens=int(cfg.num_embeddings), width=int(cfg.embedding_dim))
+        spec = TokenLatentSpec(tokens=int(cfg.num_embeddings), width=int(cfg.embedding_dim))
         self.schedule = schedule if schedule is not None else ExpSchedule(1024)
         self.guidance_scale = float(guidance_scale)
         self.clip_x0 = clip_x0
-        self.decoder = ShapEDecoder(renderer, self.latent_spec, R_shap_obj)
+        self.shape_model = ShapeModel(ShapEDecoder(renderer, spec, R_shap_obj), spec)
+        """Shap-E's NeRF/STF decoder on raw latents (normalisation: the reshape alone)."""
         self._mean_cache: dict[str, torch.Tensor] = {}
 
     # ------------------------------------------------------------------ loading
@@ -234,12 +236,6 @@ class ShapEPrior(ShapePrior):
             self._mean_cache[key] = self.predict_x0_raw(
                 torch.zeros(1, self.latent_spec.size), cond, torch.tensor([T - 1]))[0]
         return self._mean_cache[key].clone()
-
-    def normalise(self, latent: torch.Tensor) -> torch.Tensor:
-        return latent.reshape(*latent.shape[:-2], -1)
-
-    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
-        return z.reshape(*z.shape[:-1], *self.latent_spec.shape)
 
 
 def schedule_from_scheduler(scheduler) -> NoiseSchedule:

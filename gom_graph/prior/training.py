@@ -30,10 +30,12 @@ import torch
 
 from gom_graph.errors import InputError
 from gom_graph.prior.bundled import (WEIGHTS_DIR, BundledPrior, Denoiser, DenoiserConfig,
-                                     LatentNormaliser, save_bundled)
+                                     save_bundled)
 from gom_graph.prior.schedule import CosineSchedule
 from gom_graph.prior.text import PromptEncoder, TextEncoderFn, category_prompt
+from gom_graph.shape.field import DEFAULT_WEIGHTS as DEFAULT_DECODER
 from gom_graph.shape.field import LatentSpec, ShapeDecoder, load_decoder
+from gom_graph.shape.model import LatentNormaliser, ShapeModel
 
 log = logging.getLogger(__name__)
 
@@ -98,8 +100,9 @@ class BundledTrainConfig:
     """``gom_graph.shape.training.TrainConfig``; None = its defaults."""
     prior: PriorTrainConfig = field(default_factory=PriorTrainConfig)
     """Prior training."""
-    output_dir: Path = WEIGHTS_DIR
-    """Folder that receives decoder.pt and prior.pt."""
+    output_dir: Path | None = None
+    """Folder that receives decoder.pt and prior.pt; None = the package's weight folders
+    (``gom_graph/shape/weights`` and ``gom_graph/prior/weights``)."""
 
 
 def _lr_factor(step: int, config: PriorTrainConfig) -> float:
@@ -210,7 +213,7 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
     metadata = {"train_config": _plain(asdict(config)), "n_latents": int(z.shape[0]),
                 "category_counts": {c: int((index == i).sum()) for i, c in enumerate(names)},
                 "category_prompts": {c: category_prompt(c) for c in names}, **stats}
-    return BundledPrior(denoiser, decoder, prompts, normaliser, means,
+    return BundledPrior(denoiser, ShapeModel(decoder, spec, normaliser), prompts, means,
                         guidance_scale=config.guidance_scale, metadata=metadata)
 
 
@@ -254,7 +257,7 @@ def train_bundled(config: BundledTrainConfig = BundledTrainConfig()) -> BundledP
 def _parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Train the bundled prior on saved latents.")
     parser.add_argument("--latents", type=Path, default=DEFAULT_LATENTS)
-    parser.add_argument("--decoder", type=Path, default=WEIGHTS_DIR / "decoder.pt",
+    parser.add_argument("--decoder", type=Path, default=DEFAULT_DECODER,
                         help="decoder the latents belong to")
     parser.add_argument("--output", type=Path, default=WEIGHTS_DIR / "prior.pt")
     parser.add_argument("--steps", type=int, default=PriorTrainConfig.steps)

@@ -22,7 +22,7 @@ from torch import nn
 
 from gom_graph.errors import InputError
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[1] / "prior" / "weights" / "decoder.pt"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "decoder.pt"
 """The bundled decoder, trained on the procedural categories (see docs/shape_model.md)."""
 
 

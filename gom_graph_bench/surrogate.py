@@ -15,10 +15,11 @@ class SurrogatePrior(ShapePrior):
         from gom_graph.prior.bundled import Denoiser
         from gom_graph.prior.schedule import CosineSchedule
         from gom_graph.shape.field import ShapeDecoder
+        from gom_graph.shape.model import ShapeModel
 
         torch.manual_seed(0)
-        self.decoder = ShapeDecoder()
-        self.latent_spec = self.decoder.spec
+        decoder = ShapeDecoder()
+        self.shape_model = ShapeModel(decoder, decoder.spec)
         self.denoiser = Denoiser(self.latent_spec.size).eval()
         self.schedule = CosineSchedule(1000)
         self.cond = torch.randn(384)

@@ -26,12 +26,12 @@ from scipy.spatial import ConvexHull
 from gom_graph.geometry import backproject, rot_z, transform_points
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
-from gom_graph.bench.mapping import Scores, score
 from gom_graph.errors import GomGraphError
-from gom_graph.masks.base import GeometricMaskConfig, MaskConfig
-from gom_graph.masks.geometric import geometric_masks
+from gom_graph.masks.config import MaskConfig
+from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
 from gom_graph.prior.base import ShapePrior
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
+from gom_graph_bench.mapping import Scores, score
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,8 @@
-"""Exact ray-cast RGB-D frames of ellipsoid objects, for tests, benchmarks and examples.
+"""Test fakes and analytic stand-ins: exact ray-cast RGB-D frames of ellipsoid objects, the
+analytic ellipsoid and rounded-box fields, and a prior and a latent refiner built on them, for
+tests, benchmarks and examples (no trained network needed).
 
-The objects match ``rendering.ellipsoid_field`` (semi-axes in canonical units, colour
+The ray-cast objects match ``ellipsoid_field`` (semi-axes in canonical units, colour
 ``sigmoid(2 p_obj)``), so a factor graph built on those frames has a known optimum.
 """
 
@@ -15,6 +17,28 @@ from gom_graph.geometry import make_T, pixel_grid, rot_z
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
 
 
+# ----------------------------------------------------------------------------- analytic fields
+def ellipsoid_field(latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Analytic field with the ``FieldModel`` API: an ellipsoid with semi-axes ``latent[:3]``
+    (canonical units; ones fill the object box). The sdf is the usual first-order approximation
+    ``(|p / a| - 1) * min(a)``; the colour varies with position so colour residuals see pose."""
+    axes = latent[:3]
+    q = points / axes
+    sdf = (torch.sqrt((q * q).sum(-1) + 1e-12) - 1.0) * axes.min()
+    rgb = torch.sigmoid(2.0 * points)
+    return sdf, rgb
+
+
+def box_field(latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Analytic rounded-box field: half-extents ``latent[:3]``, edge radius ``latent[3]``."""
+    half, radius = latent[:3], latent[3]
+    q = points.abs() - (half - radius)
+    outside = torch.sqrt((torch.clamp_min(q, 0.0) ** 2).sum(-1) + 1e-12)
+    inside = torch.clamp_max(q.amax(-1), 0.0)
+    return outside + inside - radius, torch.sigmoid(2.0 * points)
+
+
+# ----------------------------------------------------------------------------- ray-cast scenes
 @dataclass
 class EllipsoidObject:
     instance_id: int
@@ -99,17 +123,15 @@ class AnalyticState:
 
 
 class AnalyticPrior:
-    """A prior stand-in whose decoder is ``ellipsoid_field`` and whose latent is the ellipsoid's
-    canonical semi-axes: lets the graph run without a trained network."""
+    """A prior stand-in whose shape model decodes with an analytic field (default
+    ``ellipsoid_field``) and reads the latent as it is (the ellipsoid's canonical semi-axes):
+    lets the graph run without a trained network."""
 
-    def __init__(self, axes: np.ndarray = np.ones(3)) -> None:
-        from gom_graph.factors.rendering import ellipsoid_field
+    def __init__(self, axes: np.ndarray = np.ones(3), field: object | None = None) -> None:
+        from gom_graph.shape.model import ShapeModel
 
-        self.decoder = ellipsoid_field
+        self.shape_model = ShapeModel(ellipsoid_field if field is None else field)
         self._axes = torch.as_tensor(np.asarray(axes, dtype=np.float64))
-
-    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
-        return z
 
     def mean_latent(self, prompt: str) -> torch.Tensor:
         return self._axes.clone()

@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from gom_graph.bench.mapping import Scores, score
 from gom_graph.data.render import DepthNoiseConfig, SceneRenderer, add_depth_noise
 from gom_graph.data.trajectory import TrajectoryConfig, make_trajectory
 from gom_graph.errors import GomGraphError, InputError
@@ -20,6 +19,7 @@ from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.prior.base import ShapePrior
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
+from gom_graph_bench.mapping import Scores, score
 
 YCB_NOUNS = {
     "003_cracker_box": "a box", "004_sugar_box": "a box", "005_tomato_soup_can": "a can",

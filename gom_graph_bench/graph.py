@@ -10,18 +10,29 @@ Three measurements, each a function of a config dataclass that returns table row
 - ``run_tum_cabinet_graph``: the real TUM fr3 cabinet; ATE of open3d / kiss-icp odometry alone
   vs. with the cabinet as an object in the graph.
 
-Evaluation conventions:
+The odometry, the step noise handed to the graph and the scoring are the pipeline's own stages
+(``gom_graph.stages``), not copies:
 
-- ATE: RMSE of keyframe positions after SE(3) Umeyama alignment (``metrics.ate``), odometry and
-  graph over the same keyframes.
-- Keyframes are every ``keyframe_stride``-th frame, the same for every pose source, so the
-  odometry, graph and ground-truth-camera runs see identical observations.
-- Objects are scored in the world frame without alignment: odometry starts at the first frame's
-  ground-truth pose and the graph's gauge prior keeps the first camera there. Mapped objects are
-  matched to ground-truth objects by the Hungarian assignment on centre distance (gated by
-  ``match_distance``); IoU is the world-AABB IoU (as the GOM paper) averaged over every
-  ground-truth object observed in at least ``min_frames`` keyframes, 0 for a missed one; CD is
-  the Chamfer distance (m) averaged over matched objects.
+- Odometry: ``stages.odometry.estimate_odometry`` with the pose source named in the benchmark
+  config (``odometry_config``); the back-end gets ``stages.odometry.step_noise``: one composed
+  6 x 6 covariance per keyframe step (``Odometry.step_covariances``), as ``gom-graph map``
+  does. The ground-truth-camera reference runs the ``ground-truth`` source through the same
+  stage.
+- Keyframes are every ``keyframe_stride``-th frame (the keyframe stage with motion thresholds
+  off and ``max_gap = keyframe_stride``), the same for every pose source, so the odometry,
+  graph and ground-truth-camera runs see identical observations.
+- ATE: RMSE of keyframe positions after SE(3) Umeyama alignment (``metrics.ate``); the graph's
+  is ``stages.evaluation.evaluate``'s ``ate_rmse``, the odometry's the same metric over the
+  same keyframes.
+- Objects are scored by ``stages.evaluation.evaluate`` in the world frame without alignment:
+  odometry starts at the first frame's ground-truth pose and the graph's gauge prior keeps the
+  first camera there. Mapped objects are matched to ground-truth objects as the pipeline
+  matches them (``stages.evaluation.match_ground_truth``: Hungarian assignment on centre
+  distance, a different category costs ``match_distance`` more, pairs farther than
+  ``match_distance`` unmatched); IoU
+  is the world-AABB IoU (as the GOM paper) averaged over every ground-truth object observed in
+  at least ``min_frames`` keyframes, 0 for a missed one; CD is the Chamfer distance (m)
+  averaged over matched objects.
 """
 
 from __future__ import annotations
@@ -29,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,22 +48,27 @@ from typing import Any, Callable
 
 import numpy as np
 import torch
-from scipy.optimize import linear_sum_assignment
 
 from gom_graph import metrics
+from gom_graph.config import EvaluationConfig, GomConfig, OdometryConfig
 from gom_graph.errors import InputError
-from gom_graph.graph import frontend as fe
 from gom_graph.graph.association import AssociationConfig
 from gom_graph.graph.backend_config import BackendConfig
 from gom_graph.graph.batch import BatchProblem, map_sequence
 from gom_graph.graph.objects import ObjectRecord
+from gom_graph.odometry.kiss_icp import KissICPConfig
 from gom_graph.results import MappedObject, MapResult
-from gom_graph.registry import POSE_SOURCES
+from gom_graph.stages.evaluation import evaluate
+from gom_graph.stages.load import LoadedSequence
+from gom_graph.stages.odometry import estimate_odometry, step_noise, with_poses
 from gom_graph.types import GroundTruthObject, ObjectPose, RGBDFrame
 
 log = logging.getLogger(__name__)
 
-DEFAULT_TUM = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "tum_fr3_cabinet"
+DEFAULT_DATA_ROOT = Path("outputs/bench_data/graph")
+"""Where the synthetic sequences are generated (relative to the working directory)."""
+DEFAULT_TUM = Path("../shared/data/tum_fr3_cabinet")
+"""The TUM fr3 cabinet folder (relative to the working directory, as in the README)."""
 
 
 # ----------------------------------------------------------------------------- priors
@@ -77,12 +94,10 @@ def _ellipsoid_mesh(latent: torch.Tensor):
 
 def _analytic_setup(field_kind: str = "ellipsoid") -> PriorSetup:
     """The ellipsoid (or rounded-box) stand-in with a no-op latent refinement."""
-    from gom_graph.factors.rendering import box_field
-    from gom_graph.factors.synthetic import AnalyticPrior, StaticMapper
+    from gom_graph.testing import AnalyticPrior, StaticMapper, box_field
 
     if field_kind == "box":
-        prior = AnalyticPrior(np.array([1.0, 1.0, 1.0, 0.05]))
-        prior.decoder = box_field
+        prior = AnalyticPrior(np.array([1.0, 1.0, 1.0, 0.05]), field=box_field)
 
         def mesh(latent: torch.Tensor):
             import trimesh
@@ -94,12 +109,11 @@ def _analytic_setup(field_kind: str = "ellipsoid") -> PriorSetup:
 
 
 def _bundled_setup(mesh_resolution: int = 32) -> PriorSetup:
-    """The bundled diffusion prior and its decoder; the back-end's default ObjectMapper."""
+    """The bundled diffusion prior and its shape model; the back-end's default ObjectMapper."""
     from gom_graph.prior.bundled import BundledPrior
-    from gom_graph.shape.mesh import extract_mesh
 
     prior = BundledPrior.load()
-    return PriorSetup(prior, None, lambda z: extract_mesh(prior.decoder, z, mesh_resolution),
+    return PriorSetup(prior, None, lambda z: prior.shape_model.extract_mesh(z, mesh_resolution),
                       "bundled")
 
 
@@ -154,25 +168,81 @@ def fast_backend(**overrides: Any) -> BackendConfig:
     return BackendConfig(**base)
 
 
-# ----------------------------------------------------------------------------- helpers
-def odometry_sigmas(trajectory: fe.Trajectory, keyframes: list[int], scale: float = 1.0) -> np.ndarray:
-    """Median per-axis sigmas [rot x3 (rad), trans x3 (m)] of the composed keyframe-to-keyframe
-    steps (the back-end takes one noise model for the whole chain)."""
-    sigmas = [trajectory.relative(a, b).sigmas() for a, b in zip(keyframes[:-1], keyframes[1:])]
-    if not sigmas:
-        return np.r_[[1e-3] * 3, [1e-3] * 3]
-    return scale * np.median(np.array(sigmas), axis=0)
+# ----------------------------------------------------------------------------- pipeline steps
+def odometry_config(source: str, keyframe_stride: int, kiss_icp: KissICPConfig | None = None
+                    ) -> GomConfig:
+    """A run config whose odometry stage is the pose source ``source`` (POSE_SOURCES name) with
+    a keyframe every ``keyframe_stride``-th frame (motion thresholds off), so that every source
+    maps the same keyframes; everything else is the pipeline's default."""
+    odometry = OdometryConfig(source=source)
+    keyframes = dataclasses.replace(odometry.keyframes, min_translation=math.inf,
+                                    min_rotation_deg=math.inf, max_gap=keyframe_stride)
+    odometry = dataclasses.replace(odometry, keyframes=keyframes)
+    if kiss_icp is not None:
+        odometry = dataclasses.replace(odometry, kiss_icp=kiss_icp)
+    return GomConfig(odometry=odometry)
 
 
-def with_poses(frames: list[RGBDFrame], poses: list[np.ndarray]) -> list[RGBDFrame]:
-    """Copies of the frames carrying the given T_world_cam (no ground truth reaches the graph)."""
-    return [dataclasses.replace(f, T_world_cam=np.asarray(T, dtype=np.float64))
-            for f, T in zip(frames, poses)]
+@dataclass
+class OdometryRun:
+    """The pipeline's odometry stage over a sequence, and what the back-end gets from it."""
+
+    odometry: Any
+    """``stages.odometry.Odometry``: every frame's pose, the keyframes, the per-step covariances."""
+    noise: Any
+    """``stages.odometry.step_noise``: the per-keyframe-step covariances (or sigmas), scaled."""
+    seconds: float
+    """Wall time of the odometry stage."""
+    config: GomConfig
+    """The run config it was made with."""
+
+    @property
+    def keyframe_poses(self) -> list[np.ndarray]:
+        return [self.odometry.T_world_cam[k] for k in self.odometry.keyframes]
 
 
-def keyframe_ate(result: MapResult, frames: list[RGBDFrame], truth: list[np.ndarray]) -> float:
-    estimate = np.array([result.T_world_cam[f.index] for f in frames])
-    return metrics.ate(estimate, np.array(truth)).rmse
+def scale_noise(noise: Any, scale: float) -> Any:
+    """Step noise with every standard deviation times ``scale`` (covariances times scale^2)."""
+    if scale == 1.0 or noise is None:
+        return noise
+    if isinstance(noise, list):
+        return [np.asarray(c, dtype=np.float64) * scale ** 2 for c in noise]
+    return np.asarray(noise, dtype=np.float64) * scale
+
+
+def median_sigmas(noise: Any) -> np.ndarray:
+    """Median per-axis standard deviations [rot (rad) x3, trans (m) x3] of the step noise handed
+    to the graph (NaN without any)."""
+    if noise is None:
+        return np.full(6, np.nan)
+    if isinstance(noise, list):
+        sigmas = [np.sqrt(np.diag(c)) for c in noise]
+        return np.median(sigmas, axis=0) if sigmas else np.full(6, np.nan)
+    return np.asarray(noise, dtype=np.float64)
+
+
+def run_odometry(frames: list[RGBDFrame], source: str, keyframe_stride: int,
+                 kiss_icp: KissICPConfig | None = None, noise_scale: float = 1.0) -> OdometryRun:
+    """``stages.odometry.estimate_odometry`` with ``source`` over all frames, and
+    ``stages.odometry.step_noise`` of its keyframes (every ``keyframe_stride``-th frame)."""
+    config = odometry_config(source, keyframe_stride, kiss_icp)
+    start = time.perf_counter()
+    odometry = estimate_odometry(frames, config)
+    seconds = time.perf_counter() - start
+    expected = list(range(0, len(frames), keyframe_stride))
+    if list(odometry.keyframes) != expected:
+        raise InputError(f"the odometry stage picked keyframes {odometry.keyframes}, not every "
+                         f"{keyframe_stride}-th frame")
+    noise = step_noise(odometry, len(expected), config)
+    return OdometryRun(odometry, scale_noise(noise, noise_scale), seconds, config)
+
+
+def unreliable_steps(run: OdometryRun) -> int:
+    """Keyframe steps that compose an unreliable odometry step (its failure covariance: a
+    rotation standard deviation of at least ``step_noise.failure_sigma_rot_deg``)."""
+    limit = np.radians(run.config.odometry.step_noise.failure_sigma_rot_deg) * (1 - 1e-6)
+    return sum(bool(np.sqrt(np.diag(c)[:3]).max() >= limit)
+               for c in run.odometry.step_covariances or [])
 
 
 def world_mesh(obj: MappedObject, setup: PriorSetup):
@@ -184,17 +254,6 @@ def world_mesh(obj: MappedObject, setup: PriorSetup):
     return None if mesh is None else mesh_to_world(mesh, obj.pose)
 
 
-def match_objects(mapped: list[MappedObject], truth: list[GroundTruthObject],
-                  max_distance: float) -> dict[int, MappedObject]:
-    """Ground-truth object id -> its mapped object (Hungarian on centre distance, gated)."""
-    if not mapped or not truth:
-        return {}
-    cost = np.array([[np.linalg.norm(m.pose.t_world_obj - g.pose.t_world_obj) for m in mapped]
-                     for g in truth])
-    rows, cols = linear_sum_assignment(np.where(cost <= max_distance, cost, 1e6))
-    return {truth[r].object_id: mapped[c] for r, c in zip(rows, cols) if cost[r, c] <= max_distance}
-
-
 @dataclass
 class ObjectScores:
     iou: float
@@ -203,22 +262,22 @@ class ObjectScores:
     """Mean Chamfer distance (m) over matched objects."""
     n_truth: int
     n_matched: int
+    ate: float = float("nan")
+    """ATE (m) of the map's keyframes against the frames' ground truth (NaN under 3 keyframes)."""
 
 
-def score_objects(result: MapResult, truth: list[GroundTruthObject], setup: PriorSetup,
-                  max_distance: float, samples: int) -> ObjectScores:
-    matches = match_objects(result.objects, truth, max_distance)
-    ious, cds = [], []
-    for gt in truth:
-        obj = matches.get(gt.object_id)
-        ious.append(0.0 if obj is None else metrics.box_iou_aabb(obj.pose, gt.pose))
-        if obj is None or gt.mesh_world is None:
-            continue
-        mesh = world_mesh(obj, setup)
-        if mesh is not None:
-            cds.append(metrics.chamfer_distance(mesh, gt.mesh_world, samples))
-    mean = lambda x: float(np.mean(x)) if x else float("nan")  # noqa: E731
-    return ObjectScores(mean(ious), mean(cds), len(truth), len(matches))
+def evaluate_map(result: MapResult, frames: list[RGBDFrame], truth: list[GroundTruthObject],
+                 setup: PriorSetup, max_distance: float = 0.5, samples: int = 2000) -> ObjectScores:
+    """``stages.evaluation.evaluate`` of the map against ``truth`` and the ground-truth poses of
+    ``frames``; objects without a mesh get one from the prior setup first."""
+    objects = [dataclasses.replace(o, mesh_world=world_mesh(o, setup)) for o in result.objects]
+    sequence = LoadedSequence("benchmark", frames, list(truth))
+    config = GomConfig(evaluation=EvaluationConfig(num_samples=samples,
+                                                   max_match_distance=max_distance))
+    per_object, per_map = evaluate(dataclasses.replace(result, objects=objects), sequence, config)
+    iou = sum(row["iou_aabb"] for row in per_object.values()) / len(truth) if truth else math.nan
+    return ObjectScores(iou, per_map.get("mean_chamfer", math.nan), len(truth), len(per_object),
+                        per_map.get("ate_rmse", math.nan))
 
 
 def observed_truth(frames: list[RGBDFrame], truth: list[GroundTruthObject], min_pixels: int,
@@ -234,7 +293,7 @@ def observed_truth(frames: list[RGBDFrame], truth: list[GroundTruthObject], min_
 class OdometryGraphConfig:
     """Odometry alone vs. the object graph on synthetic test sequences."""
 
-    data_root: Path = Path("/tmp/gom_graph_bench_graph")
+    data_root: Path = DEFAULT_DATA_ROOT
     """Where the sequences are generated (reused when already there with the same settings)."""
     trajectories: tuple[str, ...] = ("one-sided", "orbit")
     """Camera path kinds; ``n_scenes`` sequences of each."""
@@ -252,10 +311,10 @@ class OdometryGraphConfig:
     """Every n-th frame is a keyframe of the graph."""
     pose_sources: tuple[str, ...] = ("kiss-icp", "open3d-rgbd")
     """Odometry sources (POSE_SOURCES names)."""
-    kiss_icp: fe.KissICPConfig = field(default_factory=lambda: fe.KissICPConfig(convergence_criterion=1e-3))
+    kiss_icp: KissICPConfig = field(default_factory=lambda: KissICPConfig(convergence_criterion=1e-3))
     """kiss-icp settings (1e-3 convergence: ~3x faster at the same accuracy, see RESULTS.md)."""
     odometry_noise_scale: float = 1.0
-    """Factor on the front-end's odometry sigmas handed to the graph."""
+    """Factor on the odometry stage's step standard deviations handed to the graph."""
     prior: str = "analytic"
     """PRIOR_SETUPS name."""
     backend: BackendConfig = field(default_factory=fast_backend)
@@ -268,7 +327,8 @@ class OdometryGraphConfig:
     min_mask_pixels: int = 100
     """A keyframe observes a ground-truth object when its mask has this many pixels."""
     match_distance: float = 0.75
-    """Largest centre distance (m) of a mapped / ground-truth object match."""
+    """Largest centre distance (m) of a mapped / ground-truth object match (the pipeline's
+    ``evaluation.max_match_distance``)."""
     chamfer_samples: int = 2000
     """Surface samples per mesh for CD."""
 
@@ -290,18 +350,28 @@ def ensure_sequences(config: OdometryGraphConfig, trajectory: str) -> list[Path]
                             overwrite=True)
 
 
-def make_pose_source(name: str, kiss_icp: fe.KissICPConfig) -> fe.PoseSource:
-    if name == "kiss-icp":
-        return POSE_SOURCES.create(name, kiss_icp)
-    return POSE_SOURCES.create(name)
-
-
-def _graph_run(frames: list[RGBDFrame], poses: list[np.ndarray], sigmas: np.ndarray,
+def _graph_run(frames: list[RGBDFrame], poses: list[np.ndarray], noise: Any,
                setup: PriorSetup, backend: BackendConfig) -> tuple[MapResult, float]:
     start = time.perf_counter()
-    result = map_sequence(with_poses(frames, poses), poses, sigmas, setup.prior, backend,
+    result = map_sequence(with_poses(frames, poses), poses, noise, setup.prior, backend,
                           mapper=setup.mapper)
     return result, time.perf_counter() - start
+
+
+def _sequence_row(path: Path, trajectory: str, source: str, run: OdometryRun, scores: ObjectScores,
+                  reference: ObjectScores, truth_all: list[np.ndarray], result: MapResult,
+                  graph_seconds: float) -> dict:
+    kf = run.odometry.keyframes
+    ate_odo = metrics.ate(np.array(run.keyframe_poses), np.array([truth_all[k] for k in kf])).rmse
+    return dict(
+        sequence=path.name, trajectory=trajectory, source=source, keyframes=len(kf),
+        objects=scores.n_truth, mapped=scores.n_matched,
+        ate_odometry_all=metrics.ate(np.array(run.odometry.T_world_cam), np.array(truth_all)).rmse,
+        ate_odometry=ate_odo, ate_graph=scores.ate,
+        ate_reduction=1.0 - scores.ate / ate_odo if ate_odo > 0 else float("nan"),
+        iou=scores.iou, cd=scores.cd, iou_gt_cameras=reference.iou, cd_gt_cameras=reference.cd,
+        mapped_gt_cameras=reference.n_matched, seconds_odometry=run.seconds,
+        seconds_graph=graph_seconds, rounds=result.stats.get("rounds", float("nan")))
 
 
 def run_sequence(path: Path, trajectory: str, config: OdometryGraphConfig,
@@ -312,39 +382,28 @@ def run_sequence(path: Path, trajectory: str, config: OdometryGraphConfig,
     sequence = SyntheticSequence(path)
     frames = list(sequence)
     truth_all = [f.T_world_cam for f in frames]
-    kf = list(range(0, len(frames), config.keyframe_stride))
-    kf_frames, kf_truth = [frames[k] for k in kf], [truth_all[k] for k in kf]
+    kf_frames = frames[::config.keyframe_stride]
     gt_objects = observed_truth(kf_frames, sequence.ground_truth(), config.min_mask_pixels,
                                 config.backend.association.min_frames)
-    score = lambda r: score_objects(r, gt_objects, setup, config.match_distance,  # noqa: E731
-                                    config.chamfer_samples)
+
+    def mapped(source: str) -> tuple[OdometryRun, MapResult, float, ObjectScores]:
+        run = run_odometry(frames, source, config.keyframe_stride, config.kiss_icp,
+                           config.odometry_noise_scale)
+        result, seconds = _graph_run(kf_frames, run.keyframe_poses, run.noise, setup, config.backend)
+        scores = evaluate_map(result, kf_frames, gt_objects, setup, config.match_distance,
+                              config.chamfer_samples)
+        return run, result, seconds, scores
+
     reference = ObjectScores(float("nan"), float("nan"), len(gt_objects), 0)
     if config.ground_truth_cameras:
-        exact = np.r_[[np.radians(0.01)] * 3, [0.0005] * 3]
-        gt_result, _ = _graph_run(kf_frames, kf_truth, exact, setup, config.backend)
-        reference = score(gt_result)
+        reference = mapped("ground-truth")[3]
     rows = []
     for source in config.pose_sources:
-        start = time.perf_counter()
-        trajectory_est = fe.track(make_pose_source(source, config.kiss_icp), frames)
-        odo_seconds = time.perf_counter() - start
-        odo = [trajectory_est.T_world_cam[k] for k in kf]
-        sigmas = odometry_sigmas(trajectory_est, kf, config.odometry_noise_scale)
-        result, graph_seconds = _graph_run(kf_frames, odo, sigmas, setup, config.backend)
-        ate_odo = metrics.ate(np.array(odo), np.array(kf_truth)).rmse
-        ate_graph = keyframe_ate(result, kf_frames, kf_truth)
-        scores = score(result)
-        rows.append(dict(
-            sequence=path.name, trajectory=trajectory, source=source, keyframes=len(kf),
-            objects=len(gt_objects), mapped=scores.n_matched,
-            ate_odometry_all=metrics.ate(np.array(trajectory_est.T_world_cam), np.array(truth_all)).rmse,
-            ate_odometry=ate_odo, ate_graph=ate_graph,
-            ate_reduction=1.0 - ate_graph / ate_odo if ate_odo > 0 else float("nan"),
-            iou=scores.iou, cd=scores.cd, iou_gt_cameras=reference.iou, cd_gt_cameras=reference.cd,
-            mapped_gt_cameras=reference.n_matched, seconds_odometry=odo_seconds,
-            seconds_graph=graph_seconds, rounds=result.stats.get("rounds", float("nan"))))
-        log.info("%s %s: ATE %.3f -> %.3f m, IoU %.3f (gt cams %.3f)", path.name, source, ate_odo,
-                 ate_graph, scores.iou, reference.iou)
+        run, result, graph_seconds, scores = mapped(source)
+        rows.append(_sequence_row(path, trajectory, source, run, scores, reference, truth_all,
+                                  result, graph_seconds))
+        log.info("%s %s: ATE %.3f -> %.3f m, IoU %.3f (gt cams %.3f)", path.name, source,
+                 rows[-1]["ate_odometry"], scores.ate, scores.iou, reference.iou)
     return rows
 
 
@@ -412,8 +471,8 @@ class SolveScalingConfig:
 
 def scaling_scene(n_keyframes: int, n_objects: int, width: int, height: int):
     """``n_objects`` ellipsoids on a ring of radius ~0.9 m, cameras on a 3.2 m circle around."""
-    from gom_graph.factors.synthetic import EllipsoidObject, look_at, raycast_frame
     from gom_graph.geometry import rot_z
+    from gom_graph.testing import EllipsoidObject, look_at, raycast_frame
     from gom_graph.types import CameraIntrinsics
 
     intr = CameraIntrinsics(0.8 * width, 0.8 * width, width / 2, height / 2, width, height)
@@ -445,10 +504,9 @@ class FixedLatentDecoder:
     """The trained decoder as a prior stand-in: raw latents, identity normalisation."""
 
     def __init__(self, decoder: Any) -> None:
-        self.decoder = decoder
+        from gom_graph.shape.model import ShapeModel
 
-    def denormalise(self, z: torch.Tensor) -> torch.Tensor:
-        return z
+        self.shape_model = ShapeModel(decoder)
 
 
 def fit_latent(decoder: Any, steps: int = 150, seed: int = 0) -> torch.Tensor:
@@ -471,16 +529,16 @@ def fit_latent(decoder: Any, steps: int = 150, seed: int = 0) -> torch.Tensor:
 @functools.lru_cache(maxsize=2)
 def _scaling_prior(kind: str):
     """(prior, latent of every object): the ellipsoid field, or the trained decoder
-    (``gom_graph/prior/weights/decoder.pt``) with one fixed latent fitted to an ellipsoid."""
+    (``gom_graph/shape/weights/decoder.pt``) with one fixed latent fitted to an ellipsoid."""
     if kind == "analytic":
-        from gom_graph.factors.synthetic import AnalyticPrior
+        from gom_graph.testing import AnalyticPrior
 
         prior = AnalyticPrior()
         return prior, lambda label: prior.mean_latent(label)
     if kind == "decoder":
         from gom_graph.shape.field import load_decoder
 
-        decoder = load_decoder(Path(__file__).resolve().parents[1] / "prior" / "weights" / "decoder.pt")
+        decoder = load_decoder()  # the shipped weights
         latent = fit_latent(decoder)
         return FixedLatentDecoder(decoder), lambda label: latent
     raise InputError(f"unknown scaling field '{kind}'; known: analytic, decoder")
@@ -488,8 +546,8 @@ def _scaling_prior(kind: str):
 
 def scaling_problem(frames: list[RGBDFrame], objects: list, config: SolveScalingConfig) -> BatchProblem:
     """A BatchProblem over perturbed cameras and objects, one observation per visible pair."""
-    from gom_graph.factors.synthetic import AnalyticState
     from gom_graph.geometry import so3_log
+    from gom_graph.testing import AnalyticState
 
     rng = np.random.default_rng(config.seed)
     prior, latent_of = _scaling_prior(config.field)
@@ -580,7 +638,7 @@ class TumCabinetGraphConfig:
     """The sequence folder (loader DATASETS "tum")."""
     pose_sources: tuple[str, ...] = ("open3d-rgbd", "kiss-icp")
     """Odometry sources (run on the full-resolution frames)."""
-    kiss_icp: fe.KissICPConfig = field(default_factory=fe.KissICPConfig)
+    kiss_icp: KissICPConfig = field(default_factory=KissICPConfig)
     """kiss-icp settings (the defaults gave the 1.124 m of RESULTS.md)."""
     frame_stride: int = 1
     """Every n-th frame is a keyframe of the graph."""
@@ -589,7 +647,7 @@ class TumCabinetGraphConfig:
     label: str = "cabinet"
     """Category label of the object."""
     odometry_noise_scale: float = 1.0
-    """Factor on the front-end's odometry sigmas."""
+    """Factor on the odometry stage's step standard deviations."""
     backend: BackendConfig = field(default_factory=lambda: fast_backend(
         association=AssociationConfig(voxel_size=0.25, min_overlap=0.05, merge_overlap=0.2,
                                       min_frames=2)))
@@ -604,11 +662,11 @@ class TumCabinetGraphConfig:
 def cabinet_frames(frames: list[RGBDFrame], label: str, downscale: int) -> list[RGBDFrame]:
     """Frames at 1/downscale resolution with the cabinet as instance 1.
 
-    Masks come from ``bench.tum_cabinet.object_mask`` with the floor plane fitted to all frames
+    Masks come from ``gom_graph_bench.tum_cabinet.object_mask`` with the floor plane fitted to all frames
     in ground-truth poses: a segmentation oracle standing in for a detector. The masks are the
     only place the ground truth enters; the graph's cameras come from odometry.
     """
-    from gom_graph.bench.tum_cabinet import (CabinetConfig, downscale_frame, floor_plane,
+    from gom_graph_bench.tum_cabinet import (CabinetConfig, downscale_frame, floor_plane,
                                              frame_points_world, object_mask)
 
     cab = CabinetConfig(downscale=downscale)
@@ -638,31 +696,33 @@ def run_tum_cabinet_graph(config: TumCabinetGraphConfig = TumCabinetGraphConfig(
     truth = [f.T_world_cam for f in frames]
     progress("masks")
     small = cabinet_frames(frames, config.label, 2)
-    kf = list(range(0, n, config.frame_stride))
     setup = with_init_views(get_prior_setup(config.prior), config.init_views, config.backend)
     rows = []
     for source in config.pose_sources:
         progress(source)
-        start = time.perf_counter()
-        trajectory = fe.track(make_pose_source(source, config.kiss_icp), frames)
-        odo_seconds = time.perf_counter() - start
-        odo = [trajectory.T_world_cam[k] for k in kf]
-        sigmas = odometry_sigmas(trajectory, kf, config.odometry_noise_scale)
-        kf_frames = [small[k] for k in kf]
-        result, graph_seconds = _graph_run(kf_frames, odo, sigmas, setup, config.backend)
-        kf_truth = [truth[k] for k in kf]
-        ate_odo = metrics.ate(np.array(odo), np.array(kf_truth)).rmse
-        ate_graph = keyframe_ate(result, kf_frames, kf_truth)
-        rows.append(dict(source=source, frames=len(kf), objects=len(result.objects),
-                         ate_odometry=ate_odo, ate_graph=ate_graph,
-                         ate_reduction=1.0 - ate_graph / ate_odo,
-                         unreliable_steps=sum(not s.reliable for s in trajectory.steps),
-                         sigma_rot_deg=float(np.degrees(sigmas[:3].mean())),
-                         sigma_trans=float(sigmas[3:].mean()),
-                         graph_error_initial=result.stats.get("graph_error_initial", float("nan")),
-                         graph_error=result.stats.get("graph_error", float("nan")),
-                         seconds_odometry=odo_seconds, seconds_graph=graph_seconds))
+        run = run_odometry(frames, source, config.frame_stride, config.kiss_icp,
+                           config.odometry_noise_scale)
+        kf_frames = [small[k] for k in run.odometry.keyframes]
+        result, graph_seconds = _graph_run(kf_frames, run.keyframe_poses, run.noise, setup,
+                                           config.backend)
+        rows.append(_tum_row(source, run, result, kf_frames, truth, setup, graph_seconds))
     return rows
+
+
+def _tum_row(source: str, run: OdometryRun, result: MapResult, kf_frames: list[RGBDFrame],
+             truth: list[np.ndarray], setup: PriorSetup, graph_seconds: float) -> dict:
+    kf = run.odometry.keyframes
+    ate_odo = metrics.ate(np.array(run.keyframe_poses), np.array([truth[k] for k in kf])).rmse
+    ate_graph = evaluate_map(result, kf_frames, [], setup).ate
+    sigmas = median_sigmas(run.noise)
+    return dict(source=source, frames=len(kf), objects=len(result.objects),
+                ate_odometry=ate_odo, ate_graph=ate_graph, ate_reduction=1.0 - ate_graph / ate_odo,
+                unreliable_steps=unreliable_steps(run),
+                sigma_rot_deg=float(np.degrees(sigmas[:3].mean())),
+                sigma_trans=float(sigmas[3:].mean()),
+                graph_error_initial=result.stats.get("graph_error_initial", float("nan")),
+                graph_error=result.stats.get("graph_error", float("nan")),
+                seconds_odometry=run.seconds, seconds_graph=graph_seconds)
 
 
 # ----------------------------------------------------------------------------- tables
