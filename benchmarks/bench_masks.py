@@ -11,7 +11,7 @@ Usage:
 synthetic: each scene of DIR (``gom-graph generate``) mapped twice through the pipeline, with
 the dataset masks and with the masks withheld (``masks.source=geometric``, ``--prompt auto``):
 objects found (the pipeline's matching, any category, box IoU >= 0.5), false objects per
-scene, and the CD of the objects both runs found.
+scene, and the CD of the objects both runs found. Demo settings with ground-truth poses.
 segments: the geometric source alone on the keyframes of each scene of DIR, against the
 dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
 half of its pixels (within ``max_depth``); every other instance is false. Seconds, not minutes.
@@ -64,6 +64,7 @@ def scenes_of(data: Path, n: int) -> list[Path]:
 
 def map_scene(path: Path, out: Path, overrides: list[str]) -> pipeline.RunSummary:
     config = load_config(overrides=["output.recording=false", "output.view_crops=0",
+                                    "odometry.source=ground-truth",
                                     "evaluation.match_category=false", *overrides],
                          layers=(DEFAULT_CONFIG, DEMO_CONFIG))
     return pipeline.run_map(path, out, config, overwrite=True, show_progress=False)

@@ -41,6 +41,7 @@ from scipy import ndimage
 from torch.func import jacfwd, vmap
 
 from gom_graph.errors import InputError
+from gom_graph.factors.batching import BatchedFactors, BatchEntry
 from gom_graph.factors.rendering import TANGENT_DIM, FieldModel, perturb_pose
 from gom_graph.geometry import backproject
 from gom_graph.factors.rendering import robust_unit_noise
@@ -221,172 +222,38 @@ def point_residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
 
 
 # ----------------------------------------------------------------------------- the batch
-@dataclass
-class _Entry:
-    keys: tuple[int, int, int]
-    """(object pose, object log-scale, camera pose) keys."""
-    sample: PointSample
-    latent: torch.Tensor
-    active: bool = True
-
-
-@dataclass
-class _Cache:
-    index: dict[int, int]
-    """Entry id -> row in the cached arrays."""
-    inputs: np.ndarray
-    """(F, 35): flattened T_world_obj (16), log-scale (3), T_world_cam (16) of each row."""
-    residuals: np.ndarray
-    """(F, P_max)."""
-    jacobians: np.ndarray | None
-    """(F, P_max, 15), None for an error-only evaluation."""
-
-
-def _read_inputs(values: gtsam.Values, keys: tuple[int, int, int]) -> np.ndarray:
-    o, s, c = keys
-    return np.concatenate([values.atPose3(o).matrix().reshape(-1), values.atVector(s).reshape(3),
-                           values.atPose3(c).matrix().reshape(-1)])
-
-
-class PointFactorBatch:
-    """All point-to-surface factors that share one field model, linearised together.
-
-    The first GTSAM callback that finds no cached result for its inputs evaluates every active
-    factor whose keys are in the Values (one ``vmap`` per chunk) and caches the results; the
-    following callbacks read their rows, each only if that factor's inputs equal the cached ones
-    exactly (the caching of ``rendering.FactorBatch``).
+class PointFactorBatch(BatchedFactors):
+    """All point-to-surface factors that share one field model, linearised together: one
+    ``vmap`` per chunk of factors, GTSAM's callbacks served from a cache keyed on each factor's
+    input values (``batching.BatchedFactors``, the machinery of ``rendering.FactorBatch``). Rows
+    are points; a factor's residual is one per point, on a weighted Huber noise model.
     """
 
     def __init__(self, field_model: FieldModel, config: PointFactorConfig = PointFactorConfig(),
                  batched: bool = True) -> None:
-        self.field_model = field_model
-        self.config = config
-        self.batched = batched
-        """False: every callback evaluates only its own factor (reference path, benchmarks)."""
-        self._entries: list[_Entry] = []
-        self._cache: _Cache | None = None
-        self.n_batched_calls = 0
-        """How many batched evaluations ran (for tests and benchmarks)."""
         bound = dict(field_model=field_model, sigma=config.sigma, robust_k=config.robust_k)
+        super().__init__(field_model, config, batched,
+                         jacobian_fn=partial(point_residual_and_jacobian, **bound),
+                         residual_only_fn=partial(point_residual_only, **bound))
         self.residual_fn: Callable[..., torch.Tensor] = partial(point_residual, **bound)
         """The pure error function ``(delta, *inputs) -> (P,)`` of this batch's factors."""
-        self._jac_fn = vmap(partial(point_residual_and_jacobian, **bound))
-        self._res_fn = vmap(partial(point_residual_only, **bound))
-
-    # -------------------------------------------------------------- building
-    def add(self, pose_key: int, scale_key: int, camera_key: int, sample: PointSample,
-            latent: torch.Tensor, noise: gtsam.noiseModel.Base | None = None) -> gtsam.CustomFactor:
-        """Register an observation and return its CustomFactor (unit noise by default)."""
-        entry = _Entry((pose_key, scale_key, camera_key), sample,
-                       torch.as_tensor(latent, dtype=torch.float64).detach())
-        if self._entries and entry.latent.shape != self._entries[0].latent.shape:
-            raise InputError(f"latent shape {tuple(entry.latent.shape)} differs from the batch's "
-                             f"{tuple(self._entries[0].latent.shape)}")
-        entry_id = len(self._entries)
-        self._entries.append(entry)
-        self._cache = None
-        if noise is None:
-            noise = weighted_huber_noise(sample.n_points, self.config.robust_k, sample.weight)
-        return gtsam.CustomFactor(noise, list(entry.keys), partial(self._callback, entry_id))
-
-    def deactivate(self, entry_id: int) -> None:
-        """Stop evaluating an entry in batches (its factor was removed from the graph)."""
-        self._entries[entry_id].active = False
-        self._cache = None
-
-    def __len__(self) -> int:
-        return len(self._entries)
-
-    def keys(self, entry_id: int) -> tuple[int, int, int]:
-        """(object pose, object log-scale, camera pose) keys of an entry."""
-        return self._entries[entry_id].keys
 
     def residual_dim(self, entry_id: int) -> int:
         return self._entries[entry_id].sample.n_points
 
-    # -------------------------------------------------------------- evaluation
-    def linearize_entry(self, entry_id: int, values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Residual (m,) and Jacobian blocks [(m, 6), (m, 3), (m, 6)] of one entry."""
-        return self._evaluate(entry_id, values, want_jacobian=True)
+    def _sample_rows(self, sample: PointSample) -> int:
+        return sample.n_points
 
-    def error_entry(self, entry_id: int, values: gtsam.Values) -> np.ndarray:
-        return self._evaluate(entry_id, values, want_jacobian=False)[0]
+    def _default_noise(self, sample: PointSample) -> gtsam.noiseModel.Base:
+        return weighted_huber_noise(sample.n_points, self.config.robust_k, sample.weight)
 
-    def _callback(self, entry_id: int, this: gtsam.CustomFactor, values: gtsam.Values,
-                  H: list | None) -> np.ndarray:
-        r, blocks = self._evaluate(entry_id, values, want_jacobian=H is not None)
-        if H is not None:
-            for i, block in enumerate(blocks):
-                H[i] = block
-        return r
-
-    def _evaluate(self, entry_id: int, values: gtsam.Values,
-                  want_jacobian: bool) -> tuple[np.ndarray, list[np.ndarray]]:
-        inputs = _read_inputs(values, self._entries[entry_id].keys)
-        row = self._cached_row(entry_id, inputs, want_jacobian)
-        if row is None:
-            ids = self._batch_ids(values, entry_id) if self.batched else [entry_id]
-            self._cache = self._compute(ids, values, want_jacobian)
-            row = self._cache.index[entry_id]
-        return self._unpack(entry_id, row, want_jacobian)
-
-    def _cached_row(self, entry_id: int, inputs: np.ndarray, want_jacobian: bool) -> int | None:
-        cache = self._cache
-        if cache is None or entry_id not in cache.index:
-            return None
-        if want_jacobian and cache.jacobians is None:
-            return None
-        row = cache.index[entry_id]
-        return row if np.array_equal(cache.inputs[row], inputs) else None
-
-    def _batch_ids(self, values: gtsam.Values, entry_id: int) -> list[int]:
-        ids = [i for i, e in enumerate(self._entries)
-               if e.active and all(values.exists(k) for k in e.keys)]
-        return ids if entry_id in ids else ids + [entry_id]
-
-    def _compute(self, ids: list[int], values: gtsam.Values, want_jacobian: bool) -> _Cache:
-        inputs = np.stack([_read_inputs(values, self._entries[i].keys) for i in ids])
-        n_pts = max(self._entries[i].sample.n_points for i in ids)
-        res_chunks, jac_chunks = [], []
-        size = max(1, self.config.chunk_size)
-        for start in range(0, len(ids), size):
-            args = self._stack_args(ids[start:start + size], inputs[start:start + size], n_pts)
-            with torch.no_grad():
-                if want_jacobian:
-                    r, J = self._jac_fn(*args)
-                    jac_chunks.append(J.numpy())
-                else:
-                    r = self._res_fn(*args)
-            res_chunks.append(r.numpy())
-        if self.batched:
-            self.n_batched_calls += 1
-        return _Cache(index={i: row for row, i in enumerate(ids)}, inputs=inputs,
-                      residuals=np.concatenate(res_chunks),
-                      jacobians=np.concatenate(jac_chunks) if want_jacobian else None)
-
-    def _stack_args(self, ids: list[int], inputs: np.ndarray, n_pts: int) -> tuple[torch.Tensor, ...]:
-        x = torch.as_tensor(inputs, dtype=torch.float64)
-        samples = [self._entries[i].sample.padded(n_pts) for i in ids]
-        return (x[:, :16].reshape(-1, 4, 4), x[:, 16:19], x[:, 19:].reshape(-1, 4, 4),
-                torch.stack([self._entries[i].latent for i in ids]),
-                torch.stack([s.points_cam for s in samples]),
+    def _stack_samples(self, samples: list[PointSample]) -> tuple[torch.Tensor, ...]:
+        return (torch.stack([s.points_cam for s in samples]),
                 torch.stack([s.active * float(np.sqrt(s.weight)) for s in samples]))
 
-    def _unpack(self, entry_id: int, row: int,
-                want_jacobian: bool) -> tuple[np.ndarray, list[np.ndarray]]:
-        cache = self._cache
-        assert cache is not None
-        m = self._entries[entry_id].sample.n_points
-        r = np.ascontiguousarray(cache.residuals[row, :m])
-        if not want_jacobian:
-            return r, []
-        J = cache.jacobians[row, :m]
-        blocks = [np.ascontiguousarray(J[:, 0:6]), np.ascontiguousarray(J[:, 6:9]),
-                  np.ascontiguousarray(J[:, 9:15])]
-        for block, width in zip(blocks, (6, 3, 6)):
-            # GTSAM accepts wrongly shaped Jacobian blocks silently: check them here.
-            assert block.shape == (m, width), f"Jacobian block {block.shape}, expected {(m, width)}"
-        return r, blocks
+    def _flatten(self, entry: BatchEntry, res: np.ndarray,
+                 jac: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        return np.ascontiguousarray(res), jac
 
 
 def weighted_huber_noise(dim: int, k: float, weight: float = 1.0) -> gtsam.noiseModel.Base:

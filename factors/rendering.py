@@ -30,6 +30,7 @@ import torch
 from torch.func import jacfwd, vmap
 
 from gom_graph.errors import InputError
+from gom_graph.factors.batching import BatchedFactors, BatchEntry
 from gom_graph.geometry import pixel_rays_cam, so3_exp_t
 from gom_graph.observation_model import (ObservationModel, ViewSample, colour_residual,
                                          depth_residual, frame_regions, huber_irls, miss_residual,
@@ -432,191 +433,55 @@ def residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor, T_world_ca
 
 
 # ----------------------------------------------------------------------------- the batch
-@dataclass
-class _Entry:
-    keys: tuple[int, int, int]
-    """(object pose, object log-scale, camera pose) keys."""
-    sample: PixelSample
-    latent: torch.Tensor
-    active: bool = True
-
-    @property
-    def residual_dim(self) -> int:
-        return self.sample.n_pixels
-
-
-@dataclass
-class _Cache:
-    index: dict[int, int]
-    """Entry id -> row in the cached arrays."""
-    inputs: np.ndarray
-    """(F, 35): flattened T_world_obj (16), log-scale (3), T_world_cam (16) of each row."""
-    residuals: np.ndarray
-    """(F, P_max, K)."""
-    jacobians: np.ndarray | None
-    """(F, P_max, K, 15), None for an error-only evaluation."""
-
-
-def _read_inputs(values: gtsam.Values, keys: tuple[int, int, int]) -> np.ndarray:
-    o, s, c = keys
-    return np.concatenate([values.atPose3(o).matrix().reshape(-1), values.atVector(s).reshape(3),
-                           values.atPose3(c).matrix().reshape(-1)])
-
-
-class FactorBatch:
-    """All rendering factors that share one field model, linearised together.
-
-    GTSAM calls each CustomFactor's callback one after another. The first callback that finds no
-    cached result for its inputs evaluates *every* active factor whose keys are in the Values with
-    one ``vmap(jacfwd)`` per chunk and caches the results; the following callbacks of the same
-    linearisation read their rows (a row is used only if that factor's inputs equal the cached
-    ones exactly, so a stale cache can never be served).
+class FactorBatch(BatchedFactors):
+    """All rendering factors that share one field model, linearised together: one
+    ``vmap(jacfwd)`` per chunk of factors, GTSAM's callbacks served from a cache keyed on each
+    factor's input values (``batching.BatchedFactors``). Rows are pixels; a factor's residual
+    is term-major (all depth residuals, then all silhouette residuals, ...), with the Huber of
+    the depth and colour columns applied by IRLS (``huber_irls``) when ``robust`` is set.
     """
 
     def __init__(self, field_model: FieldModel, config: RenderFactorConfig = RenderFactorConfig(),
                  batched: bool = True) -> None:
-        self.field_model = field_model
-        self.config = config
-        self.batched = batched
-        """False: every callback evaluates only its own factor (reference path, benchmarks)."""
-        self.robust = True
-        """False: plain whitened residuals and their exact Jacobians, no Huber (tests)."""
-        self._entries: list[_Entry] = []
-        self._cache: _Cache | None = None
-        self.n_batched_calls = 0
-        """How many batched evaluations ran (for tests and benchmarks)."""
         bound = dict(field_model=field_model, render_config=config.render, model=config.model,
                      use_colour=config.use_colour)
         if config.residual_model not in RESIDUAL_MODELS:
             raise InputError(f"unknown residual model '{config.residual_model}'; known: "
                              f"{', '.join(RESIDUAL_MODELS)}")
+        rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound)
+        super().__init__(field_model, config, batched,
+                         jacobian_fn=partial(residual_and_jacobian, residual_fn=rays_fn),
+                         residual_only_fn=partial(residual_only, residual_fn=rays_fn))
+        self.robust = True
+        """False: plain whitened residuals and their exact Jacobians, no Huber (tests)."""
         self.residual_fn = partial(rendering_residual, residual_model=config.residual_model, **bound)
         """The pure error function ``(delta, *inputs) -> (P, K)`` of this batch's factors."""
-        rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound)
-        self._jac_fn = vmap(partial(residual_and_jacobian, residual_fn=rays_fn))
-        self._res_fn = vmap(partial(residual_only, residual_fn=rays_fn))
-
-    # -------------------------------------------------------------- building
-    def add(self, pose_key: int, scale_key: int, camera_key: int, sample: PixelSample,
-            latent: torch.Tensor, noise: gtsam.noiseModel.Base | None = None) -> gtsam.CustomFactor:
-        """Register an observation and return its CustomFactor (unit noise by default: the
-        residuals are robust and weighted already)."""
-        entry_id = len(self._entries)
-        entry = _Entry((pose_key, scale_key, camera_key), sample,
-                       torch.as_tensor(latent, dtype=torch.float64).detach())
-        if self._entries and entry.latent.shape != self._entries[0].latent.shape:
-            raise InputError(f"latent shape {tuple(entry.latent.shape)} differs from the batch's "
-                             f"{tuple(self._entries[0].latent.shape)}")
-        self._entries.append(entry)
-        self._cache = None
-        dim = entry.residual_dim * self.config.n_terms
-        if noise is None:  # the residuals carry the Huber already (observation_model)
-            noise = gtsam.noiseModel.Unit.Create(dim)
-        return gtsam.CustomFactor(noise, list(entry.keys), partial(self._callback, entry_id))
-
-    def deactivate(self, entry_id: int) -> None:
-        """Stop evaluating an entry in batches (its factor was removed from the graph)."""
-        self._entries[entry_id].active = False
-        self._cache = None
-
-    def __len__(self) -> int:
-        return len(self._entries)
 
     def residual_dim(self, entry_id: int) -> int:
-        return self._entries[entry_id].residual_dim * self.config.n_terms
+        return self._entries[entry_id].sample.n_pixels * self.config.n_terms
 
-    # -------------------------------------------------------------- evaluation
-    def linearize_entry(self, entry_id: int, values: gtsam.Values) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Residual (m,) and Jacobian blocks [(m, 6), (m, 3), (m, 6)] of one entry."""
-        return self._evaluate(entry_id, values, want_jacobian=True)
+    def _sample_rows(self, sample: PixelSample) -> int:
+        return sample.n_pixels
 
-    def error_entry(self, entry_id: int, values: gtsam.Values) -> np.ndarray:
-        return self._evaluate(entry_id, values, want_jacobian=False)[0]
+    def _default_noise(self, sample: PixelSample) -> gtsam.noiseModel.Base:
+        # unit noise: the residuals are weighted and carry the Huber already (observation_model)
+        return gtsam.noiseModel.Unit.Create(sample.n_pixels * self.config.n_terms)
 
-    def _callback(self, entry_id: int, this: gtsam.CustomFactor, values: gtsam.Values,
-                  H: list | None) -> np.ndarray:
-        r, blocks = self._evaluate(entry_id, values, want_jacobian=H is not None)
-        if H is not None:
-            for i, block in enumerate(blocks):
-                H[i] = block
-        return r
+    def _stack_samples(self, samples: list[PixelSample]) -> tuple[torch.Tensor, ...]:
+        names = ("rays_cam", "depth_obs", "depth_valid", "mask", "colour_obs", "active", "weights")
+        return tuple(torch.stack([getattr(s, name) for s in samples]) for name in names)
 
-    def _evaluate(self, entry_id: int, values: gtsam.Values,
-                  want_jacobian: bool) -> tuple[np.ndarray, list[np.ndarray]]:
-        entry = self._entries[entry_id]
-        inputs = _read_inputs(values, entry.keys)
-        row = self._cached_row(entry_id, inputs, want_jacobian)
-        if row is None:
-            ids = self._batch_ids(values, entry_id) if self.batched else [entry_id]
-            self._cache = self._compute(ids, values, want_jacobian)
-            row = self._cache.index[entry_id]
-        return self._unpack(entry, row, want_jacobian)
-
-    def _cached_row(self, entry_id: int, inputs: np.ndarray, want_jacobian: bool) -> int | None:
-        cache = self._cache
-        if cache is None or entry_id not in cache.index:
-            return None
-        if want_jacobian and cache.jacobians is None:
-            return None
-        row = cache.index[entry_id]
-        return row if np.array_equal(cache.inputs[row], inputs) else None
-
-    def _batch_ids(self, values: gtsam.Values, entry_id: int) -> list[int]:
-        ids = [i for i, e in enumerate(self._entries)
-               if e.active and all(values.exists(k) for k in e.keys)]
-        return ids if entry_id in ids else ids + [entry_id]
-
-    def _compute(self, ids: list[int], values: gtsam.Values, want_jacobian: bool) -> _Cache:
-        inputs = np.stack([_read_inputs(values, self._entries[i].keys) for i in ids])
-        n_pix = max(self._entries[i].residual_dim for i in ids)
-        res_chunks, jac_chunks = [], []
-        size = max(1, self.config.chunk_size)
-        for start in range(0, len(ids), size):
-            chunk = ids[start:start + size]
-            args = self._stack_args(chunk, inputs[start:start + size], n_pix)
-            with torch.no_grad():
-                if want_jacobian:
-                    r, J = self._jac_fn(*args)
-                    jac_chunks.append(J.numpy())
-                else:
-                    r = self._res_fn(*args)
-            res_chunks.append(r.numpy())
-        if self.batched:
-            self.n_batched_calls += 1
-        return _Cache(index={i: row for row, i in enumerate(ids)}, inputs=inputs,
-                      residuals=np.concatenate(res_chunks),
-                      jacobians=np.concatenate(jac_chunks) if want_jacobian else None)
-
-    def _stack_args(self, ids: list[int], inputs: np.ndarray, n_pix: int) -> tuple[torch.Tensor, ...]:
-        x = torch.as_tensor(inputs, dtype=torch.float64)
-        samples = [self._entries[i].sample.padded(n_pix) for i in ids]
-        stack = lambda name: torch.stack([getattr(s, name) for s in samples])  # noqa: E731
-        return (x[:, :16].reshape(-1, 4, 4), x[:, 16:19], x[:, 19:].reshape(-1, 4, 4),
-                torch.stack([self._entries[i].latent for i in ids]),
-                stack("rays_cam"), stack("depth_obs"), stack("depth_valid"), stack("mask"),
-                stack("colour_obs"), stack("active"), stack("weights"))
-
-    def _unpack(self, entry: _Entry, row: int, want_jacobian: bool) -> tuple[np.ndarray, list[np.ndarray]]:
-        cache = self._cache
-        assert cache is not None
-        P = entry.residual_dim
-        m = P * self.config.n_terms
-        # term-major layout: all depth residuals, then all silhouette residuals, ...
-        thresholds = robust_thresholds(entry.sample, self.config.model, self.config.use_colour)
-        jac = cache.jacobians[row, :P] if want_jacobian else None
-        res = cache.residuals[row, :P]
+    def _flatten(self, entry: BatchEntry, res: np.ndarray,
+                 jac: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        m = entry.sample.n_pixels * self.config.n_terms
         if self.robust:
+            thresholds = robust_thresholds(entry.sample, self.config.model, self.config.use_colour)
             res, jac = huber_irls(res, thresholds, jac)
+        # term-major layout: all depth residuals, then all silhouette residuals, ...
         r = np.ascontiguousarray(res.T).reshape(m)
-        if not want_jacobian:
-            return r, []
-        J = jac.transpose(1, 0, 2).reshape(m, TANGENT_DIM)
-        blocks = [np.ascontiguousarray(J[:, 0:6]), np.ascontiguousarray(J[:, 6:9]),
-                  np.ascontiguousarray(J[:, 9:15])]
-        for block, width in zip(blocks, (6, 3, 6)):
-            # GTSAM accepts wrongly shaped Jacobian blocks silently: check them here.
-            assert block.shape == (m, width), f"Jacobian block {block.shape}, expected {(m, width)}"
-        return r, blocks
+        if jac is None:
+            return r, None
+        return r, jac.transpose(1, 0, 2).reshape(m, TANGENT_DIM)
 
 
 def float64_field(model: torch.nn.Module | FieldModel) -> FieldModel:

@@ -1,6 +1,8 @@
 """Test fakes and analytic stand-ins: exact ray-cast RGB-D frames of ellipsoid objects, the
 analytic ellipsoid and rounded-box fields, and a prior and a latent refiner built on them, for
-tests, benchmarks and examples (no trained network needed).
+tests, benchmarks and examples (no trained network needed), seeded perturbed graph Values of a
+scene and central differences of factor errors through ``gtsam.Values.retract`` (the reference
+the factors' Jacobians are tested against).
 
 The ray-cast objects match ``ellipsoid_field`` (semi-axes in canonical units, colour
 ``sigmoid(2 p_obj)``), so a factor graph built on those frames has a known optimum.
@@ -10,8 +12,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gtsam
 import numpy as np
 import torch
+from gtsam.symbol_shorthand import O, S, X
 
 from gom_graph.geometry import make_T, pixel_grid, rot_z
 from gom_graph.types import CameraIntrinsics, ObjectPose, RGBDFrame
@@ -109,6 +113,51 @@ def default_scene(n_cameras: int = 3, n_objects: int = 2, width: int = 64,
         eye = centre + np.array([-2.2 * np.cos(ang), -2.2 * np.sin(ang), 0.9])
         frames.append(raycast_frame(k, look_at(eye, centre), intr, objects))
     return frames, objects
+
+
+# ----------------------------------------------------------------------------- numerical checks
+def perturbed_values(frames: list[RGBDFrame], objects: list[EllipsoidObject],
+                     seed: int = 3) -> gtsam.Values:
+    """Values of a scene's objects ``O(i)``, ``S(i)`` and cameras ``X(k)`` off their true
+    states by seeded noise (object 0.05 rad / 0.03 m, log-scale 0.05, camera 0.01 rad /
+    0.02 m)."""
+    rng = np.random.default_rng(seed)
+    values = gtsam.Values()
+    for o in objects:
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.03, 3)])
+        values.insert(O(o.instance_id), gtsam.Pose3(o.pose.rigid()).compose(noise))
+        values.insert(S(o.instance_id), o.pose.log_scale + rng.normal(0, 0.05, 3))
+    for f in frames:
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.02, 3)])
+        values.insert(X(f.index), gtsam.Pose3(f.T_world_cam).compose(noise))
+    return values
+
+
+def tangent_dim(key: int) -> int:
+    """Tangent size of a graph key: 3 for a log-scale ``S(i)``, 6 for a Pose3."""
+    return 3 if gtsam.Symbol(key).chr() == ord("s") else 6
+
+
+def retract_key(values: gtsam.Values, key: int, delta: np.ndarray) -> gtsam.Values:
+    """``values`` with ``key`` moved by ``delta`` on its tangent space (the others kept)."""
+    vv = gtsam.VectorValues()
+    for k in values.keys():
+        vv.insert(k, delta if k == key else np.zeros(tangent_dim(k)))
+    return values.retract(vv)
+
+
+def numerical_blocks(error_fn, values: gtsam.Values, keys: list[int], h: float = 1e-6) -> list[np.ndarray]:
+    """Central differences of ``error_fn(values)`` on each key's tangent space."""
+    blocks = []
+    for key in keys:
+        cols = []
+        for j in range(tangent_dim(key)):
+            e = np.zeros(tangent_dim(key))
+            e[j] = h
+            cols.append((error_fn(retract_key(values, key, e))
+                         - error_fn(retract_key(values, key, -e))) / (2 * h))
+        blocks.append(np.stack(cols, 1))
+    return blocks
 
 
 # ----------------------------------------------------------------------------- stand-ins

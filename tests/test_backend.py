@@ -271,3 +271,51 @@ def test_odometry_noise_is_shared_or_per_step():
         step_noise_models([cov], 2)
     with pytest.raises(InputError, match="positive definite"):
         step_noise_models([cov, -cov], 2)
+
+
+def test_graph_never_makes_near_perfect_odometry_clearly_worse():
+    """Odometry 1-2 mm per step (honest covariances), objects started 6 cm / 5 deg off: the
+    graph's cameras end at most 10 % (+0.5 mm) further from the truth than the odometry's."""
+    frames, objects = default_scene(n_cameras=5, n_objects=2, width=128, height=96)
+    prior = AnalyticPrior()
+    mapper = PerturbedTruthMapper(prior, objects)
+    rng = np.random.default_rng(4)
+    sigma_rot, sigma_trans = np.radians(0.05), 0.0015
+    odometry = [frames[0].T_world_cam]
+    for prev, cur in zip(frames[:-1], frames[1:]):
+        step = np.linalg.inv(prev.T_world_cam) @ cur.T_world_cam
+        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, sigma_rot, 3), rng.normal(0, sigma_trans, 3)])
+        odometry.append(odometry[-1] @ step @ noise.matrix())
+    config = BackendConfig(rounds=2, refine_iterations=3, association=AssociationConfig(min_frames=2))
+    result = map_sequence(frames, odometry, (sigma_rot, sigma_trans), prior, config, mapper=mapper)
+    assert len(result.objects) == 2
+
+    def error(poses) -> float:
+        return float(np.mean([np.linalg.norm(T[:3, 3] - f.T_world_cam[:3, 3])
+                              for T, f in zip(poses, frames)]))
+
+    before = error(odometry)
+    after = error([result.T_world_cam[f.index] for f in frames])
+    assert before > 0.001, "the odometry must have some error for the test to mean anything"
+    assert after <= 1.10 * before + 0.0005, (before, after)
+
+
+def test_a_solve_that_moves_cameras_implausibly_far_is_not_taken():
+    """``max_camera_correction`` below the corrections the solve wants: the odometry is kept."""
+    frames, objects = default_scene(n_cameras=3, n_objects=1, width=128, height=96)
+    prior = AnalyticPrior()
+    odometry = _odometry(frames)
+    config = BackendConfig(rounds=2, refine_iterations=1, association=AssociationConfig(min_frames=2),
+                           max_camera_correction=1e-4)
+    result = map_sequence(frames, odometry, (0.01, 0.03), prior, config,
+                          mapper=PerturbedTruthMapper(prior, objects))
+    assert result.stats["solves_rejected"] >= 1
+    for f, T in zip(frames, odometry):
+        np.testing.assert_allclose(result.T_world_cam[f.index], T, atol=1e-9)
+    free = map_sequence(frames, odometry, (0.01, 0.03), prior,
+                        BackendConfig(rounds=1, refine_iterations=1,
+                                      association=AssociationConfig(min_frames=2)),
+                        mapper=PerturbedTruthMapper(prior, objects))
+    assert free.stats["solves_rejected"] == 0
+    assert max(np.linalg.norm(free.T_world_cam[f.index][:3, 3] - T[:3, 3])
+               for f, T in zip(frames, odometry)) > 1e-4, "the unconstrained solve does move"

@@ -15,7 +15,8 @@ from gom_graph.factors import (FactorBatch, RenderFactorConfig,
                                up_axis_factor, yaw_prior_factor)
 from gom_graph.geometry import rot_z
 from gom_graph.observation_model import ObservationModel
-from gom_graph.testing import box_field, default_scene, ellipsoid_field
+from gom_graph.testing import (box_field, default_scene, ellipsoid_field, numerical_blocks,
+                               perturbed_values, retract_key)
 
 
 def _config(pixels: int = 50, use_colour: bool = False, **kwargs) -> RenderFactorConfig:
@@ -25,47 +26,10 @@ def _config(pixels: int = 50, use_colour: bool = False, **kwargs) -> RenderFacto
     return RenderFactorConfig(model=model, max_pixels=pixels, **kwargs)
 
 
-def _dims(key: int) -> int:
-    return 3 if gtsam.Symbol(key).chr() == ord("s") else 6
-
-
-def _retract(values: gtsam.Values, key: int, delta: np.ndarray) -> gtsam.Values:
-    vv = gtsam.VectorValues()
-    for k in values.keys():
-        vv.insert(k, delta if k == key else np.zeros(_dims(k)))
-    return values.retract(vv)
-
-
-def numerical_blocks(error_fn, values: gtsam.Values, keys: list[int], h: float = 1e-6) -> list[np.ndarray]:
-    """Central differences of ``error_fn(values)`` on each key's tangent space."""
-    blocks = []
-    for key in keys:
-        cols = []
-        for j in range(_dims(key)):
-            e = np.zeros(_dims(key))
-            e[j] = h
-            cols.append((error_fn(_retract(values, key, e)) - error_fn(_retract(values, key, -e))) / (2 * h))
-        blocks.append(np.stack(cols, 1))
-    return blocks
-
-
 @pytest.fixture(scope="module")
 def scene():
     frames, objects = default_scene(n_cameras=2, n_objects=2)
     return frames, objects
-
-
-def _perturbed_values(frames, objects, seed: int = 3) -> gtsam.Values:
-    rng = np.random.default_rng(seed)
-    values = gtsam.Values()
-    for o in objects:
-        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.03, 3)])
-        values.insert(O(o.instance_id), gtsam.Pose3(o.pose.rigid()).compose(noise))
-        values.insert(S(o.instance_id), o.pose.log_scale + rng.normal(0, 0.05, 3))
-    for f in frames:
-        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.02, 3)])
-        values.insert(X(f.index), gtsam.Pose3(f.T_world_cam).compose(noise))
-    return values
 
 
 def _batch(frames, objects, config: RenderFactorConfig, field=ellipsoid_field, latent=None,
@@ -89,7 +53,7 @@ def test_rendering_jacobians_match_central_differences(scene, model, use_colour)
     frames, objects = scene
     config = _config(64, use_colour, residual_model=model)
     batch, _ = _batch(frames, objects[:1], config)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     for entry in range(len(batch)):
         keys = list(batch._entries[entry].keys)
         r, blocks = batch.linearize_entry(entry, values)
@@ -113,7 +77,7 @@ def test_gtsam_linearisation_uses_the_blocks_in_key_order(scene):
     sample = sample_pixels(frames[0], frames[0].instance_mask == 1, config)
     dim = sample.n_pixels * config.n_terms
     factor = batch.add(O(1), S(1), X(0), sample, torch.ones(3), gtsam.noiseModel.Unit.Create(dim))
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     jf = factor.linearize(values)
     A, b = jf.jacobian()
     r, blocks = batch.linearize_entry(0, values)
@@ -129,7 +93,7 @@ def test_box_field_jacobians(scene, model, tolerance):
     config = _config(50, residual_model=model)
     latent = torch.tensor([1.0, 1.0, 1.0, 0.2], dtype=torch.float64)
     batch, _ = _batch(frames[:1], objects[:1], config, field=box_field, latent=latent)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     r, blocks = batch.linearize_entry(0, values)
     numeric = numerical_blocks(lambda v: batch.error_entry(0, v), values, list(batch._entries[0].keys))
     for analytic, num in zip(blocks, numeric):
@@ -140,7 +104,7 @@ def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
     frames, objects = scene
     config = _config(50)
     batch, graph = _batch(frames, objects, config)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     linear_batched = graph.linearize(values)
     assert batch.n_batched_calls == 1, "one vmap evaluation for all factors of one linearisation"
     reference, graph_ref = _batch(frames, objects, config)
@@ -151,7 +115,7 @@ def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
         A2, b2 = linear_single.at(i).jacobian()
         np.testing.assert_allclose(A1, A2, atol=1e-8)
         np.testing.assert_allclose(b1, b2, atol=1e-8)
-    moved = _retract(values, X(1), np.full(6, 1e-3))
+    moved = retract_key(values, X(1), np.full(6, 1e-3))
     graph.linearize(moved)
     assert batch.n_batched_calls == 2, "new values must trigger a new evaluation"
     assert np.isclose(graph.error(values), graph_ref.error(values))
@@ -245,7 +209,7 @@ def test_combined_field_jacobians(scene, model, tolerance):
     config = _config(50, True, residual_model=model)
     frames, objects = scene
     batch, _ = _batch(frames[:1], objects[:1], config, field=field, latent=code)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     r, blocks = batch.linearize_entry(0, values)
     assert np.abs(r).max() > 0.1
     numeric = numerical_blocks(lambda v: batch.error_entry(0, v), values, list(batch._entries[0].keys))
@@ -294,7 +258,7 @@ def test_robust_factor_error_is_the_weighted_huber_objective(scene):
     config = _config(50, True)
     robust, _ = _batch(frames[:1], objects[:1], config, robust=True)
     plain, _ = _batch(frames[:1], objects[:1], config, robust=False)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     e = robust.error_entry(0, values)
     r = plain.error_entry(0, values)
     P = robust._entries[0].sample.n_pixels

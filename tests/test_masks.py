@@ -306,7 +306,8 @@ class ScoringMapper:
 
 def test_prompt_auto_picks_the_lowest_posterior_score():
     mapper = ScoringMapper({"chair": 0.5, "table": 0.9, "sofa": 0.6}, liked="table")
-    best, scores = choose_category(mapper, [object()], CategoriseConfig(iterations=7))
+    best, scores = choose_category(mapper, [object()], CategoriseConfig(iterations=7,
+                                                                        energy_weight=1.0))
     assert [s.category for s in scores] == ["chair", "table", "sofa"]
     assert best == "table"  # 0.9 + 0 beats 0.5 + 1 and 0.6 + 1
     assert {(c, i, m) for c, i, m in mapper.fitted} == {(c, 7, "joint") for c in mapper.losses}

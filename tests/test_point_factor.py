@@ -17,31 +17,8 @@ from gom_graph.factors.points import (PointFactorBatch, PointFactorConfig, Point
                                       canonical_points, point_factor, sample_points)
 from gom_graph.factors.priors import log_scale_prior, pose_prior
 from gom_graph.mapping.losses import huber
-from gom_graph.testing import default_scene, ellipsoid_field, raycast_frame
-
-
-def _dims(key: int) -> int:
-    return 3 if gtsam.Symbol(key).chr() == ord("s") else 6
-
-
-def _retract(values: gtsam.Values, key: int, delta: np.ndarray) -> gtsam.Values:
-    vv = gtsam.VectorValues()
-    for k in values.keys():
-        vv.insert(k, delta if k == key else np.zeros(_dims(k)))
-    return values.retract(vv)
-
-
-def numerical_blocks(error_fn, values: gtsam.Values, keys: list[int], h: float = 1e-6) -> list[np.ndarray]:
-    """Central differences of ``error_fn(values)`` on each key's tangent space."""
-    blocks = []
-    for key in keys:
-        cols = []
-        for j in range(_dims(key)):
-            e = np.zeros(_dims(key))
-            e[j] = h
-            cols.append((error_fn(_retract(values, key, e)) - error_fn(_retract(values, key, -e))) / (2 * h))
-        blocks.append(np.stack(cols, 1))
-    return blocks
+from gom_graph.testing import (default_scene, ellipsoid_field, numerical_blocks, perturbed_values,
+                               raycast_frame)
 
 
 @pytest.fixture(scope="module")
@@ -56,19 +33,6 @@ def _true_values(frames, objects) -> gtsam.Values:
         values.insert(S(o.instance_id), o.pose.log_scale)
     for f in frames:
         values.insert(X(f.index), gtsam.Pose3(f.T_world_cam))
-    return values
-
-
-def _perturbed_values(frames, objects, seed: int = 3) -> gtsam.Values:
-    rng = np.random.default_rng(seed)
-    values = gtsam.Values()
-    for o in objects:
-        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.05, 3), rng.normal(0, 0.03, 3)])
-        values.insert(O(o.instance_id), gtsam.Pose3(o.pose.rigid()).compose(noise))
-        values.insert(S(o.instance_id), o.pose.log_scale + rng.normal(0, 0.05, 3))
-    for f in frames:
-        noise = gtsam.Pose3.Expmap(np.r_[rng.normal(0, 0.01, 3), rng.normal(0, 0.02, 3)])
-        values.insert(X(f.index), gtsam.Pose3(f.T_world_cam).compose(noise))
     return values
 
 
@@ -103,7 +67,7 @@ def test_point_jacobians_match_central_differences(scene, field_name):
     frames, objects = scene
     field, latent = (ellipsoid_field, None) if field_name == "ellipsoid" else _mlp_field()
     batch, _ = _batch(frames, objects, field, latent)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     for entry in range(len(batch)):
         r, blocks = batch.linearize_entry(entry, values)
         assert np.abs(r).max() > 0.5, "the perturbed state should leave residuals"
@@ -124,7 +88,7 @@ def test_gtsam_linearisation_uses_the_blocks_in_key_order(scene):
     sample = sample_points(frames[0], frames[0].instance_mask == 1)
     factor = batch.add(O(1), S(1), X(0), sample, torch.ones(3),
                        gtsam.noiseModel.Unit.Create(sample.n_points))
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     A, b = factor.linearize(values).jacobian()
     r, blocks = batch.linearize_entry(0, values)
     np.testing.assert_allclose(A, np.hstack(blocks), atol=1e-9)
@@ -169,7 +133,7 @@ def test_matches_the_mappers_point_term(scene):
     frames, objects = scene
     frame = frames[0]
     batch, graph = _batch(frames[:1], objects)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     r = batch.error_entry(0, values)
     pose, log_scale = values.atPose3(O(1)), values.atVector(S(1))
     cam = values.atPose3(X(0)).matrix()
@@ -244,7 +208,7 @@ def test_small_masks_give_no_factor_and_bad_input_raises(scene, caplog):
 def test_batched_equals_per_factor_and_runs_once_per_linearisation():
     frames, objects = default_scene(n_cameras=2, n_objects=2)
     batch, graph = _batch(frames, objects)
-    values = _perturbed_values(frames, objects)
+    values = perturbed_values(frames, objects)
     linear_batched = graph.linearize(values)
     assert batch.n_batched_calls == 1, "one vmap evaluation for all factors of one linearisation"
     reference, graph_ref = _batch(frames, objects)

@@ -42,6 +42,10 @@ class BackendConfig:
     by more than this fraction is undone, so the alternation does not undo its own steps; the
     slack lets the prior step trade a little data fit for a likelier shape. 0: strictly
     monotone; None: keep every refinement."""
+    max_camera_correction: float | None = 1.0
+    """A graph solve that moves any camera farther than this (metres) from its odometry pose is
+    not taken (logged; ``stats.solves_rejected``): on real data with few objects a diverged solve
+    flung cameras metres away. None: take every solve."""
     reanchor: ReanchorConfig = ReanchorConfig()
     """Offer objects their cameras' correction after each solve (``graph.reanchor``)."""
     association: AssociationConfig = AssociationConfig()

@@ -65,6 +65,8 @@ class BatchProblem:
         self.last_values: gtsam.Values | None = None
         self.n_reanchored = 0
         self.n_refinements_undone = 0
+        self.n_solves_rejected = 0
+        """Graph solves not taken because they moved a camera implausibly far (``implausible``)."""
         """Latent refinements undone because they raised the objective (``keep_better``)."""
         """Objects that took their re-anchored pose, over all solves."""
 
@@ -127,6 +129,10 @@ class BatchProblem:
         cameras_before = dict(self.cameras)
         poses_before = {i: state_pose(r.state)[0] for i, r in self.objects.items()}
         result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        if self.implausible(result):
+            self.n_solves_rejected += 1
+            self.last_graph, self.last_values = graph, values
+            return graph.error(values), graph.error(values), 0.0
         pose_keys = [keys.camera_key(i) for i in self.order] + [r.pose_key for r in self.objects.values()]
         moved = max((float(np.abs(values.atPose3(k).localCoordinates(result.atPose3(k))).max())
                      for k in pose_keys), default=0.0)
@@ -138,6 +144,20 @@ class BatchProblem:
         self.last_graph, self.last_values = graph, result
         self.n_reanchored += self.reanchor(cameras_before, poses_before)
         return graph.error(values), graph.error(result), float(moved)
+
+    def implausible(self, result: gtsam.Values) -> bool:
+        """Whether the solve moved a camera farther from its odometry pose than
+        ``max_camera_correction`` (a diverged solve: the result is then not taken)."""
+        limit = self.config.max_camera_correction
+        if limit is None:
+            return False
+        worst = max(float(np.linalg.norm(result.atPose3(keys.camera_key(k)).translation()
+                                         - self.odometry[k][:3, 3])) for k in self.order)
+        if worst > limit:
+            log.warning("graph solve rejected: it moved a camera %.2f m from its odometry pose "
+                        "(backend.max_camera_correction = %.2f m); the odometry is kept", worst, limit)
+            return True
+        return False
 
     def reanchor(self, cameras_before: dict[int, np.ndarray],
                  poses_before: dict[int, gtsam.Pose3]) -> int:
@@ -272,7 +292,8 @@ def run_rounds(problem: BatchProblem, refinement: Refinement, config: BackendCon
         stats.update({"graph_error_initial": stats.get("graph_error_initial", before),
                       "graph_error": after, "rounds": float(round_index + 1),
                       "reanchored": float(problem.n_reanchored),
-                      "refinements_undone": float(problem.n_refinements_undone)})
+                      "refinements_undone": float(problem.n_refinements_undone),
+                      "solves_rejected": float(problem.n_solves_rejected)})
         stats[f"graph_error_round{round_index}"] = after
         stats[f"graph_error_round{round_index}_start"] = before
         converged = previous is not None and (previous - after) <= config.round_relative_tol * max(previous, 1e-12)

@@ -24,8 +24,10 @@ from gom_graph.geometry import invert_T
 class ReanchorConfig:
     """When objects are offered their cameras' correction."""
 
-    enabled: bool = True
-    """Offer re-anchored poses after each graph solve."""
+    enabled: bool = False
+    """Offer re-anchored poses after each graph solve. Off by default: on 3 synthetic open3d
+    scenes it did not lower the graph's ATE, and on the real TUM cabinet it fed a diverging
+    solve (docs/factor_graph.md)."""
     min_translation: float = 0.01
     """Mean camera correction (metres) below which an object is left as the solve put it."""
     min_rotation_deg: float = 0.5

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import torch
 
+from gom_graph.config import with_overrides
 from gom_graph_bench import graph as gb
 
 SYNTHETIC_ROW_COLUMNS = ["trajectory", "sequence", "source", "keyframes", "objects", "mapped",
@@ -47,8 +48,9 @@ def synthetic(args: argparse.Namespace) -> None:
         keyframe_stride=args.keyframe_stride, prior=args.prior,
         odometry_noise_scale=args.noise_scale, init_views=args.init_views,
         pose_sources=tuple(args.sources),
-        backend=gb.fast_backend(rounds=args.rounds, refine_iterations=args.refine_iterations,
-                                lm_max_iterations=args.lm_iterations))
+        backend=with_overrides(gb.fast_backend(rounds=args.rounds,
+                                               refine_iterations=args.refine_iterations,
+                                               lm_max_iterations=args.lm_iterations), args.set))
     rows = gb.run_odometry_vs_graph(config, progress)
     print(f"\nprior {args.prior}, {args.frames} frames {args.width}x{args.height}, keyframe "
           f"stride {args.keyframe_stride}, ATE (m) over keyframes, CD (m)\n")
@@ -76,6 +78,7 @@ def tum(args: argparse.Namespace) -> None:
                                       frame_stride=args.frame_stride,
                                       odometry_noise_scale=args.noise_scale,
                                       init_views=args.init_views)
+    config.backend = with_overrides(config.backend, args.set)
     if args.data is not None:
         config.data = args.data
     rows = gb.run_tum_cabinet_graph(config, progress)
@@ -109,6 +112,9 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
     parser.add_argument("--init-views", type=int, default=None,
                         help="initialise objects from their first n observations only")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="back-end overrides (synthetic, tum), e.g. "
+                             "observation_factors.points=false odometry_robust_k=null")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
