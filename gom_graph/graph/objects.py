@@ -124,7 +124,7 @@ def with_camera(frame: RGBDFrame, T_world_cam: np.ndarray) -> RGBDFrame:
 def detail_spec(prior: Any, mapper_config: Any = None) -> DetailSpec | None:
     """Detail grid sizes of the objects' codes: the mapper config's (or the default), or None
     when the prior's shape model is not a network (analytic stand-ins read their raw latents)."""
-    if not prior.shape_model.is_network:
+    if not prior.shape_model.is_network or prior.shape_model.latent_spec is None:
         return None
     return getattr(mapper_config, "detail", DetailConfig()).spec
 
