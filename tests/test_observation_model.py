@@ -152,7 +152,6 @@ def test_alternation_never_raises_the_objective():
                            round_pose_tol=0.0, compute_covariances=False,
                            refine_accept_tolerance=0.0)
     refinement = Refinement(default_refiner(prior, NullSink(), mapper_config), mode="no-prior")
-    rng = np.random.default_rng(0)
     odometry = [f.T_world_cam for f in frames]
     result = map_sequence(frames, odometry, (0.01, 0.02), prior, config, refinement=refinement)
     stats = result.stats
@@ -162,4 +161,3 @@ def test_alternation_never_raises_the_objective():
         assert start <= previous * (1 + 1e-9), (k, start, previous)
         assert stats[f"graph_error_round{k}"] <= start, "LM never raises its error"
     assert stats[f"graph_error_round{rounds - 1}"] < 0.8 * stats["graph_error_initial"]
-    del rng
