@@ -96,6 +96,9 @@ class PointSample:
     """(P,) 1 for real points, 0 for padding added by a batch."""
     weight: float = 1.0
     """Weight of every point of this view in the objective (``observation_model.point_weights``)."""
+    pool_size: int | None = None
+    """Valid depth points the sample was drawn from (``sample_points``; None: the sample's own
+    size)."""
 
     def __post_init__(self) -> None:
         self.points_cam = torch.as_tensor(self.points_cam, dtype=torch.float64)
@@ -116,7 +119,7 @@ class PointSample:
         rep = self.points_cam[:1].expand(extra, 3)
         return PointSample(torch.cat([self.points_cam, rep]),
                            torch.cat([self.active, torch.zeros(extra, dtype=torch.float64)]),
-                           self.weight)
+                           self.weight, self.pool_size)
 
 
 def sample_points(frame: RGBDFrame, mask: np.ndarray, config: PointFactorConfig = PointFactorConfig(),
@@ -143,7 +146,7 @@ def sample_points(frame: RGBDFrame, mask: np.ndarray, config: PointFactorConfig 
     if len(points) > config.max_points:
         rng = rng if rng is not None else np.random.default_rng(config.seed)
         points = points[np.sort(rng.choice(len(points), config.max_points, replace=False))]
-    return PointSample(torch.as_tensor(points, dtype=torch.float64))
+    return PointSample(torch.as_tensor(points, dtype=torch.float64), pool_size=n_valid)
 
 
 # ----------------------------------------------------------------------------- pure error functions

@@ -16,7 +16,6 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 import torch
-from scipy import ndimage
 
 from gom_graph.factors.points import (PointFactorBatch, PointFactorConfig, sample_points,
                                       weighted_huber_noise)
@@ -57,14 +56,6 @@ def point_config(model: ObservationModel, max_points: int, seed: int) -> PointFa
                              robust_k=model.huber_delta, seed=seed)
 
 
-def point_pool_size(frame: RGBDFrame, mask: np.ndarray, erosion: int) -> int:
-    """Valid depth points of the (eroded) mask: the view's share of the mapper's point pool."""
-    valid = np.isfinite(frame.depth) & (frame.depth > 0)
-    eroded = ndimage.binary_erosion(mask, iterations=erosion) if erosion > 0 else mask
-    n = int((eroded & valid).sum())
-    return n if n >= 10 else int((mask & valid).sum())
-
-
 @dataclass
 class ObjectFactorKeys:
     """The keys of one object and of the cameras of its views."""
@@ -102,8 +93,8 @@ def _add_point_factors(graph: gtsam.NonlinearFactorGraph, keys: ObjectFactorKeys
 
     rng = np.random.default_rng(batch.config.seed)
     samples = [sample_points(frame, mask, batch.config, rng) for frame, mask in views]
-    used = [(s, c, point_pool_size(f, m, batch.config.mask_erosion))
-            for s, c, (f, m) in zip(samples, keys.camera_keys, views) if s is not None]
+    used = [(s, c, s.pool_size or s.n_points)
+            for s, c in zip(samples, keys.camera_keys) if s is not None]
     if not used:
         return 0
     scale = object_scale(max(n_sampled_pixels, sum(s.n_points for s, _, _ in used)),
