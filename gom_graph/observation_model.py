@@ -25,9 +25,9 @@ Levenberg-Marquardt on fixed pixel samples). They share
   on a fixed sample, each pixel weighted by how many pool pixels it stands for
   (``sample_weights``), so the graph's error is ``observation_weight`` times the same objective.
 
-A least-squares solver needs residuals, not penalties. ``robust_residual`` returns the signed
-``sqrt(2 huber(r))``, whose square is twice the Huber penalty; ``huber_irls`` linearises the
-Huber objective as GTSAM's robust noise models do (per element, each with its own threshold),
+A least-squares solver needs residuals, not penalties. ``huber_irls`` returns the signed
+``sqrt(2 huber(r))`` (whose square is twice the Huber penalty) as a factor's error value, and
+linearises the Huber objective as GTSAM's robust noise models do (per element, each with its own threshold),
 so that a factor's error is the model's objective exactly while its Gauss-Newton steps are the
 iteratively reweighted ones (a Gauss-Newton step on ``sqrt(2 huber)`` itself would overshoot
 twofold on outliers).
@@ -144,14 +144,6 @@ def huber(residual: torch.Tensor, delta: float) -> torch.Tensor:
     """Elementwise Huber penalty: ``r^2 / 2`` inside ``|r| < delta``, linear outside."""
     a = residual.abs()
     return torch.where(a < delta, 0.5 * a * a, delta * (a - 0.5 * delta))
-
-
-def robust_residual(residual: torch.Tensor, delta: float) -> torch.Tensor:
-    """Signed ``sqrt(2 huber(r))``: ``r`` inside ``|r| < delta``; its square / 2 is the Huber
-    penalty, so least squares on it minimises the Huber objective."""
-    a = residual.abs()
-    linear = torch.sqrt(torch.clamp(2.0 * delta * a - delta * delta, min=delta * delta))
-    return torch.where(a < delta, residual, torch.sign(residual) * linear)
 
 
 def depth_residual(depth_hat: torch.Tensor, depth_obs: torch.Tensor,

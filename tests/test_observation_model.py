@@ -22,7 +22,7 @@ from gom_graph.graph.observation_factors import (ObjectFactorKeys, ObservationFa
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import prepare_observations
 from gom_graph.mapping.state import ObjectState
-from gom_graph.observation_model import (ObservationModel, huber, object_scale, robust_residual,
+from gom_graph.observation_model import (ObservationModel, huber, huber_irls, object_scale,
                                          sample_weights, ViewSample)
 from gom_graph.shape.detail import DetailConfig
 from gom_graph.types import ObjectPose
@@ -93,11 +93,12 @@ def test_factor_error_estimates_the_mappers_objective(setup):
     assert s_off > 5 * s_near
 
 
-def test_robust_residual_squares_to_the_huber_penalty():
+def test_robust_error_value_squares_to_the_huber_penalty():
     r = torch.linspace(-5, 5, 101, dtype=torch.float64)
     for delta in (0.5, 1.0, 2.0):
-        np.testing.assert_allclose((0.5 * robust_residual(r, delta) ** 2).numpy(),
-                                   huber(r, delta).numpy(), rtol=1e-12, atol=1e-12)
+        value, _ = huber_irls(r.numpy(), np.full(len(r), delta))
+        np.testing.assert_allclose(0.5 * value ** 2, huber(r, delta).numpy(), rtol=1e-12,
+                                   atol=1e-12)
 
 
 def test_sample_weights_sum_to_the_term_weights_times_the_scale():

@@ -20,7 +20,7 @@ import torch
 from gom_graph.factors.points import (PointFactorBatch, PointFactorConfig, sample_points,
                                       weighted_huber_noise)
 from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, object_samples
-from gom_graph.observation_model import ObservationModel, point_weights
+from gom_graph.observation_model import ObservationModel, object_scale, point_weights
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -89,8 +89,6 @@ def _add_point_factors(graph: gtsam.NonlinearFactorGraph, keys: ObjectFactorKeys
                        views: list[tuple[RGBDFrame, np.ndarray]], latent: torch.Tensor,
                        batch: PointFactorBatch, render_config: RenderFactorConfig,
                        n_sampled_pixels: int) -> int:
-    from gom_graph.observation_model import object_scale
-
     rng = np.random.default_rng(batch.config.seed)
     samples = [sample_points(frame, mask, batch.config, rng) for frame, mask in views]
     used = [(s, c, s.pool_size or s.n_points)

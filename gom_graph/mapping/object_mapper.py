@@ -156,6 +156,8 @@ class ObjectMapper:
         self.sink = sink if sink is not None else NullSink()
         self._icp_config = replace(config.icp, n_yaw_hypotheses=config.n_yaw_hypotheses)
         self._obs_config = replace(config.observations, band_pixels=config.band_pixels)
+        self.model = config.observation_model()
+        """The shared observation model of these settings (the graph's factors use it too)."""
         # The decoder is shared and frozen: call it on detached weights so no gradient is
         # accumulated into it.
         self.shape = prior.shape_model
@@ -361,7 +363,7 @@ class ObjectMapper:
                            points_world: torch.Tensor,
                            generator: torch.Generator) -> dict[str, torch.Tensor]:
         """Unweighted loss terms of one random batch of rays and points."""
-        cfg, model = self.config, self.config.observation_model()
+        cfg, model = self.config, self.model
         idx = sample_rays(batch, cfg.rays_per_iteration, cfg.mask_fraction, generator)
         targets = losses.RayTargets(batch.depth[idx], batch.depth_valid[idx], batch.colour[idx],
                                     batch.in_mask[idx], batch.silhouette_valid[idx])
@@ -384,7 +386,7 @@ class ObjectMapper:
         }
 
     def total_loss(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
-        weights = term_weights(self.config.observation_model())
+        weights = term_weights(self.model)
         return sum(weights[name] * value for name, value in terms.items())
 
     def _optimiser(self, state: ObjectState, mode: Mode,
