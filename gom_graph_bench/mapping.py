@@ -90,6 +90,8 @@ class Scores:
     """F-score at 2 cm."""
     colour_error: float = float("nan")
     """Mean absolute RGB error (0..1) of renders at held-out views, on the object's mask."""
+    yaw_error: float = float("nan")
+    """Heading error about the world z axis, degrees (0..180, no symmetry taken into account)."""
     seconds: float = float("nan")
     """Wall time of the mapping call."""
     error: str = ""
@@ -178,7 +180,8 @@ def score(mapped: MappedObject, ref_box: ObjectPose, ref_geometry, samples: int 
     """World-frame scores of a mapped object against a reference box and a reference mesh or
     point set: box IoUs, and (when the object has a mesh) Chamfer distance and F-score at tau."""
     out = {"iou_aabb": metrics.box_iou_aabb(mapped.pose, ref_box),
-           "iou_oriented": metrics.box_iou_oriented(mapped.pose, ref_box)}
+           "iou_oriented": metrics.box_iou_oriented(mapped.pose, ref_box),
+           "yaw_error": metrics.yaw_error_deg(mapped.pose.R_world_obj, ref_box.R_world_obj)}
     if mapped.mesh_world is not None:
         out["cd"] = metrics.chamfer_distance(mapped.mesh_world, ref_geometry, samples)
         out["fscore"] = metrics.fscore(mapped.mesh_world, ref_geometry, tau, samples).fscore
@@ -321,20 +324,45 @@ def table_detail(trials: list[Trial], config: MappingBenchConfig) -> str:
     return _table(header, rows)
 
 
-def table_categories(trials: list[Trial], config: MappingBenchConfig) -> str:
-    """Table 2: CD (cm) per category, Mapping (estimated pose) and Recon (ground-truth pose)."""
+def table_categories(trials: list[Trial], config: MappingBenchConfig, views: int) -> str:
+    """Table 2: CD (cm) per category at ``views`` views, Mapping (estimated pose) and, where
+    those trials ran, Recon (ground-truth pose), on the objects every row has; the last line
+    counts the categories where joint's mean CD is below no-prior's (Mapping)."""
     cats = sorted({t.category for t in trials})
     header = ["method", "setting"] + cats + ["mean"]
     rows = []
     settings = [(m, s, name) for s, name in (("estimated", "Mapping"), ("ground-truth", "Recon"))
                 for m in ("joint", "no-prior")]
     selections = on_common_objects([
-        _select(trials, mode=m, pose_source=s, prompt_kind="precise", views=config.ablation_views)
+        _select(trials, mode=m, pose_source=s, prompt_kind="precise", views=views)
         for m, s, _ in settings])
-    for (mode, _, setting), sel in zip(settings, selections):
+    means = {}
+    for (mode, pose, setting), sel in zip(settings, selections):
         if sel:
-            rows.append([paper_name(mode), setting] + [_fmt(100 * _mean(_select(sel, category=c), "cd"), 2)
-                                           for c in cats] + [_fmt(100 * _mean(sel, "cd"), 2)])
+            means[mode, pose] = [100 * _mean(_select(sel, category=c), "cd") for c in cats]
+            rows.append([paper_name(mode), setting] + [_fmt(v, 2) for v in means[mode, pose]]
+                        + [_fmt(100 * _mean(sel, "cd"), 2)])
+    table = _table(header, rows)
+    if ("joint", "estimated") in means and ("no-prior", "estimated") in means:
+        wins = sum(a < b for a, b in zip(means["joint", "estimated"], means["no-prior", "estimated"]))
+        table += f"\n\njoint has the lower mean CD (Mapping) in {wins} of {len(cats)} categories."
+    return table
+
+
+def table_pose(trials: list[Trial], config: MappingBenchConfig, within: float = 15.0) -> str:
+    """Heading of the estimated poses: share of objects with yaw error within ``within``
+    degrees (no symmetry taken into account) and median yaw error, per mode and views."""
+    header = (["mode"] + [f"yaw <= {within:.0f} deg, {v}v" for v in config.views]
+              + [f"median yaw err {v}v (deg)" for v in config.views])
+    rows = []
+    for mode in config.modes:
+        errs = [np.array([t.yaw_error for t in _select(trials, mode=mode, views=v,
+                                                       prompt_kind="precise",
+                                                       pose_source="estimated")
+                          if not t.error and np.isfinite(t.yaw_error)]) for v in config.views]
+        rows.append([paper_name(mode)]
+                    + [f"{np.mean(e <= within):.0%}" if e.size else "-" for e in errs]
+                    + [_fmt(float(np.median(e)), 1) if e.size else "-" for e in errs])
     return _table(header, rows)
 
 
@@ -451,8 +479,11 @@ def write_results(trials: list[Trial], config: MappingBenchConfig, out_dir: Path
         + table_views(trials, config),
         "### F-score at 2 cm, held-out colour error and CD with more views\n\n"
         + table_detail(trials, config),
-        f"### Table 2: CD (cm) per category at {config.ablation_views} views\n\n"
-        + table_categories(trials, config),
+        f"### Table 2: CD (cm) per category at {max(config.views)} views\n\n"
+        + table_categories(trials, config, max(config.views)),
+        f"### CD (cm) per category at {config.ablation_views} views, Mapping and Recon\n\n"
+        + table_categories(trials, config, config.ablation_views),
+        "### Heading of the estimated poses\n\n" + table_pose(trials, config),
         f"### Ablation at {config.ablation_views} views\n\n" + table_ablation(trials, config),
         "### joint against no-prior, object by object\n\n" + table_paired(trials, config),
         "### Seconds per object\n\n" + table_time(trials, config),

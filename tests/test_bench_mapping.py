@@ -58,9 +58,12 @@ def test_benchmark_runs_and_writes_tables(tmp_path) -> None:
     assert two and all(0.0 <= t.colour_error <= 1.0 for t in two)
     recon = [t for t in done if t.pose_source == "ground-truth"]
     assert all(t.iou_aabb > 0.999 for t in recon)  # the ground-truth pose is kept
+    assert all(t.yaw_error < 1e-3 for t in recon), [t.yaw_error for t in recon]
+    assert all(0 <= t.yaw_error <= 180 for t in done)
     md = write_results(trials, replace(config), tmp_path / "out", "test")
     assert "Table 1" in md and "| GOM (joint) |" in md and "| vMAP-like (scratch) |" in md
     assert "F@2cm 2v" in md and "colour err 2v" in md and "CD 2v / 2v" in md
+    assert "yaw <= 15 deg, 2v" in md and "lower mean CD (Mapping) in" in md
     assert (tmp_path / "out" / "trials.csv").read_text().count("\n") == len(trials) + 1
     assert (tmp_path / "out" / "cd_by_views.csv").read_text().startswith("method,n_views,chamfer")
     assert np.isfinite([t.iou_aabb for t in done]).all()

@@ -38,9 +38,10 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
     parser.add_argument("--skip-objects", type=int, default=0,
                         help="skip the first N of those (split a run over processes)")
     parser.add_argument("--views", type=int, nargs="+", default=[1, 3, 10])
-    parser.add_argument("--suite", choices=("all", "main", "ablation"), default="all",
+    parser.add_argument("--suite", choices=("all", "main", "ablation", "recon"), default="all",
                         help="main: Table 1 modes at every number of views; ablation: the "
-                             "ablation, prompt and Recon (ground-truth pose) trials; all: both")
+                             "ablation, prompt and Recon (ground-truth pose) trials; recon: "
+                             "the Recon trials alone; all: main and ablation")
     parser.add_argument("--modes", nargs="+", default=None,
                         help="Table 1 modes (default: joint no-prior prior-icp scratch)")
     parser.add_argument("--detail", choices=("on", "off"), default="on",
@@ -82,6 +83,8 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
         config.ablation_modes, config.prompt_variants, config.recon = (), (), False
     elif args.suite == "ablation":
         config.modes = ()
+    elif args.suite == "recon":
+        config.modes, config.ablation_modes, config.prompt_variants = (), (), ()
     prior = BundledPrior.load()
     start = time.perf_counter()
     trials = run(sequences, prior, config, progress=lambda s: print(s, file=sys.stderr, flush=True))
