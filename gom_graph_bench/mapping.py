@@ -252,8 +252,10 @@ def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTrut
 
 
 def run(sequences: Iterable[Path], prior: ShapePrior, config: MappingBenchConfig,
-        progress: Callable[[str], None] = lambda s: None) -> list[Trial]:
-    """Map every ground-truth object of ``sequences`` with every trial of ``config``."""
+        progress: Callable[[str], None] = lambda s: None,
+        on_object: Callable[[list[Trial]], object] = lambda trials: None) -> list[Trial]:
+    """Map every ground-truth object of ``sequences`` with every trial of ``config``;
+    ``on_object`` gets the trials so far after each object."""
     mapper = ObjectMapper(prior, config.mapper)
     trials: list[Trial] = []
     n_objects = 0
@@ -267,6 +269,7 @@ def run(sequences: Iterable[Path], prior: ShapePrior, config: MappingBenchConfig
                 continue
             progress(f"{sequence.root.name} object {gt.object_id} ({gt.category})")
             trials += run_object(mapper, sequence, gt, config)
+            on_object(trials)
     return trials
 
 

@@ -38,10 +38,11 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
     parser.add_argument("--skip-objects", type=int, default=0,
                         help="skip the first N of those (split a run over processes)")
     parser.add_argument("--views", type=int, nargs="+", default=[1, 3, 10])
-    parser.add_argument("--suite", choices=("all", "main", "ablation", "recon"), default="all",
+    parser.add_argument("--suite", nargs="+", choices=("all", "main", "ablation", "recon"),
+                        default=["all"],
                         help="main: Table 1 modes at every number of views; ablation: the "
                              "ablation, prompt and Recon (ground-truth pose) trials; recon: "
-                             "the Recon trials alone; all: main and ablation")
+                             "the Recon trials; all: main and ablation (several may be given)")
     parser.add_argument("--modes", nargs="+", default=None,
                         help="Table 1 modes (default: joint no-prior prior-icp scratch)")
     parser.add_argument("--detail", choices=("on", "off"), default="on",
@@ -79,15 +80,17 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
     config.mapper = benchmark_mapper_config(args.iterations)
     config.mapper.detail = replace(config.mapper.detail, enabled=args.detail == "on")
     config.mapper = with_overrides(config.mapper, args.set)
-    if args.suite == "main":
-        config.ablation_modes, config.prompt_variants, config.recon = (), (), False
-    elif args.suite == "ablation":
+    suites = {"main", "ablation", "recon"} if "all" in args.suite else set(args.suite)
+    if "main" not in suites:
         config.modes = ()
-    elif args.suite == "recon":
-        config.modes, config.ablation_modes, config.prompt_variants = (), (), ()
+    if "ablation" not in suites:
+        config.ablation_modes, config.prompt_variants = (), ()
+    config.recon = bool(suites & {"ablation", "recon"})
     prior = BundledPrior.load()
     start = time.perf_counter()
-    trials = run(sequences, prior, config, progress=lambda s: print(s, file=sys.stderr, flush=True))
+    # the tables are rewritten after every object: a run cut short keeps what it measured
+    trials = run(sequences, prior, config, progress=lambda s: print(s, file=sys.stderr, flush=True),
+                 on_object=lambda done: write_results(done, config, args.out, command))
     md = write_results(trials, config, args.out, command)
     print(md)
     print(f"total wall time {time.perf_counter() - start:.0f} s")
