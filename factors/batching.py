@@ -56,6 +56,11 @@ class BatchCache:
     """(F, P_max, ...) per-sample-row residuals."""
     jacobians: np.ndarray | None
     """(F, P_max, ..., 15), None for an error-only evaluation."""
+    ids: tuple[int, ...] = ()
+    """The entries evaluated, in row order."""
+    aux: list[tuple[torch.Tensor, ...]] | None = None
+    """Per chunk, the detached auxiliaries of ``aux_fn`` (None without one): reused by the next
+    evaluation at the same inputs (GTSAM linearises where it has just evaluated the error)."""
 
 
 def read_inputs(values: gtsam.Values, keys: tuple[int, int, int]) -> np.ndarray:
@@ -80,11 +85,16 @@ class BatchedFactors:
 
     ``jacobian_fn(T_world_obj, log_scale, T_world_cam, latent, *sample_tensors)`` returns the
     (residual, Jacobian) of one factor at delta = 0 and ``residual_only_fn`` its residual; both
-    are vmapped over the factors of a chunk.
+    are vmapped over the factors of a chunk. With an ``aux_fn`` (same arguments, returns a
+    tuple of detached tensors, e.g. the surface search along the rays), its outputs are
+    appended to the sample tensors of both, and kept for the next evaluation at the same
+    inputs: an error evaluation followed by a linearisation at the same values computes them
+    once.
     """
 
     def __init__(self, field_model: Callable, config: Any, batched: bool,
-                 jacobian_fn: Callable, residual_only_fn: Callable) -> None:
+                 jacobian_fn: Callable, residual_only_fn: Callable,
+                 aux_fn: Callable | None = None) -> None:
         self.field_model = field_model
         self.config = config
         self.batched = batched
@@ -95,6 +105,9 @@ class BatchedFactors:
         """How many batched evaluations ran (for tests and benchmarks)."""
         self._jac_fn = vmap(jacobian_fn)
         self._res_fn = vmap(residual_only_fn)
+        self._aux_fn = vmap(aux_fn) if aux_fn is not None else None
+        self.n_aux_calls = 0
+        """How many chunks computed their auxiliaries (for tests and benchmarks)."""
 
     # -------------------------------------------------------------- subclass hooks
     def _sample_rows(self, sample: Any) -> int:
@@ -186,11 +199,17 @@ class BatchedFactors:
     def _compute(self, ids: list[int], values: gtsam.Values, want_jacobian: bool) -> BatchCache:
         inputs = np.stack([read_inputs(values, self._entries[i].keys) for i in ids])
         n_rows = max(self._sample_rows(self._entries[i].sample) for i in ids)
-        res_chunks, jac_chunks = [], []
+        reuse = self._reusable_aux(ids, inputs)
+        res_chunks, jac_chunks, aux_chunks = [], [], []
         size = max(1, self.config.chunk_size)
-        for start in range(0, len(ids), size):
+        for n_chunk, start in enumerate(range(0, len(ids), size)):
             args = self._stack_args(ids[start:start + size], inputs[start:start + size], n_rows)
             with torch.no_grad():
+                if self._aux_fn is not None:
+                    aux = reuse[n_chunk] if reuse is not None else self._aux_fn(*args)
+                    self.n_aux_calls += reuse is None
+                    aux_chunks.append(aux)
+                    args = (*args, *aux)
                 if want_jacobian:
                     r, J = self._jac_fn(*args)
                     jac_chunks.append(J.numpy())
@@ -201,7 +220,16 @@ class BatchedFactors:
             self.n_batched_calls += 1
         return BatchCache(index={i: row for row, i in enumerate(ids)}, inputs=inputs,
                           residuals=np.concatenate(res_chunks),
-                          jacobians=np.concatenate(jac_chunks) if want_jacobian else None)
+                          jacobians=np.concatenate(jac_chunks) if want_jacobian else None,
+                          ids=tuple(ids), aux=aux_chunks if self._aux_fn is not None else None)
+
+    def _reusable_aux(self, ids: list[int], inputs: np.ndarray) -> list | None:
+        """The cached auxiliaries when the cache holds the same entries at the same inputs."""
+        cache = self._cache
+        if (cache is None or cache.aux is None or cache.ids != tuple(ids)
+                or not np.array_equal(cache.inputs, inputs)):
+            return None
+        return cache.aux
 
     def _stack_args(self, ids: list[int], inputs: np.ndarray, n_rows: int) -> tuple[torch.Tensor, ...]:
         x = torch.as_tensor(inputs, dtype=torch.float64)

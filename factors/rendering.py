@@ -47,6 +47,7 @@ FieldModel = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Te
 TANGENT_DIM = 15
 """Perturbation size: object Pose3 (6) + log-scale (3) + camera Pose3 (6)."""
 
+
 ROBUST_KERNELS: dict[str, Callable[[float], object]] = {
     "huber": lambda k: gtsam.noiseModel.mEstimator.Huber.Create(
         k, gtsam.noiseModel.mEstimator.Base.ReweightScheme.Scalar),
@@ -82,6 +83,9 @@ class RenderFactorConfig:
     """Seed of the pixel sampling."""
     chunk_size: int = 16
     """Factors per vmap call (bounds memory: jacfwd carries 6 tangents of every activation)."""
+    float32_search: bool = True
+    """Run the surface model's detached search along the rays (most of a factor's cost) in
+    float32; the differentiated evaluation at the found points stays float64."""
     residual_model: str = "surface"
     """One of RESIDUAL_MODELS: "surface" (detached search along the ray, two differentiated
     points per ray: 3-6x cheaper) or "volume" (NeuS volume rendering, every sample
@@ -300,17 +304,24 @@ def _ray_samples(rays: torch.Tensor, config: RenderConfig) -> torch.Tensor:
 
 
 def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Tensor,
-                   config: RenderConfig) -> tuple[torch.Tensor, ...]:
+                   config: RenderConfig, search_model: FieldModel | None = None
+                   ) -> tuple[torch.Tensor, ...]:
     """Detached search along each ray: (t_surface (P,), d sdf / dt there (P,), t_min (P,),
     hit (P,) bool, sample spacing (P,)).
 
     ``t_surface`` is the first +/- crossing of the sdf (linear interpolation; the ray's closest
     approach where there is none), ``t_min`` the refined (parabola) location of the smallest sdf.
+    With a ``search_model`` (a float32 copy of ``field_model``, ``float32_field``) the search
+    runs in float32, about twice as fast on a CPU; its results come back in the rays' dtype.
     """
+    if search_model is not None:
+        found = surface_points(search_model, latent.detach().float(), rays.detach().float(), config)
+        return tuple(x.to(rays.dtype) if x.is_floating_point() else x for x in found)
+    sdf_of = getattr(field_model, "sdf", None) or (lambda z, p: field_model(z, p)[0])
     with torch.no_grad():
         o, d = rays[:, :3].detach(), rays[:, 3:].detach()
         t = _ray_samples(rays, config)
-        sdf = field_model(latent, o[:, None] + t[..., None] * d[:, None])[0]
+        sdf = sdf_of(latent, o[:, None] + t[..., None] * d[:, None])
         n = t.shape[1]
         crossing = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
         has_hit = crossing.any(-1)
@@ -329,9 +340,9 @@ def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Te
         eps = 1e-4
 
         def sdf_and_slope(t_at: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            at = torch.stack([t_at - eps, t_at, t_at + eps], -1)
-            s3 = field_model(latent, o[:, None] + at[..., None] * d[:, None])[0]
-            return s3[:, 1], (s3[:, 2] - s3[:, 0]) / (2 * eps)
+            at = torch.stack([t_at, t_at + eps], -1)
+            s2 = sdf_of(latent, o[:, None] + at[..., None] * d[:, None])
+            return s2[:, 0], (s2[:, 1] - s2[:, 0]) / eps
 
         for _ in range(2):  # Newton, kept inside the bracketing samples
             s_at, slope = sdf_and_slope(t_surface)
@@ -345,9 +356,10 @@ def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Te
 def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torch.Tensor,
                                depth_valid: torch.Tensor, mask: torch.Tensor,
                                colour_obs: torch.Tensor, active: torch.Tensor,
-                               weights: torch.Tensor, *, field_model: FieldModel,
-                               render_config: RenderConfig, model: ObservationModel,
-                               use_colour: bool) -> torch.Tensor:
+                               weights: torch.Tensor, *found: torch.Tensor,
+                               field_model: FieldModel, render_config: RenderConfig,
+                               model: ObservationModel, use_colour: bool,
+                               search_model: FieldModel | None = None) -> torch.Tensor:
     """Surface-rendering variant of ``residual_from_rays`` (same columns), ~n_samples/2 times
     cheaper to differentiate: the search along each ray runs without derivatives, then the
     field is evaluated with derivatives at two points per ray only.
@@ -356,8 +368,12 @@ def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_o
       ``t_s`` gives the implicit-function derivative of the surface depth;
     - opacity: ``sigmoid(-sharpness * sdf(p(t_min)))`` at the detached minimiser of the sdf
       along the ray (envelope theorem: the minimum's derivative is the partial derivative there).
+
+    ``found`` is the result of ``surface_points`` for these rays when it was computed already.
     """
-    t_surface, slope, t_min, hit, spacing = surface_points(field_model, latent, rays, render_config)
+    if not found:  # else the search was done before (``search_along_rays``, cached by the batch)
+        found = surface_points(field_model, latent, rays, render_config, search_model)
+    t_surface, slope, t_min, hit, spacing = found
     o, d = rays[:, :3], rays[:, 3:]
     points = o[:, None] + torch.stack([t_surface, t_min], -1)[..., None] * d[:, None]
     sdf, _ = field_model(latent, points)
@@ -424,6 +440,17 @@ def residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
     return r[0], torch.einsum("jpk,pjd->pkd", dr, J_rays)
 
 
+def search_along_rays(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
+                      T_world_cam: torch.Tensor, latent: torch.Tensor, rays_cam: torch.Tensor,
+                      *observed: torch.Tensor, field_model: FieldModel, render_config: RenderConfig,
+                      search_model: FieldModel | None = None) -> tuple[torch.Tensor, ...]:
+    """``surface_points`` of one factor's rays at delta = 0 (the surface model's detached
+    search, which its residual and Jacobian then take as given)."""
+    delta = torch.zeros(TANGENT_DIM, dtype=torch.float64)
+    rays = canonical_rays(delta, T_world_obj, log_scale, T_world_cam, rays_cam)
+    return surface_points(field_model, latent, rays, render_config, search_model)
+
+
 def residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor, T_world_cam: torch.Tensor,
                   latent: torch.Tensor, rays_cam: torch.Tensor, *observed: torch.Tensor,
                   residual_fn: Callable) -> torch.Tensor:
@@ -448,10 +475,15 @@ class FactorBatch(BatchedFactors):
         if config.residual_model not in RESIDUAL_MODELS:
             raise InputError(f"unknown residual model '{config.residual_model}'; known: "
                              f"{', '.join(RESIDUAL_MODELS)}")
-        rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound)
+        search = ({"search_model": float32_field(field_model)}
+                  if config.residual_model == "surface" and config.float32_search else {})
+        rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound, **search)
+        aux_fn = (partial(search_along_rays, field_model=field_model, render_config=config.render,
+                          **search) if config.residual_model == "surface" else None)
         super().__init__(field_model, config, batched,
                          jacobian_fn=partial(residual_and_jacobian, residual_fn=rays_fn),
-                         residual_only_fn=partial(residual_only, residual_fn=rays_fn))
+                         residual_only_fn=partial(residual_only, residual_fn=rays_fn),
+                         aux_fn=aux_fn)
         self.robust = True
         """False: plain whitened residuals and their exact Jacobians, no Huber (tests)."""
         self.residual_fn = partial(rendering_residual, residual_model=config.residual_model, **bound)
@@ -491,3 +523,15 @@ def float64_field(model: torch.nn.Module | FieldModel) -> FieldModel:
 
         return copy.deepcopy(model).double().eval()
     return model
+
+
+def float32_field(model: torch.nn.Module | FieldModel) -> FieldModel | None:
+    """A float32 copy of a field model for the detached surface search: a decoder module, or a
+    field with ``with_dtype`` (``DetailField``); None for other (analytic) fields, which are
+    then searched in their own dtype."""
+    if isinstance(model, torch.nn.Module):
+        import copy
+
+        return copy.deepcopy(model).float().eval()
+    with_dtype = getattr(model, "with_dtype", None)
+    return with_dtype(torch.float32) if with_dtype is not None else None

@@ -272,3 +272,63 @@ def test_robust_factor_error_is_the_weighted_huber_objective(scene):
     np.testing.assert_allclose(0.5 * e * e, expected, rtol=1e-8, atol=1e-12)
     assert np.abs(u[finite]).max() > config.model.huber_delta, "outliers present"
     assert e.shape[0] == 6 * P
+
+
+def _decoder_field_and_code():
+    from gom_graph.shape.detail import DetailField, DetailSpec, object_code
+    from gom_graph.shape.field import LatentSpec, ShapeDecoder
+
+    torch.manual_seed(0)
+    latent_spec, spec = LatentSpec(channels=2, resolution=4), DetailSpec(6, 4)
+    field = DetailField(ShapeDecoder(latent_spec, hidden=16, n_layers=2).double().eval(),
+                        latent_spec.shape, spec)
+    gen = torch.Generator().manual_seed(5)
+    code = object_code(0.1 * torch.randn(latent_spec.shape, generator=gen, dtype=torch.float64),
+                       0.05 * torch.randn(spec.size, generator=gen, dtype=torch.float64), "sphere")
+    code[latent_spec.size] = 0.5
+    return field, code
+
+
+def test_float32_search_matches_the_float64_search(scene):
+    """The surface model's detached search in float32 finds the same surfaces: residuals equal
+    to the float64 search's up to float32 rounding, and Jacobians but for a few entries of
+    grazing rays (whose depth derivative divides by a small finite-difference slope)."""
+    frames, objects = scene
+    field, code = _decoder_field_and_code()
+    values = perturbed_values(frames, objects)
+    out = {}
+    for f32 in (True, False):
+        config = _config(50, True, residual_model="surface", float32_search=f32)
+        batch, graph = _batch(frames, objects, config, field=field, latent=code)
+        out[f32] = [batch.linearize_entry(i, values) for i in range(len(batch))]
+    for (r32, b32), (r64, b64) in zip(out[True], out[False]):
+        assert np.abs(r64).max() > 0.1
+        np.testing.assert_allclose(r32, r64, atol=1e-4 * np.abs(r64).max())
+        for J32, J64 in zip(b32, b64):
+            bad = np.abs(J32 - J64) > 2e-3 * max(1.0, np.abs(J64).max())
+            assert bad.sum() <= 0.005 * bad.size, (int(bad.sum()), bad.size)
+            assert np.abs(J32 - J64).max() < 0.02 * max(1.0, np.abs(J64).max())
+
+
+def test_surface_search_is_reused_where_the_error_was_just_evaluated(scene):
+    """GTSAM linearises at the values whose error it has just computed: the batch runs the
+    surface search once for both, with the same result as a fresh linearisation."""
+    frames, objects = scene
+    config = _config(50, residual_model="surface")
+    batch, graph = _batch(frames, objects, config)
+    values = perturbed_values(frames, objects)
+    graph.error(values)
+    calls = batch.n_aux_calls
+    assert calls >= 1
+    linear = graph.linearize(values)
+    assert batch.n_aux_calls == calls, "the linearisation must reuse the search"
+    fresh, graph_fresh = _batch(frames, objects, config)
+    linear_fresh = graph_fresh.linearize(values)
+    for i in range(graph.size()):
+        A1, b1 = linear.at(i).jacobian()
+        A2, b2 = linear_fresh.at(i).jacobian()
+        np.testing.assert_allclose(A1, A2, atol=1e-12)
+        np.testing.assert_allclose(b1, b2, atol=1e-12)
+    graph.error(retract_key(values, X(1), np.full(6, 1e-3)))
+    assert batch.n_aux_calls > calls, "new values must search again"
+

@@ -25,6 +25,7 @@ same field. Grids are read with the gather-based ``trilinear``, so forward-mode 
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -126,6 +127,13 @@ class DetailField:
     def code_size(self) -> int:
         return self.latent_size + 1 + self.spec.size
 
+    def with_dtype(self, dtype: torch.dtype) -> "DetailField":
+        """The same field with its decoder copied to ``dtype`` (codes are cast by the caller)."""
+        decoder = self.decoder
+        if isinstance(decoder, torch.nn.Module):
+            decoder = copy.deepcopy(decoder).to(dtype).eval()
+        return DetailField(decoder, self.latent_shape, self.spec)
+
     def split(self, code: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """code (..., L) -> (latent (..., *latent_shape), base weight (...), detail (..., S))."""
         if code.shape[-1] != self.code_size:
@@ -134,6 +142,19 @@ class DetailField:
         lead = code.shape[:-1]
         n = self.latent_size
         return code[..., :n].reshape(*lead, *self.latent_shape), code[..., n], code[..., n + 1:]
+
+    def sdf(self, code: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """The sdf of ``__call__`` alone (no colour), for searches along rays."""
+        latent, weight, detail = self.split(code)
+        sdf_grid, _ = split_detail(detail, self.spec)
+        sdf, _ = sphere_field(points)
+        if self.decoder is not None:
+            w = weight.reshape(tuple(weight.shape) + (1,) * (points.dim() - 1 - weight.dim()))
+            decoder_sdf = getattr(self.decoder, "sdf", None)
+            dec_sdf = decoder_sdf(latent, points) if decoder_sdf else self.decoder(latent, points)[0]
+            sdf = w * dec_sdf + (1 - w) * sdf
+        inside = points.clamp(-self.spec.bound, self.spec.bound)
+        return sdf + trilinear(sdf_grid, inside, self.spec.bound)[..., 0]
 
     def __call__(self, code: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         latent, weight, detail = self.split(code)

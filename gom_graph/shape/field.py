@@ -65,16 +65,18 @@ def trilinear(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.T
     else:
         flat = grid.reshape(C, -1).T
         offset = 0
+    base = (i0[..., 0] * R + i0[..., 1]) * R + i0[..., 2] + offset
+    fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
     out = 0.0
     for dx in (0, 1):
-        wx = f[..., 0] if dx else 1 - f[..., 0]
+        wx = fx if dx else 1 - fx
         for dy in (0, 1):
-            wy = f[..., 1] if dy else 1 - f[..., 1]
+            wxy = wx * (fy if dy else 1 - fy)
             for dz in (0, 1):
-                wz = f[..., 2] if dz else 1 - f[..., 2]
-                idx = ((i0[..., 0] + dx) * R + (i0[..., 1] + dy)) * R + (i0[..., 2] + dz) + offset
+                wz = fz if dz else 1 - fz
+                idx = base + ((dx * R + dy) * R + dz)
                 feat = flat[idx.reshape(-1)].reshape(*idx.shape, C)
-                out = out + (wx * wy * wz)[..., None] * feat
+                out = out + (wxy * wz)[..., None] * feat
     return out
 
 
@@ -112,14 +114,23 @@ class ShapeDecoder(nn.Module):
         A batch of latents ``(B, C, R, R, R)`` takes points ``(B, ..., 3)``. Outside the grid the sdf grows with the distance to the grid, so rays that miss the
         object still see a smooth field.
         """
+        h, outside_dist = self._features(latent, points)
+        sdf = self.sdf_head(h)[..., 0] + outside_dist
+        rgb = torch.sigmoid(self.rgb_head(h))
+        return sdf, rgb
+
+    def sdf(self, latent: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """The sdf of ``forward`` alone (no colour head), for searches along rays."""
+        h, outside_dist = self._features(latent, points)
+        return self.sdf_head(h)[..., 0] + outside_dist
+
+    def _features(self, latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Trunk features at the clamped points and the distance of the points to the grid."""
         b = self.spec.bound
         inside = points.clamp(-b, b)
         outside_dist = torch.sqrt(((points - inside) ** 2).sum(-1) + 1e-12) - 1e-6
         feat = trilinear(latent, inside, b)
-        h = self.trunk(torch.cat([feat, positional_encoding(inside, self.n_freqs)], -1))
-        sdf = self.sdf_head(h)[..., 0] + outside_dist
-        rgb = torch.sigmoid(self.rgb_head(h))
-        return sdf, rgb
+        return self.trunk(torch.cat([feat, positional_encoding(inside, self.n_freqs)], -1)), outside_dist
 
     def hyper_parameters(self) -> dict:
         """Plain-dict description from which ``from_hyper_parameters`` rebuilds the network."""
