@@ -45,6 +45,14 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
                              "the Recon trials; all: main and ablation (several may be given)")
     parser.add_argument("--modes", nargs="+", default=None,
                         help="Table 1 modes (default: joint no-prior prior-icp scratch)")
+    parser.add_argument("--ablation-modes", nargs="+", default=None,
+                        help="ablation modes (default: joint optimize-then-diffuse "
+                             "diffuse-then-optimize direct-diffuse no-prior)")
+    parser.add_argument("--prompt-variants", nargs="+", default=None,
+                        choices=("precise", "an object", "wrong"),
+                        help="joint's prompt variants of the ablation (default: all three)")
+    parser.add_argument("--no-recon", action="store_true",
+                        help="leave out the Recon trials (e.g. when another run has them)")
     parser.add_argument("--detail", choices=("on", "off"), default="on",
                         help="fit the per-object detail grids (off: the decoded latent alone)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
@@ -85,7 +93,10 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
         config.modes = ()
     if "ablation" not in suites:
         config.ablation_modes, config.prompt_variants = (), ()
-    config.recon = bool(suites & {"ablation", "recon"})
+    else:
+        config.ablation_modes = tuple(args.ablation_modes or config.ablation_modes)
+        config.prompt_variants = tuple(args.prompt_variants or config.prompt_variants)
+    config.recon = bool(suites & {"ablation", "recon"}) and not args.no_recon
     prior = BundledPrior.load()
     start = time.perf_counter()
     # the tables are rewritten after every object: a run cut short keeps what it measured
