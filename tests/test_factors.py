@@ -100,6 +100,15 @@ def test_box_field_jacobians(scene, model, tolerance):
         assert np.abs(analytic - num).max() < tolerance * max(1.0, np.abs(num).max())
 
 
+def _assert_same_linearisation(a, b, n: int, atol: float) -> None:
+    """The first ``n`` factors of two linear graphs have the same Jacobians and right-hand sides."""
+    for i in range(n):
+        A1, b1 = a.at(i).jacobian()
+        A2, b2 = b.at(i).jacobian()
+        np.testing.assert_allclose(A1, A2, atol=atol)
+        np.testing.assert_allclose(b1, b2, atol=atol)
+
+
 def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
     frames, objects = scene
     config = _config(50)
@@ -110,11 +119,7 @@ def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
     reference, graph_ref = _batch(frames, objects, config)
     reference.batched = False
     linear_single = graph_ref.linearize(values)
-    for i in range(graph.size()):
-        A1, b1 = linear_batched.at(i).jacobian()
-        A2, b2 = linear_single.at(i).jacobian()
-        np.testing.assert_allclose(A1, A2, atol=1e-8)
-        np.testing.assert_allclose(b1, b2, atol=1e-8)
+    _assert_same_linearisation(linear_batched, linear_single, graph.size(), 1e-8)
     moved = retract_key(values, X(1), np.full(6, 1e-3))
     graph.linearize(moved)
     assert batch.n_batched_calls == 2, "new values must trigger a new evaluation"
@@ -191,10 +196,9 @@ def test_odometry_and_simple_priors():
         odometry_factor(X(0), X(1), T_a.matrix(), T_b.matrix(), (0.01, -1.0))
 
 
-@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2)])
-def test_combined_field_jacobians(scene, model, tolerance):
-    """The factor on the detail field (decoder + sphere base + residual grids, as the mapper
-    fits it) still has Jacobians equal to central differences (but at kinks)."""
+def _decoder_field_and_code(decoder_weight: float = 0.5):
+    """A small random decoder under the detail field, and an object code on the sphere base
+    with ``decoder_weight`` of the decoder."""
     from gom_graph.shape.detail import DetailField, DetailSpec, object_code
     from gom_graph.shape.field import LatentSpec, ShapeDecoder
 
@@ -205,7 +209,16 @@ def test_combined_field_jacobians(scene, model, tolerance):
     gen = torch.Generator().manual_seed(5)
     code = object_code(0.1 * torch.randn(latent_spec.shape, generator=gen, dtype=torch.float64),
                        0.05 * torch.randn(spec.size, generator=gen, dtype=torch.float64), "sphere")
-    code[latent_spec.size] = 0.3  # a little of the decoder too, so its path is differentiated
+    code[latent_spec.size] = decoder_weight
+    return field, code
+
+
+@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2)])
+def test_combined_field_jacobians(scene, model, tolerance):
+    """The factor on the detail field (decoder + sphere base + residual grids, as the mapper
+    fits it) still has Jacobians equal to central differences (but at kinks)."""
+    # a little of the decoder too, so its path is differentiated
+    field, code = _decoder_field_and_code(decoder_weight=0.3)
     config = _config(50, True, residual_model=model)
     frames, objects = scene
     batch, _ = _batch(frames[:1], objects[:1], config, field=field, latent=code)
@@ -274,21 +287,6 @@ def test_robust_factor_error_is_the_weighted_huber_objective(scene):
     assert e.shape[0] == 6 * P
 
 
-def _decoder_field_and_code():
-    from gom_graph.shape.detail import DetailField, DetailSpec, object_code
-    from gom_graph.shape.field import LatentSpec, ShapeDecoder
-
-    torch.manual_seed(0)
-    latent_spec, spec = LatentSpec(channels=2, resolution=4), DetailSpec(6, 4)
-    field = DetailField(ShapeDecoder(latent_spec, hidden=16, n_layers=2).double().eval(),
-                        latent_spec.shape, spec)
-    gen = torch.Generator().manual_seed(5)
-    code = object_code(0.1 * torch.randn(latent_spec.shape, generator=gen, dtype=torch.float64),
-                       0.05 * torch.randn(spec.size, generator=gen, dtype=torch.float64), "sphere")
-    code[latent_spec.size] = 0.5
-    return field, code
-
-
 def test_float32_search_matches_the_float64_search(scene):
     """The surface model's detached search in float32 finds the same surfaces: residuals equal
     to the float64 search's up to float32 rounding, and Jacobians but for a few entries of
@@ -324,11 +322,7 @@ def test_surface_search_is_reused_where_the_error_was_just_evaluated(scene):
     assert batch.n_aux_calls == calls, "the linearisation must reuse the search"
     fresh, graph_fresh = _batch(frames, objects, config)
     linear_fresh = graph_fresh.linearize(values)
-    for i in range(graph.size()):
-        A1, b1 = linear.at(i).jacobian()
-        A2, b2 = linear_fresh.at(i).jacobian()
-        np.testing.assert_allclose(A1, A2, atol=1e-12)
-        np.testing.assert_allclose(b1, b2, atol=1e-12)
+    _assert_same_linearisation(linear, linear_fresh, graph.size(), 1e-12)
     graph.error(retract_key(values, X(1), np.full(6, 1e-3)))
     assert batch.n_aux_calls > calls, "new values must search again"
 
