@@ -22,6 +22,8 @@ from pathlib import Path
 import torch
 
 from gom_graph.config import with_overrides
+from gom_graph.factors.rendering import RenderFactorConfig
+from gom_graph.observation_model import ObservationModel
 from gom_graph_bench import graph as gb
 
 SYNTHETIC_ROW_COLUMNS = ["trajectory", "sequence", "source", "keyframes", "objects", "mapped",
@@ -60,8 +62,12 @@ def synthetic(args: argparse.Namespace) -> None:
 
 
 def scaling(args: argparse.Namespace) -> None:
+    factor = None
+    if args.min_mask_pixels is not None:
+        factor = RenderFactorConfig(model=ObservationModel(min_mask_pixels=args.min_mask_pixels))
     config = gb.SolveScalingConfig(keyframes=tuple(args.keyframes), objects=tuple(args.objects),
-                                   field=args.field, lm_iterations=args.lm_iterations)
+                                   field=args.field, lm_iterations=args.lm_iterations,
+                                   factor=factor)
     gb.run_solve_scaling(gb.SolveScalingConfig(keyframes=(4,), objects=(1,), field=args.field))  # warm-up
     rows = gb.run_solve_scaling(config, progress)
     print(f"\nfield {args.field}, {config.lm_iterations} LM iterations per round, "
@@ -105,6 +111,9 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
     parser.add_argument("--field", default="analytic", help="scaling: analytic or decoder")
     parser.add_argument("--keyframes", type=int, nargs="+", default=[10, 20, 40, 80])
     parser.add_argument("--objects", type=int, nargs="+", default=[1, 5, 10])
+    parser.add_argument("--min-mask-pixels", type=int, default=None,
+                        help="scaling: smallest mask that gives an observation (default: the "
+                             "observation model's; 20 keeps the small 64x48 masks)")
     parser.add_argument("--sources", nargs="+", default=None,
                         help="pose sources (default: kiss-icp open3d-rgbd; tum: open3d-rgbd kiss-icp)")
     parser.add_argument("--frame-stride", type=int, default=1)
