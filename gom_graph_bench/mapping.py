@@ -284,6 +284,11 @@ def _select(trials: list[Trial], **where) -> list[Trial]:
     return [t for t in trials if all(getattr(t, k) == v for k, v in where.items())]
 
 
+def _modes_run(trials: list[Trial], config: MappingBenchConfig) -> list[str]:
+    """The Table 1 modes that have trials (a merged run may cover some modes only)."""
+    return [m for m in config.modes if _select(trials, mode=m, pose_source="estimated")]
+
+
 def _fmt(value: float, digits: int = 3) -> str:
     return "-" if not np.isfinite(value) else f"{value:.{digits}f}"
 
@@ -298,7 +303,7 @@ def table_views(trials: list[Trial], config: MappingBenchConfig) -> str:
     """Table 1: IoU (world AABB) and CD (cm) by number of views, per mode."""
     header = ["mode"] + [f"IoU {v}v" for v in config.views] + [f"CD {v}v (cm)" for v in config.views]
     rows = []
-    for mode in config.modes:
+    for mode in _modes_run(trials, config):
         sel = [_select(trials, mode=mode, views=v, prompt_kind="precise", pose_source="estimated")
                for v in config.views]
         rows.append([paper_name(mode)] + [_fmt(_mean(s, "iou_aabb")) for s in sel]
@@ -315,7 +320,7 @@ def table_detail(trials: list[Trial], config: MappingBenchConfig) -> str:
     if ratio:
         header.append(f"CD {max(config.views)}v / {config.ablation_views}v")
     rows = []
-    for mode in config.modes:
+    for mode in _modes_run(trials, config):
         sel = {v: _select(trials, mode=mode, views=v, prompt_kind="precise",
                           pose_source="estimated") for v in config.views}
         row = ([paper_name(mode)] + [_fmt(_mean(sel[v], "fscore_2cm")) for v in config.views]
@@ -358,7 +363,7 @@ def table_pose(trials: list[Trial], config: MappingBenchConfig, within: float = 
     header = (["mode"] + [f"yaw <= {within:.0f} deg, {v}v" for v in config.views]
               + [f"median yaw err {v}v (deg)" for v in config.views])
     rows = []
-    for mode in config.modes:
+    for mode in _modes_run(trials, config):
         errs = [np.array([t.yaw_error for t in _select(trials, mode=mode, views=v,
                                                        prompt_kind="precise",
                                                        pose_source="estimated")
@@ -399,6 +404,8 @@ def table_ablation(trials: list[Trial], config: MappingBenchConfig) -> str:
         _select(trials, mode=mode, prompt_kind=kind, views=config.ablation_views,
                 pose_source="estimated") for mode, kind in variants])
     for (mode, kind), sel in zip(variants, selections):
+        if not sel:
+            continue
         name = paper_name(mode) if kind == "precise" else f"{paper_name(mode)}, prompt '{kind}'"
         rows.append([name, _fmt(_mean(sel, "iou_aabb")), _fmt(_mean(sel, "iou_oriented")),
                      _fmt(100 * _mean(sel, "cd"), 2), _fmt(_mean(sel, "fscore")),
@@ -410,7 +417,7 @@ def table_time(trials: list[Trial], config: MappingBenchConfig) -> str:
     header = ["mode"] + [f"s / object, {v} views" for v in config.views]
     rows = [[paper_name(m)] + [_fmt(_mean(_select(trials, mode=m, views=v, prompt_kind="precise",
                                       pose_source="estimated"), "seconds"), 1)
-                   for v in config.views] for m in config.modes]
+                   for v in config.views] for m in _modes_run(trials, config)]
     return _table(header, rows)
 
 

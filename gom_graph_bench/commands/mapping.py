@@ -64,10 +64,17 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
     parser.add_argument("--merge", type=Path, nargs="+", default=None, metavar="DIR",
                         help="only re-tabulate the trials.csv of earlier runs (e.g. a main and "
                              "an ablation run) into --out")
+    parser.add_argument("--only-objects-of", type=Path, nargs="+", default=None, metavar="DIR",
+                        help="with --merge: keep the objects that these runs mapped (tables of "
+                             "all modes on the objects a smaller run covered)")
     args = parser.parse_args(argv)
     command = f"{prog} " + shlex.join(sys.argv[1:] if argv is None else argv)
     if args.merge:
         trials = [t for d in args.merge for t in read_trials(d / "trials.csv")]
+        if args.only_objects_of:
+            keep = {(t.sequence, t.object_id) for d in args.only_objects_of
+                    for t in read_trials(d / "trials.csv")}
+            trials = [t for t in trials if (t.sequence, t.object_id) in keep]
         config = MappingBenchConfig(views=tuple(args.views))
         config.modes = tuple(args.modes) if args.modes else config.modes
         config.mapper = benchmark_mapper_config(args.iterations)
