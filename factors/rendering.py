@@ -47,7 +47,6 @@ FieldModel = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Te
 TANGENT_DIM = 15
 """Perturbation size: object Pose3 (6) + log-scale (3) + camera Pose3 (6)."""
 
-
 ROBUST_KERNELS: dict[str, Callable[[float], object]] = {
     "huber": lambda k: gtsam.noiseModel.mEstimator.Huber.Create(
         k, gtsam.noiseModel.mEstimator.Base.ReweightScheme.Scalar),
@@ -312,7 +311,7 @@ def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Te
     ``t_surface`` is the first +/- crossing of the sdf (linear interpolation; the ray's closest
     approach where there is none), ``t_min`` the refined (parabola) location of the smallest sdf.
     With a ``search_model`` (a float32 copy of ``field_model``, ``float32_field``) the search
-    runs in float32, about twice as fast on a CPU; its results come back in the rays' dtype.
+    runs in float32 (faster on a CPU); its results come back in the rays' dtype.
     """
     if search_model is not None:
         found = surface_points(search_model, latent.detach().float(), rays.detach().float(), config)
