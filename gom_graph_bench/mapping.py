@@ -127,11 +127,10 @@ def paper_name(mode: str) -> str:
 def train_half_extents(n_per_category: int = 120) -> dict[str, tuple[float, float, float]]:
     """Mean metric half-extents of each category's train-split shapes (the shapes the prior
     was trained on): the "typical size" the ICP initialisation completes unseen depth with."""
-    from gom_graph.data.procedural import make_shape, split_seeds
+    from gom_graph.prior.sizes import procedural_category_sizes
 
-    return {c: tuple(float(v) for v in np.mean([make_shape(c, s).half_extents_m
-                                                for s in split_seeds("train", n_per_category)], 0))
-            for c in CATEGORIES}
+    sizes = procedural_category_sizes(n_per_category)
+    return {c: sizes[c].mean_m for c in CATEGORIES}
 
 
 def benchmark_mapper_config(iterations: int) -> MapperConfig:

@@ -9,6 +9,7 @@ ablations are modes of the same loop (``gom_graph.mapping.modes``). See docs/map
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
@@ -30,6 +31,7 @@ from gom_graph.results import MappedObject
 from gom_graph.mapping.state import ObjectState
 from gom_graph.observation_model import ObservationModel, term_weights
 from gom_graph.prior.base import Condition, ShapePrior
+from gom_graph.prior.sizes import SizeDistribution
 from gom_graph.shape.detail import (DetailConfig, DetailField, detail_regulariser, object_code,
                                     split_detail, zero_detail)
 from gom_graph.shape.renderer import RenderConfig, RenderOutput, render_rays
@@ -72,6 +74,14 @@ class MapperConfig:
     prior_observed_weight: float = 1.0
     """Prior step weight on latent cells that the observed surface points cover well (cells
     nothing observed keep weight 1; ``prior_weighting.coverage_weights``). 1 = uniform."""
+    size_prior_weight: float = 0.0
+    """Weight of the prior's size term in the observation steps of modes with a prior step:
+    the negative log-likelihood of the log half-extents under the prompt's category size
+    distribution (``ShapePrior.size_distribution``; nothing for a prompt without a category).
+    0 = off."""
+    size_prior_everywhere: bool = False
+    """Apply the size term in every mode that optimises the pose, with or without a prior
+    step (an ablation: what the size statistics alone give the no-prior baseline)."""
     rays_per_iteration: int = 256
     """Rays per observation step, in total over all views (so the cost does not grow with
     the number of views)."""
@@ -136,6 +146,9 @@ class MapperConfig:
         lo, hi = self.prior_t_range
         if not 0 <= lo < hi:
             raise InputError(f"prior_t_range must satisfy 0 <= lo < hi, got {self.prior_t_range}")
+        if not (self.size_prior_weight >= 0.0 and math.isfinite(self.size_prior_weight)):
+            raise InputError(f"size_prior_weight must be finite and >= 0, got "
+                             f"{self.size_prior_weight}")
         if not 0.0 <= self.prior_t_anneal < 1.0:
             raise InputError(f"prior_t_anneal must be in [0, 1), got {self.prior_t_anneal}")
         if not 0.0 <= self.prior_observed_weight <= 1.0:
@@ -238,6 +251,7 @@ class ObjectMapper:
         state = self.with_detail(state.detached(), mode_spec.base)
         optimiser = self._optimiser(state, mode_spec, optimise_pose)
         points = torch.as_tensor(batch.points_world, dtype=torch.float32)
+        size = self.size_term(mode_spec, prompt) if optimise_pose else None
         history: list[float] = []
         plan = mode_spec.schedule.plan(iterations, self.config.prior_every)
         for i, step in enumerate(plan):
@@ -245,7 +259,7 @@ class ObjectMapper:
             if step.observe and optimiser is not None:
                 self._gate_detail(state, mode_spec, (i + 0.5) / len(plan))
                 history.append(self._observation_step(state, batch, points, optimiser,
-                                                      generator, object_id, iteration))
+                                                      generator, object_id, iteration, size))
             if step.prior and mode_spec.prior_step is not None:
                 self._prior_step(state, mode_spec, cond, generator, object_id, iteration,
                                  points, (i + 0.5) / len(plan))
@@ -385,6 +399,16 @@ class ObjectMapper:
             "points": losses.point_loss(sdf_points, metric, model),
         }
 
+    def size_term(self, mode: Mode, prompt: str) -> SizeDistribution | None:
+        """The size distribution the observation steps of ``mode`` weigh the log half-extents
+        with, or None (weight 0, a mode without a prior step, or a prompt without a known
+        category)."""
+        cfg = self.config
+        if cfg.size_prior_weight <= 0.0 or not (mode.prior_step is not None
+                                                or cfg.size_prior_everywhere):
+            return None
+        return self.prior.size_distribution(prompt)
+
     def total_loss(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         weights = term_weights(self.model)
         return sum(weights[name] * value for name, value in terms.items())
@@ -410,12 +434,16 @@ class ObjectMapper:
 
     def _observation_step(self, state: ObjectState, batch: ObservationBatch,
                           points_world: torch.Tensor, optimiser: torch.optim.Optimizer,
-                          generator: torch.Generator, object_id: int, iteration: int) -> float:
+                          generator: torch.Generator, object_id: int, iteration: int,
+                          size: SizeDistribution | None = None) -> float:
         terms = self.observation_losses(state, batch, points_world, generator)
         total = self.total_loss(terms)
         if state.detail_sdf is not None and state.detail_sdf.requires_grad:
             terms["detail"] = self.detail_penalty(state)
             total = total + terms["detail"]
+        if size is not None:
+            terms["size"] = self.config.size_prior_weight * size.nll(state.log_scale)
+            total = total + terms["size"]
         optimiser.zero_grad(set_to_none=True)
         total.backward()
         if self.config.upright and state.rotvec.grad is not None:

@@ -20,11 +20,15 @@ from __future__ import annotations
 import logging
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from gom_graph.shape.field import LatentSpec
 from gom_graph.shape.model import ShapeModel
+
+if TYPE_CHECKING:
+    from gom_graph.prior.sizes import SizeDistribution
 
 log = logging.getLogger(__name__)
 
@@ -81,6 +85,11 @@ class ShapePrior(ABC):
     def mean_latent(self, prompt: str) -> torch.Tensor:
         """Normalised mean latent (D,) of the prompt's category (the unconditional mean when
         the prompt matches none): used for ICP initialisation and as a starting latent."""
+
+    def size_distribution(self, prompt: str) -> SizeDistribution | None:
+        """The prompt's category size distribution (``gom_graph.prior.sizes``), or None when
+        the prior knows none (then the mapper has no size term). Default: None."""
+        return None
 
     # ------------------------------------------------------------------ shared maths
     def add_noise(self, z: torch.Tensor, eps: torch.Tensor, t: torch.Tensor) -> torch.Tensor:

@@ -36,6 +36,7 @@ from torch import nn
 from gom_graph.errors import InputError, PriorUnavailableError
 from gom_graph.prior.base import Condition, NoiseSchedule, ShapePrior
 from gom_graph.prior.schedule import CosineSchedule, eps_from_x0
+from gom_graph.prior.sizes import SizeDistribution, procedural_category_sizes
 from gom_graph.prior.text import EMBEDDING_DIM, PromptEncoder, TextEncoderFn
 from gom_graph.registry import PRIORS
 from gom_graph.shape.field import save_decoder
@@ -137,10 +138,13 @@ class BundledPrior(ShapePrior):
     def __init__(self, denoiser: Denoiser, shape_model: ShapeModel, prompt_encoder: PromptEncoder,
                  category_means: dict[str, torch.Tensor],
                  schedule: NoiseSchedule | None = None, guidance_scale: float = 1.5,
-                 metadata: dict | None = None) -> None:
+                 metadata: dict | None = None,
+                 category_sizes: dict[str, SizeDistribution] | None = None) -> None:
         """``shape_model``: the decoder of the latents with the prior's normalisation
         (``shape_model.normaliser``, the training latents' statistics); ``category_means``:
-        normalised mean latent (D,) per category."""
+        normalised mean latent (D,) per category; ``category_sizes``: the training shapes'
+        size distribution per category (None: those of the procedural train split, which the
+        shipped weights were trained on)."""
         if shape_model.normaliser is None:
             raise InputError("the bundled prior's shape model needs the latent normaliser")
         self.shape_model = shape_model
@@ -156,6 +160,20 @@ class BundledPrior(ShapePrior):
             denoiser.config.num_train_steps)
         self.guidance_scale = float(guidance_scale)
         self.metadata = dict(metadata or {})
+        self._category_sizes = None if category_sizes is None else dict(category_sizes)
+
+    @property
+    def category_sizes(self) -> dict[str, SizeDistribution]:
+        """Size distribution per category (built from the procedural train split on first
+        use when the weights carry none)."""
+        if self._category_sizes is None:
+            sizes = procedural_category_sizes()
+            self._category_sizes = {c: sizes[c] for c in self.categories if c in sizes}
+        return self._category_sizes
+
+    def size_distribution(self, prompt: str) -> SizeDistribution | None:
+        category = self.encode_prompt(prompt).category
+        return self.category_sizes.get(category) if category is not None else None
 
     @property
     def categories(self) -> list[str]:
@@ -215,6 +233,7 @@ class BundledPrior(ShapePrior):
             "prompt_threshold": self.prompt_encoder.threshold,
             "prompt_margin": self.prompt_encoder.margin,
             "metadata": self.metadata,
+            "category_sizes": {c: d.to_state() for c, d in self.category_sizes.items()},
         }
 
     @staticmethod
@@ -231,9 +250,12 @@ class BundledPrior(ShapePrior):
                                 margin=float(state["prompt_margin"]))
         normaliser = LatentNormaliser(state["latent_mean"].to(torch.float32),
                                       state["latent_std"].to(torch.float32))
+        sizes = state.get("category_sizes")
+        sizes = None if sizes is None else {c: SizeDistribution.from_state(d)
+                                            for c, d in sizes.items()}
         return BundledPrior(denoiser, shape_model.with_normaliser(normaliser), prompts, state["category_means"],
                             guidance_scale=float(state["guidance_scale"]),
-                            metadata=state.get("metadata", {}))
+                            metadata=state.get("metadata", {}), category_sizes=sizes)
 
     def save(self, path: Path) -> Path:
         """Write the prior (not the decoder) atomically to ``path``."""

@@ -32,6 +32,7 @@ from gom_graph.errors import InputError
 from gom_graph.prior.bundled import (WEIGHTS_DIR, BundledPrior, Denoiser, DenoiserConfig,
                                      save_bundled)
 from gom_graph.prior.schedule import CosineSchedule
+from gom_graph.prior.sizes import SizeDistribution, shape_sizes
 from gom_graph.prior.text import PromptEncoder, TextEncoderFn, category_prompt
 from gom_graph.shape.field import DEFAULT_WEIGHTS as DEFAULT_DECODER
 from gom_graph.shape.field import LatentSpec, ShapeDecoder, load_decoder
@@ -180,12 +181,14 @@ def _fit_denoiser(z: torch.Tensor, cond: torch.Tensor, config: PriorTrainConfig)
 
 def train_prior(latents: torch.Tensor, categories: Sequence[str],
                 config: PriorTrainConfig = PriorTrainConfig(), decoder: ShapeDecoder | None = None,
-                encoder: TextEncoderFn | None = None) -> BundledPrior:
+                encoder: TextEncoderFn | None = None,
+                category_sizes: dict[str, SizeDistribution] | None = None) -> BundledPrior:
     """Train the bundled prior on raw latents (N, C, R, R, R) with their categories.
 
     ``decoder`` is the decoder the latents belong to (a fresh, untrained one when None: fine for
     tests, useless for decoding). ``encoder`` embeds the category prompts (default: the packaged
-    sentence encoder).
+    sentence encoder). ``category_sizes``: the training shapes' size distributions (None: the
+    procedural train split's, see ``gom_graph.prior.sizes``).
     """
     _check_inputs(latents, categories)
     spec = decoder.spec if decoder is not None else LatentSpec(
@@ -214,7 +217,8 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
                 "category_counts": {c: int((index == i).sum()) for i, c in enumerate(names)},
                 "category_prompts": {c: category_prompt(c) for c in names}, **stats}
     return BundledPrior(denoiser, ShapeModel(decoder, spec, normaliser), prompts, means,
-                        guidance_scale=config.guidance_scale, metadata=metadata)
+                        guidance_scale=config.guidance_scale, metadata=metadata,
+                        category_sizes=category_sizes)
 
 
 def _plain(value):
@@ -247,7 +251,8 @@ def train_bundled(config: BundledTrainConfig = BundledTrainConfig()) -> BundledP
 
     decoder_config = config.decoder if config.decoder is not None else shape_training.TrainConfig()
     decoder, latents, categories, seeds = shape_training.train_decoder(decoder_config)
-    prior = train_prior(latents, categories, config.prior, decoder=decoder)
+    prior = train_prior(latents, categories, config.prior, decoder=decoder,
+                        category_sizes=shape_sizes(categories, seeds))
     prior.metadata["decoder_train_seeds"] = len(seeds)
     dec_path, prior_path = save_bundled(prior, config.output_dir)
     log.info("wrote %s and %s", dec_path, prior_path)
