@@ -100,3 +100,29 @@ def test_a_strong_size_term_pulls_the_scale_to_the_category_size() -> None:
         errors[weight] = float(np.abs(np.log(mapped.pose.scale / TRUE_POSE.scale)).mean())
     assert errors[10.0] < 0.5 * errors[0.0]
     assert errors[10.0] < 0.05
+
+
+def test_hidden_axes_follow_the_cameras() -> None:
+    from gom_graph.mapping.initialisation import PoseInitConfig, hidden_axes
+    from gom_graph.types import ObjectPose
+
+    pose = ObjectPose(np.eye(3), np.zeros(3), np.array([0.5, 0.3, 0.4]))
+    config = PoseInitConfig()
+    # cameras straight in front along +x: the x depth is hidden, the front face spans y
+    front = np.array([[3.0, 0.0, 1.0], [3.0, 0.2, 1.0]])
+    assert hidden_axes(pose, front, config) == [True, False, False]
+    # cameras on both sides of x, and one seeing the side face: nothing hidden
+    around = np.array([[3.0, 0.0, 1.0], [-3.0, 0.0, 1.0], [0.0, 3.0, 1.0]])
+    assert hidden_axes(pose, around, config) == [False, False, False]
+
+
+def test_the_hidden_axes_size_term_leaves_seen_axes_alone() -> None:
+    obs = list(scene())  # three views around the chair: no hidden axis
+    prior = SizedPrior(tiny_prior(), 0.02)
+    mapper = ObjectMapper(prior, MapperConfig(**FAST, size_prior_weight=10.0,
+                                              size_prior_axes="hidden"))
+    batch = mapper.prepare(obs)
+    state = mapper.initialise(batch, "a chair")
+    assert mapper.size_term(get_mode("joint"), "a chair", state, batch) is None
+    with pytest.raises(InputError, match="size_prior_axes"):
+        MapperConfig(size_prior_axes="some")

@@ -207,6 +207,16 @@ def seen_axes(cosines: np.ndarray, ratio: float, face_cos: float) -> list[bool]:
     return out
 
 
+def hidden_axes(pose: ObjectPose, camera_centres: np.ndarray,
+                config: PoseInitConfig) -> list[bool]:
+    """Which box axes (x, y, z) of an upright ``pose`` the cameras do not see in full
+    (``seen_axes`` on the horizontal ones; the height is always seen)."""
+    cams = (np.asarray(camera_centres, dtype=np.float64) - pose.t_world_obj) @ pose.R_world_obj
+    cosines = cams / np.linalg.norm(cams, axis=1, keepdims=True).clip(1e-9)
+    seen = seen_axes(cosines, config.two_sided_ratio, config.face_visible_cos)
+    return [not seen[0], not seen[1], False]
+
+
 def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
                     aspect: np.ndarray, config: PoseInitConfig) -> ObjectPose:
     """Upright box (pose with yaw ``yaw``) around the points, completed along the horizontal

@@ -21,8 +21,9 @@ from gom_graph.geometry import so3_exp_t, world_to_object_rays_t
 from gom_graph.mapping import losses
 from gom_graph.mapping.hypotheses import HypothesisConfig, candidate_poses, score_hypotheses
 from gom_graph.mapping.initialisation import (LATENT_INITS, PoseHypothesis, PoseInitConfig,
-                                              initialise_pose, latent_surface_points,
-                                              typical_aspect, typical_half_extents)
+                                              hidden_axes, initialise_pose,
+                                              latent_surface_points, typical_aspect,
+                                              typical_half_extents)
 from gom_graph.mapping.modes import Mode, get_mode
 from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
                                             ObservationConfig, prepare_observations, sample_rays)
@@ -41,6 +42,10 @@ from gom_graph.viz.sink import NullSink, Sink
 log = logging.getLogger(__name__)
 
 Observations = Sequence[ObjectObservation] | ObservationBatch
+
+
+SIZE_AXES = ("all", "hidden")
+"""Values of ``MapperConfig.size_prior_axes``."""
 
 
 @dataclass
@@ -79,6 +84,10 @@ class MapperConfig:
     the negative log-likelihood of the log half-extents under the prompt's category size
     distribution (``ShapePrior.size_distribution``; nothing for a prompt without a category).
     0 = off."""
+    size_prior_axes: str = "all"
+    """Axes the size term acts on: "all", or "hidden": only the horizontal box axes whose
+    extent the views do not see in full at the start of the refinement
+    (``initialisation.seen_axes``; the observations pin the others)."""
     size_prior_everywhere: bool = False
     """Apply the size term in every mode that optimises the pose, with or without a prior
     step (an ablation: what the size statistics alone give the no-prior baseline)."""
@@ -149,6 +158,9 @@ class MapperConfig:
         if not (self.size_prior_weight >= 0.0 and math.isfinite(self.size_prior_weight)):
             raise InputError(f"size_prior_weight must be finite and >= 0, got "
                              f"{self.size_prior_weight}")
+        if self.size_prior_axes not in SIZE_AXES:
+            raise InputError(f"size_prior_axes must be one of {SIZE_AXES}, got "
+                             f"'{self.size_prior_axes}'")
         if not 0.0 <= self.prior_t_anneal < 1.0:
             raise InputError(f"prior_t_anneal must be in [0, 1), got {self.prior_t_anneal}")
         if not 0.0 <= self.prior_observed_weight <= 1.0:
@@ -251,7 +263,7 @@ class ObjectMapper:
         state = self.with_detail(state.detached(), mode_spec.base)
         optimiser = self._optimiser(state, mode_spec, optimise_pose)
         points = torch.as_tensor(batch.points_world, dtype=torch.float32)
-        size = self.size_term(mode_spec, prompt) if optimise_pose else None
+        size = self.size_term(mode_spec, prompt, state, batch) if optimise_pose else None
         history: list[float] = []
         plan = mode_spec.schedule.plan(iterations, self.config.prior_every)
         for i, step in enumerate(plan):
@@ -399,15 +411,29 @@ class ObjectMapper:
             "points": losses.point_loss(sdf_points, metric, model),
         }
 
-    def size_term(self, mode: Mode, prompt: str) -> SizeDistribution | None:
+    def size_term(self, mode: Mode, prompt: str, state: ObjectState | None = None,
+                  batch: ObservationBatch | None = None
+                  ) -> tuple[SizeDistribution, torch.Tensor] | None:
         """The size distribution the observation steps of ``mode`` weigh the log half-extents
-        with, or None (weight 0, a mode without a prior step, or a prompt without a known
-        category)."""
+        with and the weight of each axis, or None (weight 0, a mode without a prior step, a
+        prompt without a known category, or no hidden axis to act on). The "hidden" axes are
+        judged from ``state``'s box and ``batch``'s cameras."""
         cfg = self.config
         if cfg.size_prior_weight <= 0.0 or not (mode.prior_step is not None
                                                 or cfg.size_prior_everywhere):
             return None
-        return self.prior.size_distribution(prompt)
+        size = self.prior.size_distribution(prompt)
+        if size is None:
+            return None
+        axes = torch.ones(3)
+        if cfg.size_prior_axes == "hidden":
+            if state is None or batch is None:
+                raise InputError('size_prior_axes "hidden" needs the state and observations')
+            axes = torch.as_tensor(hidden_axes(state.pose(), batch.camera_centres,
+                                               self._icp_config), dtype=torch.float32)
+            if not bool(axes.any()):
+                return None
+        return size, axes
 
     def total_loss(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         weights = term_weights(self.model)
@@ -435,14 +461,15 @@ class ObjectMapper:
     def _observation_step(self, state: ObjectState, batch: ObservationBatch,
                           points_world: torch.Tensor, optimiser: torch.optim.Optimizer,
                           generator: torch.Generator, object_id: int, iteration: int,
-                          size: SizeDistribution | None = None) -> float:
+                          size: tuple[SizeDistribution, torch.Tensor] | None = None) -> float:
         terms = self.observation_losses(state, batch, points_world, generator)
         total = self.total_loss(terms)
         if state.detail_sdf is not None and state.detail_sdf.requires_grad:
             terms["detail"] = self.detail_penalty(state)
             total = total + terms["detail"]
         if size is not None:
-            terms["size"] = self.config.size_prior_weight * size.nll(state.log_scale)
+            distribution, axes = size
+            terms["size"] = self.config.size_prior_weight * distribution.nll(state.log_scale, axes)
             total = total + terms["size"]
         optimiser.zero_grad(set_to_none=True)
         total.backward()

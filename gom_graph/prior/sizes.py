@@ -57,12 +57,16 @@ class SizeDistribution:
                                 tuple(float(v) for v in logs.mean(0)),
                                 tuple(float(v) for v in std))
 
-    def nll(self, log_scale: torch.Tensor) -> torch.Tensor:
+    def nll(self, log_scale: torch.Tensor, axes: torch.Tensor | None = None) -> torch.Tensor:
         """Negative log-likelihood (up to a constant) of ``log_scale`` (..., 3):
-        ``0.5 * sum(((log_scale - mean_log) / std_log)^2)``, differentiable."""
+        ``0.5 * sum(((log_scale - mean_log) / std_log)^2)``, differentiable; ``axes`` (3,)
+        weights the axes (e.g. 1 on the axes the views leave hidden, 0 elsewhere)."""
         mu = torch.as_tensor(self.mean_log, dtype=log_scale.dtype)
         sd = torch.as_tensor(self.std_log, dtype=log_scale.dtype)
-        return 0.5 * (((log_scale - mu) / sd) ** 2).sum(-1)
+        per_axis = 0.5 * ((log_scale - mu) / sd) ** 2
+        if axes is not None:
+            per_axis = per_axis * axes.to(log_scale.dtype)
+        return per_axis.sum(-1)
 
     def to_state(self) -> dict:
         return {"mean_m": list(self.mean_m), "mean_log": list(self.mean_log),
