@@ -11,7 +11,8 @@ Usage:
 synthetic: each scene of DIR (``gom-graph generate``) mapped twice through the pipeline, with
 the dataset masks and with the masks withheld (``masks.source=geometric``, ``--prompt auto``):
 objects found (the pipeline's matching, any category, box IoU >= 0.5), false objects per
-scene, and the CD of the objects both runs found. Demo settings with ground-truth poses.
+scene, and the CD of the objects both runs found. Ground-truth poses; the demo's short schedule,
+or with ``--settings default`` the main job's.
 segments: the geometric source alone on the keyframes of each scene of DIR, against the
 dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
 half of its pixels (within ``max_depth``); every other instance is false. Seconds, not minutes.
@@ -62,11 +63,17 @@ def scenes_of(data: Path, n: int) -> list[Path]:
     return (sequence_folders(data) or [data])[:n]
 
 
-def map_scene(path: Path, out: Path, overrides: list[str]) -> pipeline.RunSummary:
+SETTINGS = {"demo": (DEFAULT_CONFIG, DEMO_CONFIG), "default": (DEFAULT_CONFIG,)}
+"""Config layers of the synthetic suite's pipeline runs: the demo's short schedule (2 rounds of
+20 iterations), or the main job's defaults (200 iterations, then 3 rounds of 50)."""
+
+
+def map_scene(path: Path, out: Path, overrides: list[str],
+              settings: str = "demo") -> pipeline.RunSummary:
     config = load_config(overrides=["output.recording=false", "output.view_crops=0",
                                     "odometry.source=ground-truth",
                                     "evaluation.match_category=false", *overrides],
-                         layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+                         layers=SETTINGS[settings])
     return pipeline.run_map(path, out, config, overwrite=True, show_progress=False)
 
 
@@ -93,12 +100,18 @@ def synthetic(args: argparse.Namespace) -> None:
             runs = {}
             for name, overrides in [(n, o) for n, o in SOURCES.items() if n in args.sources]:
                 start = time.perf_counter()
-                summary = map_scene(path, Path(tmp) / f"{path.name}-{name}", overrides)
+                summary = map_scene(path, Path(tmp) / f"{path.name}-{name}", overrides,
+                                    args.settings)
                 hits = {k: v for k, v in found(summary).items() if k in visible}
                 false = len(summary.result.objects) - len(summary.object_metrics)
                 runs[name] = hits
                 rows.append([path.name, name, len(visible), len(hits), false,
                              len(summary.result.objects), time.perf_counter() - start])
+                ious = {int(m["ground_truth_id"]): round(float(m["iou_aabb"]), 3)
+                        for m in summary.object_metrics.values()}
+                missed = sorted(visible - set(hits))
+                print(f"  matched IoU by ground-truth id {ious}; visible, not found: {missed}",
+                      flush=True)
                 print(f"[{time.strftime('%H:%M:%S')}] {path.name} {name}: {len(hits)}/{len(visible)} "
                       f"found, {false} false", flush=True)
             if set(SOURCES) - set(runs):
@@ -300,6 +313,8 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=4)
     p.add_argument("--sources", nargs="+", choices=list(SOURCES), default=list(SOURCES),
                    help="which runs (the CD ratio needs both)")
+    p.add_argument("--settings", choices=list(SETTINGS), default="demo",
+                   help="demo: the demo's short schedule; default: the main job's defaults")
     p = sub.add_parser("segments")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--scenes", type=int, default=4)
