@@ -105,7 +105,7 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
     base = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects,
                               skip_objects=args.skip_objects)
     default_mapper = benchmark_mapper_config(args.iterations)
-    prior = BundledPrior.load()
+    prior = BundledPrior.load(guidance_scale=args.guidance_scale)
     rows: list[dict] = []
     done_baselines: set[str] = set()
     for name, overrides in map(parse_setting, args.setting):
@@ -133,6 +133,8 @@ def main() -> None:
     parser.add_argument("--views", type=int, nargs="+", default=[1, 3])
     parser.add_argument("--recon", action="store_true",
                         help="also run from the ground-truth pose at 3 views (pose fixed)")
+    parser.add_argument("--guidance-scale", type=float, default=None,
+                        help="the prior's classifier-free guidance (default: the weights' 1.5)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_prior_sweep"))

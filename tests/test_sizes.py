@@ -126,3 +126,13 @@ def test_the_hidden_axes_size_term_leaves_seen_axes_alone() -> None:
     assert mapper.size_term(get_mode("joint"), "a chair", state, batch) is None
     with pytest.raises(InputError, match="size_prior_axes"):
         MapperConfig(size_prior_axes="some")
+
+
+def test_the_shipped_prior_carries_its_training_sizes() -> None:
+    from gom_graph.prior.bundled import BundledPrior
+
+    prior = BundledPrior.load()
+    assert set(prior.category_sizes) == set(prior.categories)
+    bed = prior.size_distribution("a bed")
+    assert bed is not None and bed.mean_m[0] > prior.size_distribution("a chair").mean_m[0]
+    assert prior.size_distribution("an object") is None
