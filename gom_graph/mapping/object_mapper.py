@@ -87,7 +87,7 @@ class MapperConfig:
     size_prior_axes: str = "all"
     """Axes the size term acts on: "all", or "hidden": only the horizontal box axes whose
     extent the views do not see in full at the start of the refinement
-    (``initialisation.seen_axes``; the observations pin the others)."""
+    (``initialisation.hidden_axes``; the observations pin the others)."""
     size_prior_everywhere: bool = False
     """Apply the size term in every mode that optimises the pose, with or without a prior
     step (an ablation: what the size statistics alone give the no-prior baseline)."""

@@ -5,8 +5,9 @@ A 9-DoF pose's per-axis scale is the object's metric half-extents (the canonical
 latent carries no proportions (each training shape is normalised per axis), so this is where the
 prior says how deep a one-sided chair is. ``SizeDistribution`` is a per-axis log-normal fitted to
 the training shapes' half-extents; its negative log-likelihood is the size term of the mapper's
-prior modes (``MapperConfig.size_prior_weight``), and its mean is the typical size the ICP
-initialisation completes unseen extents with (``ShapePrior.typical_half_extents``).
+prior modes (``MapperConfig.size_prior_weight``), and its mean is the typical size the mapping
+benchmark gives the ICP initialisation for completing unseen extents
+(``PoseInitConfig.category_half_extents``).
 """
 
 from __future__ import annotations
