@@ -103,7 +103,8 @@ def shape_sizes(categories: Sequence[str], seeds: Sequence[int],
 def procedural_category_sizes(n_per_category: int = 120) -> dict[str, SizeDistribution]:
     """The size distributions of the procedural train split (the shapes the bundled decoder
     and prior were trained on), ``n_per_category`` shapes per category. Deterministic; cached
-    because building the shapes takes a second."""
+    because building the 840 default shapes takes several seconds (about 9 s on a loaded
+    2-core machine). The shipped ``prior.pt`` stores the result, so loading it does not."""
     from gom_graph.data.procedural import CATEGORIES, split_seeds
 
     seeds = split_seeds("train", n_per_category)
