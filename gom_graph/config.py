@@ -77,6 +77,21 @@ class InputConfig:
 
 
 @dataclass
+class FloorConfig:
+    """The floor the objects stand on, for the mapper's box initialisation
+    (``mapper.icp.floor_z``): boxes whose observed bottom is near it are extended down to it,
+    since the lower part of an object is often hidden behind what stands in front."""
+
+    estimate: bool = True
+    """Fit the floor to the keyframes' points (the lowest horizontal plane larger than any
+    object, as the geometric masks find it; world z up) when ``mapper.icp.floor_z`` is not
+    set. No such plane: no floor, logged."""
+    contact: float = 0.5
+    """Boxes whose observed bottom is at most this far (metres) above the estimated floor are
+    extended to it (``mapper.icp.floor_contact``); higher ones (on a table) keep their own."""
+
+
+@dataclass
 class PriorConfig:
     """Which shape prior conditions the object shapes."""
 
@@ -123,6 +138,7 @@ class GomConfig:
 
     dataset: DatasetConfig = field(default_factory=DatasetConfig)
     input: InputConfig = field(default_factory=InputConfig)
+    floor: FloorConfig = field(default_factory=FloorConfig)
     masks: MaskConfig = field(default_factory=MaskConfig)
     """Where the keyframes' instance masks come from (gom_graph.masks): dataset masks, a mask
     folder, or the geometric segmenter; and how unlabelled objects get their prompt."""

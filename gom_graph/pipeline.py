@@ -1,6 +1,6 @@
 """A mapping run as its list of stages:
 
-``load -> filter -> odometry -> prior -> masks -> map -> evaluate -> write``
+``load -> filter -> odometry -> prior -> masks -> floor -> map -> evaluate -> write``
 
 Each stage is a small module of ``gom_graph.stages``; ``Components`` bundles the swappable ones
 so that tests (and other front ends) can replace any stage with a fake. Nothing here knows which
@@ -25,6 +25,7 @@ from gom_graph.stages.checks import check_names
 from gom_graph.stages.evaluation import evaluate
 from gom_graph.stages.load import LoadedSequence, load_sequence
 from gom_graph.stages.mapping import default_map_sequence, log_map
+from gom_graph.stages.floor import apply_floor
 from gom_graph.stages.masks import apply_masks, run_masks
 from gom_graph.stages.odometry import Odometry, estimate_odometry, step_noise, with_poses
 from gom_graph.stages.outputs import build_extras, make_sink
@@ -114,12 +115,13 @@ def _map_keyframes(frames: list[RGBDFrame], poses: list[np.ndarray], odometry: O
 
 def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Components,
          show_progress: bool) -> MapResult:
-    """odometry -> prior -> masks -> map."""
+    """odometry -> prior -> masks -> floor -> map."""
     odometry = _odometry(sequence, config, components, show_progress)
     prior = _prior(config, components, show_progress)
     frames, poses = _keyframes(sequence, odometry)
     frames, config = apply_masks(frames, prior, config, sequence, components.make_masks,
                                  show_progress)
+    config = apply_floor(frames, config)
     return _map_keyframes(frames, poses, odometry, prior, config, sink, components,
                           len(sequence.frames), show_progress)
 

@@ -348,6 +348,17 @@ def test_floor_option_extends_the_box_down() -> None:
     assert pose.t_world_obj[2] == pytest.approx(0.4, abs=0.01)
 
 
+def test_floor_contact_keeps_the_bottom_of_a_box_far_above_the_floor() -> None:
+    rng = np.random.default_rng(0)
+    cams = np.array([[3.0, 0.0, 1.0], [-3.0, 0.0, 1.0], [0.0, 3.0, 1.0], [0.0, -3.0, 1.0]])
+    cfg = PoseInitConfig(extent_percentile=0.0, floor_z=0.0, floor_contact=0.5)
+    for bottom, expected_lo in [(0.4, 0.0), (0.8, 0.8)]:  # a table top's legs hidden; a box on a table
+        points = np.stack([rng.uniform(-0.3, 0.3, 500), rng.uniform(-0.3, 0.3, 500),
+                           rng.uniform(bottom, bottom + 0.3, 500)], 1)
+        pose = box_from_points(points, 0.0, cams, np.ones(3), cfg)
+        assert pose.t_world_obj[2] - pose.scale[2] == pytest.approx(expected_lo, abs=0.01)
+
+
 def test_seen_axes_tell_hidden_depth_from_visible_width() -> None:
     from gom_graph.mapping.initialisation import seen_axes
 

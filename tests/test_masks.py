@@ -108,6 +108,34 @@ def test_geometric_masks_find_the_generated_objects(scene_frames):
     assert all(set(f.instance_labels.values()) <= {UNLABELLED} for f in masked)
 
 
+def test_floor_height_is_the_generated_floor_and_none_without_one(scene_frames):
+    config = GeometricMaskConfig()
+    assert geometric.floor_height(scene_frames, config) == pytest.approx(0.0, abs=0.01)
+    # the floor alone lifted out of view: what stays above 0.3 m has no room-sized plane
+    lifted = []
+    for f in scene_frames:
+        points, pixels = geometric.frame_points(f, np.inf)
+        depth = np.full(f.depth.shape, np.nan, np.float32)
+        keep = pixels[points[:, 2] > 0.3]
+        depth.ravel()[keep] = f.depth.ravel()[keep]
+        lifted.append(dataclasses.replace(f, depth=depth))
+    assert geometric.floor_height(lifted, config) is None
+    assert geometric.floor_height([], config) is None
+
+
+def test_the_floor_stage_sets_the_mappers_floor_unless_given(scene_frames):
+    from gom_graph.config import GomConfig, load_config
+    from gom_graph.stages.floor import apply_floor
+
+    config = apply_floor(scene_frames, GomConfig())
+    assert config.mapper.icp.floor_z == pytest.approx(0.0, abs=0.01)
+    assert config.mapper.icp.floor_contact == config.floor.contact
+    given = load_config(overrides=["mapper.icp.floor_z=0.25"])
+    assert apply_floor(scene_frames, given).mapper.icp.floor_z == 0.25
+    off = load_config(overrides=["floor.estimate=false"])
+    assert apply_floor(scene_frames, off).mapper.icp.floor_z is None
+
+
 def test_geometric_masks_separate_touching_chairs_at_a_table():
     scene = two_chairs_at_a_table(gap=0.0)
     rng = np.random.default_rng(0)

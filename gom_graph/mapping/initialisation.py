@@ -90,7 +90,11 @@ class PoseInitConfig:
     floor_z: float | None = None
     """If set, objects are assumed to stand on a floor at this world height: the box's bottom
     extends down to it (the lower part of an object is often occluded by what stands in front).
-    Off by default: objects on tables break the assumption."""
+    Off by default: objects on tables break the assumption (see ``floor_contact``). The
+    pipeline's floor stage sets it (``floor.estimate``)."""
+    floor_contact: float | None = None
+    """Only boxes whose observed bottom is at most this far (metres) above ``floor_z`` are
+    extended down to it: an object on a table keeps its own bottom. None: every box."""
 
 
 @dataclass
@@ -239,7 +243,8 @@ def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
         toward_cameras = np.mean(cams[:, i]) > 0
         centre[i] = hi[i] - completed if toward_cameras else lo[i] + completed
         half[i] = completed
-    if config.floor_z is not None and lo[2] > config.floor_z:
+    if config.floor_z is not None and lo[2] > config.floor_z and (
+            config.floor_contact is None or lo[2] - config.floor_z <= config.floor_contact):
         half[2] = (hi[2] - config.floor_z) / 2.0
         centre[2] = (hi[2] + config.floor_z) / 2.0
     return ObjectPose(R, R @ centre, half)

@@ -285,6 +285,34 @@ def plane_pieces(planes: list[Plane], centres: np.ndarray, size: float) -> list[
     return pieces
 
 
+def lowest(planes: list[Plane], centres: np.ndarray) -> Plane | None:
+    """The plane of ``planes`` with the lowest median inlier height (None when there is none)."""
+    return min(planes, key=lambda p: float(np.median(centres[p.inliers, 2])), default=None)
+
+
+def floor_height(frames: list[RGBDFrame], config: GeometricMaskConfig) -> float | None:
+    """World height (metres) of the floor under the keyframes: the lowest horizontal plane of
+    their voxel map that is room structure (larger than any object along both in-plane
+    axes), or None when no such plane is found (no floor in view, or the world is not z up).
+    The height is the median of the keyframes' own points within one voxel of that plane, not
+    of the voxel centres (which are quantised to the voxel size)."""
+    if not frames:
+        return None
+    centres = build_voxel_map(frames, config).centres
+    planes = plane_pieces(fit_planes(centres, config), centres, config.voxel_size)
+    floor = lowest([p for p in planes if is_horizontal(p, config)
+                    and is_room_structure(p, centres, config)], centres)
+    if floor is None:
+        return None
+    near = []
+    for frame in frames:
+        points = frame_points(frame, config.max_depth, pixel_step(frame, config))[0]
+        near.append(points[np.abs(points @ floor.coefficients[:3] + floor.coefficients[3])
+                           < config.voxel_size, 2])
+    near = np.concatenate(near)
+    return float(np.median(near)) if len(near) else float(np.median(centres[floor.inliers, 2]))
+
+
 def support_mask(centres: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
     """(V,) True for the voxels of support planes, and of everything at or below the floor."""
     return support_and_structure(centres, config)[0]
@@ -302,8 +330,8 @@ def support_and_structure(centres: np.ndarray, config: GeometricMaskConfig
             structure.append(plane)
             if is_horizontal(plane, config):
                 floors.append(plane)
-    if floors:
-        floor = min(floors, key=lambda p: float(np.median(centres[p.inliers, 2])))
+    floor = lowest(floors, centres)
+    if floor is not None:
         support |= centres @ floor.coefficients[:3] + floor.coefficients[3] < config.floor_margin
         floor_z = float(np.median(centres[floor.inliers, 2]))
         for plane in planes:  # floor pieces of a not quite flat floor (depth distortion at range)
