@@ -2,6 +2,7 @@
 
 Usage:
   python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4] [--sources dataset geometric]
+                                            [--settings demo|default] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py segments --data DIR [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
                                             [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
@@ -100,8 +101,8 @@ def synthetic(args: argparse.Namespace) -> None:
             runs = {}
             for name, overrides in [(n, o) for n, o in SOURCES.items() if n in args.sources]:
                 start = time.perf_counter()
-                summary = map_scene(path, Path(tmp) / f"{path.name}-{name}", overrides,
-                                    args.settings)
+                summary = map_scene(path, Path(tmp) / f"{path.name}-{name}",
+                                    [*overrides, *args.set], args.settings)
                 hits = {k: v for k, v in found(summary).items() if k in visible}
                 false = len(summary.result.objects) - len(summary.object_metrics)
                 runs[name] = hits
@@ -315,6 +316,8 @@ def main() -> None:
                    help="which runs (the CD ratio needs both)")
     p.add_argument("--settings", choices=list(SETTINGS), default="demo",
                    help="demo: the demo's short schedule; default: the main job's defaults")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides of every run (e.g. floor.estimate=false)")
     p = sub.add_parser("segments")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--scenes", type=int, default=4)

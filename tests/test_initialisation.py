@@ -337,6 +337,27 @@ def test_typical_aspect_prefers_the_prior_hook_then_the_table() -> None:
     assert np.allclose(typical_aspect(hooked, "a table", table), 1.0)
 
 
+def test_prior_sizes_give_the_size_distributions_mean_after_the_table() -> None:
+    from gom_graph.mapping.initialisation import typical_half_extents
+    from gom_graph.prior.sizes import SizeDistribution
+
+    class WithSizes(GaussianTestPrior):
+        def size_distribution(self, prompt: str):
+            if "chair" not in prompt:
+                return None
+            return SizeDistribution.fit(np.array([[0.2, 0.25, 0.4], [0.3, 0.25, 0.5]]))
+
+    prior = tiny_prior()
+    sized = WithSizes(prior.shape_model.decoder, prior.means, prior.std)
+    on = PoseInitConfig(prior_sizes=True)
+    assert typical_half_extents(sized, "a chair", PoseInitConfig(prior_sizes=False)) is None
+    assert np.allclose(typical_half_extents(sized, "a chair", on),
+                       sized.size_distribution("a chair").mean_m)
+    assert typical_half_extents(sized, "a table", on) is None
+    table = PoseInitConfig(prior_sizes=True, category_half_extents={"chair": (0.3, 0.25, 0.4)})
+    assert np.allclose(typical_half_extents(sized, "a chair", table), (0.3, 0.25, 0.4))
+
+
 def test_floor_option_extends_the_box_down() -> None:
     rng = np.random.default_rng(0)
     top = np.stack([rng.uniform(-0.3, 0.3, 500), rng.uniform(-0.3, 0.3, 500),

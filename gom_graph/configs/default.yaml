@@ -29,6 +29,9 @@ masks:                     # gom_graph.masks: the keyframes' instance masks
   source: auto             # auto (dataset masks where they exist, else geometric), dataset, geometric, folder
   folder: null             # the folder source: instance PNGs + labels.json (docs/formats.md)
   prompt: null             # null: labels, else the prior's choice; auto: the prior's choice; or one text prompt
+floor:                     # the floor under the objects, for the boxes' initialisation
+  estimate: true           # fit it to the keyframes (unless mapper.icp.floor_z is set)
+  contact: 0.5             # metres: boxes whose bottom is this close extend down to it
 input:
   min_mask_pixels: 50      # smaller instance masks are dropped (logged)
   min_views: 2             # objects seen in fewer frames are skipped (logged)

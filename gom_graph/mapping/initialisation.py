@@ -78,6 +78,10 @@ class PoseInitConfig:
     category_half_extents: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     """Typical half-extents (metres, or just ratios) per category, used when the prior has no
     ``typical_half_extents`` hook (e.g. the training set's means)."""
+    prior_sizes: bool = False
+    """Without a hook or ``category_half_extents`` entry, take the mean of the prior's size
+    distribution of the prompt (``ShapePrior.size_distribution``: the bundled prior's training
+    shapes) as its typical half-extents."""
     default_aspect: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Typical half-extent ratios when neither the prior nor ``category_half_extents`` knows
     the prompt's category."""
@@ -180,12 +184,16 @@ def typical_half_extents(prior: ShapePrior, prompt: str,
                          config: PoseInitConfig) -> np.ndarray | None:
     """The prompt's typical metric half-extents: the prior's optional
     ``typical_half_extents(prompt)`` hook, else ``config.category_half_extents`` of the
-    prompt's category, else None."""
+    prompt's category, else (``config.prior_sizes``) the mean of the prior's
+    ``size_distribution(prompt)``, else None."""
     hook = getattr(prior, "typical_half_extents", None)
     value = _valid_extents(hook(prompt)) if callable(hook) else None
     if value is None and config.category_half_extents:
         category = prior.encode_prompt(prompt).category
         value = _valid_extents(config.category_half_extents.get(category))
+    if value is None and config.prior_sizes:
+        sizes = prior.size_distribution(prompt) if hasattr(prior, "size_distribution") else None
+        value = None if sizes is None else _valid_extents(sizes.mean_m)
     return value
 
 
