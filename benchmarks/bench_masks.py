@@ -6,6 +6,7 @@ Usage:
   python benchmarks/bench_masks.py segments --data DIR [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
                                             [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
+                                            [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py timing [--frames 10]
   python benchmarks/bench_masks.py tum --run OUT [--side-run OUT10]
 
@@ -17,7 +18,7 @@ or with ``--settings default`` the main job's.
 segments: the geometric source alone on the keyframes of each scene of DIR, against the
 dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
 half of its pixels (within ``max_depth``); every other instance is false. Seconds, not minutes.
-categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
+categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks, the scene's floor,
 3 views each): confusion matrix and accuracy.
 timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
 tum: the output folders of the README's TUM command (all frames, and ``dataset.max_frames=10``
@@ -136,16 +137,21 @@ def synthetic(args: argparse.Namespace) -> None:
               f"geometric {100 * g.mean():.2f} cm, ratio {g.mean() / d.mean():.2f}")
 
 
+def keyframes(sequence: SyntheticSequence) -> list:
+    """The frames a run of ``sequence`` keeps as keyframes (the default keyframe rule)."""
+    from gom_graph.odometry.keyframes import KeyframeConfig, select_keyframes
+
+    frames = [sequence[i] for i in range(len(sequence))]
+    return [frames[i] for i in select_keyframes([f.T_world_cam for f in frames], KeyframeConfig())]
+
+
 def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int]:
     """Visible objects, objects segmented and false instances of one scene's keyframes."""
     import dataclasses
 
     from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
-    from gom_graph.odometry.keyframes import KeyframeConfig, select_keyframes
 
-    sequence = SyntheticSequence(path)
-    frames = [sequence[i] for i in range(len(sequence))]
-    frames = [frames[i] for i in select_keyframes([f.T_world_cam for f in frames], KeyframeConfig())]
+    frames = keyframes(SyntheticSequence(path))
     config = GeometricMaskConfig(**geometric)
     bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
     masked = geometric_masks(bare, SimpleNamespace(geometric=config))
@@ -191,12 +197,17 @@ def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tup
     from gom_graph.masks.categorise import choose_category
     from gom_graph.prior.bundled import BundledPrior
 
-    config = load_config(layers=(DEFAULT_CONFIG, DEMO_CONFIG))
+    from gom_graph.stages.floor import apply_floor
+
+    config = load_config(overrides=args.set, layers=(DEFAULT_CONFIG, DEMO_CONFIG))
     prior = BundledPrior.load()
-    mapper = ObjectMapper(prior, config.mapper)
     fits = []
     for path in scenes_of(args.data, 10_000):
+        if len(fits) >= args.max_objects:
+            break
         sequence = SyntheticSequence(path)
+        # the scene's floor, as a run's floor stage gives it to the mask stage's category fits
+        mapper = ObjectMapper(prior, apply_floor(keyframes(sequence), config).mapper)
         for gt in sequence.ground_truth(load_meshes=False):
             if len(fits) >= args.max_objects:
                 break
@@ -330,6 +341,8 @@ def main() -> None:
     p.add_argument("--energy-weight", type=float, default=CategoriseConfig.energy_weight)
     p.add_argument("--energy-weights", type=float, nargs="*", default=[],
                    help="also score the same fits with these energy weights")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="config overrides (e.g. floor.estimate=false)")
     p = sub.add_parser("timing")
     p.add_argument("--frames", type=int, default=10)
     p = sub.add_parser("tum")

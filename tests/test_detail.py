@@ -175,16 +175,20 @@ def test_fitted_residuals_stay_near_zero_away_from_the_observed_surface() -> Non
     from test_initialisation import TRUE_POSE, chair_sdf, scene, tiny_prior
 
     spec = DetailSpec(sdf_resolution=12, colour_resolution=4)
-    config = MapperConfig(iterations=60, rays_per_iteration=128, points_per_iteration=64,
-                          render=RenderConfig(n_samples=16), mesh_resolution=16,
-                          detail=DetailConfig(spec=spec, start_fraction=0.0))
-    mapper = ObjectMapper(tiny_prior(), config)
-    mapped = mapper.map_object(list(scene((20.0, 60.0))), "a chair", mode="no-prior",
-                               init_pose=TRUE_POSE, optimise_pose=False)
-    residual = split_detail(mapped.detail, spec)[0][0].numpy()
     axis = np.linspace(-spec.bound, spec.bound, spec.sdf_resolution)
     vertices = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
-    distance = np.abs(chair_sdf(vertices)).reshape(residual.shape)
-    near, far = np.abs(residual[distance < 0.15]).mean(), np.abs(residual[distance > 0.6]).mean()
-    assert near > 1e-3, "the residual should have fitted something near the surface"
-    assert far < 0.25 * near, (far, near)
+    distance = np.abs(chair_sdf(vertices))
+    near, far = [], []
+    for seed in range(3):  # one fit's ratio varies with its ray draws: 0.13-0.37 over seeds 0-5
+        config = MapperConfig(iterations=60, rays_per_iteration=128, points_per_iteration=64,
+                              render=RenderConfig(n_samples=16), mesh_resolution=16,
+                              detail=DetailConfig(spec=spec, start_fraction=0.0), seed=seed)
+        mapped = ObjectMapper(tiny_prior(), config).map_object(
+            list(scene((20.0, 60.0))), "a chair", mode="no-prior", init_pose=TRUE_POSE,
+            optimise_pose=False)
+        residual = np.abs(split_detail(mapped.detail, spec)[0][0].numpy()).reshape(-1)
+        near.append(residual[distance < 0.15].mean())
+        far.append(residual[distance > 0.6].mean())
+    assert min(near) > 1e-3, "the residual should have fitted something near the surface"
+    # without the decay and smoothness penalties the same fits give 0.72-1.32
+    assert np.mean(far) < 0.5 * np.mean(near), (far, near)
