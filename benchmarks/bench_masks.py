@@ -6,7 +6,7 @@ Usage:
   python benchmarks/bench_masks.py segments --data DIR [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
                                             [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
-                                            [--set KEY=VALUE ...]
+                                            [--set KEY=VALUE ...] [--floor]
   python benchmarks/bench_masks.py timing [--frames 10]
   python benchmarks/bench_masks.py tum --run OUT [--side-run OUT10]
 
@@ -18,7 +18,7 @@ or with ``--settings default`` the main job's.
 segments: the geometric source alone on the keyframes of each scene of DIR, against the
 dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
 half of its pixels (within ``max_depth``); every other instance is false. Seconds, not minutes.
-categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks, the scene's floor,
+categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
 3 views each): confusion matrix and accuracy.
 timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
 tum: the output folders of the README's TUM command (all frames, and ``dataset.max_frames=10``
@@ -206,8 +206,9 @@ def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tup
         if len(fits) >= args.max_objects:
             break
         sequence = SyntheticSequence(path)
-        # the scene's floor, as a run's floor stage gives it to the mask stage's category fits
-        mapper = ObjectMapper(prior, apply_floor(keyframes(sequence), config).mapper)
+        # a run's category fits come before its floor stage; --floor gives them the floor
+        scene_config = apply_floor(keyframes(sequence), config) if args.floor else config
+        mapper = ObjectMapper(prior, scene_config.mapper)
         for gt in sequence.ground_truth(load_meshes=False):
             if len(fits) >= args.max_objects:
                 break
@@ -342,7 +343,10 @@ def main() -> None:
     p.add_argument("--energy-weights", type=float, nargs="*", default=[],
                    help="also score the same fits with these energy weights")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="config overrides (e.g. floor.estimate=false)")
+                   help="config overrides of the mapper's fits")
+    p.add_argument("--floor", action="store_true",
+                   help="fit from boxes that reach the scene's floor (as the mapping after the "
+                        "floor stage does; a run's category fits come before it)")
     p = sub.add_parser("timing")
     p.add_argument("--frames", type=int, default=10)
     p = sub.add_parser("tum")

@@ -1,6 +1,6 @@
 """A mapping run as its list of stages:
 
-``load -> filter -> odometry -> prior -> floor -> masks -> map -> evaluate -> write``
+``load -> filter -> odometry -> prior -> masks -> floor -> map -> evaluate -> write``
 
 Each stage is a small module of ``gom_graph.stages``; ``Components`` bundles the swappable ones
 so that tests (and other front ends) can replace any stage with a fake. Nothing here knows which
@@ -115,13 +115,13 @@ def _map_keyframes(frames: list[RGBDFrame], poses: list[np.ndarray], odometry: O
 
 def _map(sequence: LoadedSequence, config: GomConfig, sink: Sink, components: Components,
          show_progress: bool) -> MapResult:
-    """odometry -> prior -> floor -> masks -> map."""
+    """odometry -> prior -> masks -> floor -> map."""
     odometry = _odometry(sequence, config, components, show_progress)
     prior = _prior(config, components, show_progress)
     frames, poses = _keyframes(sequence, odometry)
-    config = apply_floor(frames, config)  # before the masks: their category fits use it too
     frames, config = apply_masks(frames, prior, config, sequence, components.make_masks,
                                  show_progress)
+    config = apply_floor(frames, config)  # after the masks: the category fits do better without
     return _map_keyframes(frames, poses, odometry, prior, config, sink, components,
                           len(sequence.frames), show_progress)
 

@@ -136,6 +136,29 @@ def test_the_floor_stage_sets_the_mappers_floor_unless_given(scene_frames):
     assert apply_floor(scene_frames, off).mapper.icp.floor_z is None
 
 
+def test_a_run_gives_the_floor_to_the_mapping_not_to_the_category_fits(scene_frames, tmp_path):
+    from fakes_io import fake_map_sequence
+    from gom_graph.config import load_config
+    from gom_graph.stages.masks import run_masks
+
+    seen = {}
+
+    def make_masks(frames, prior, mapper_config, config):
+        seen["masks"] = mapper_config.icp.floor_z
+        return run_masks(frames, prior, mapper_config, config)
+
+    def map_sequence(frames, poses, noise, prior, config, sink):
+        seen["map"] = config.mapper.icp.floor_z
+        return fake_map_sequence(frames, poses, noise, prior, config, sink)
+
+    components = fake_components(scene_frames, make_masks=make_masks, map_sequence=map_sequence)
+    config = load_config(overrides=["output.recording=false"])
+    pipeline.run_map(tmp_path / "seq", tmp_path / "out", config, components=components,
+                     show_progress=False)
+    assert seen["masks"] is None  # the category fits do better without it (RESULTS.md)
+    assert seen["map"] == pytest.approx(0.0, abs=0.01)
+
+
 def test_geometric_masks_separate_touching_chairs_at_a_table():
     scene = two_chairs_at_a_table(gap=0.0)
     rng = np.random.default_rng(0)
