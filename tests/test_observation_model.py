@@ -156,9 +156,12 @@ def test_alternation_never_raises_the_objective():
     odometry = [f.T_world_cam for f in frames]
     result = map_sequence(frames, odometry, (0.01, 0.02), prior, config, refinement=refinement)
     stats = result.stats
-    assert stats["rounds"] == rounds
-    for k in range(1, rounds):
+    # the loop stops early once a round no longer lowers the error (round_relative_tol 0)
+    ran = int(stats["rounds"])
+    assert ran >= 2
+    for k in range(1, ran):
         previous, start = stats[f"graph_error_round{k - 1}"], stats[f"graph_error_round{k}_start"]
-        assert start <= previous * (1 + 1e-9), (k, start, previous)
-        assert stats[f"graph_error_round{k}"] <= start, "LM never raises its error"
-    assert stats[f"graph_error_round{rounds - 1}"] < 0.8 * stats["graph_error_initial"]
+        # float32 rendering: a re-evaluation of the same state differs by ~1e-8 relative
+        assert start <= previous * (1 + 1e-6), (k, start, previous)
+        assert stats[f"graph_error_round{k}"] <= start * (1 + 1e-6), "LM never raises its error"
+    assert stats[f"graph_error_round{ran - 1}"] < 0.8 * stats["graph_error_initial"]
