@@ -23,9 +23,9 @@ from gom_graph.io.atomic import atomic_output_dir
 from gom_graph.results import MapResult
 from gom_graph.stages.checks import check_names
 from gom_graph.stages.evaluation import evaluate
+from gom_graph.stages.floor import apply_floor
 from gom_graph.stages.load import LoadedSequence, load_sequence
 from gom_graph.stages.mapping import default_map_sequence, log_map
-from gom_graph.stages.floor import apply_floor
 from gom_graph.stages.masks import apply_masks, run_masks
 from gom_graph.stages.odometry import Odometry, estimate_odometry, step_noise, with_poses
 from gom_graph.stages.outputs import build_extras, make_sink
