@@ -196,7 +196,6 @@ def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tup
     from gom_graph.mapping.observations import ObjectObservation
     from gom_graph.masks.categorise import choose_category
     from gom_graph.prior.bundled import BundledPrior
-
     from gom_graph.stages.floor import apply_floor
 
     config = load_config(overrides=args.set, layers=(DEFAULT_CONFIG, DEMO_CONFIG))
