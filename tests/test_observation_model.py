@@ -163,5 +163,5 @@ def test_alternation_never_raises_the_objective():
         previous, start = stats[f"graph_error_round{k - 1}"], stats[f"graph_error_round{k}_start"]
         # float32 rendering: a re-evaluation of the same state differs by ~1e-8 relative
         assert start <= previous * (1 + 1e-6), (k, start, previous)
-        assert stats[f"graph_error_round{k}"] <= start * (1 + 1e-6), "LM never raises its error"
+        assert stats[f"graph_error_round{k}"] <= start, "LM never raises its error"
     assert stats[f"graph_error_round{ran - 1}"] < 0.8 * stats["graph_error_initial"]

@@ -285,9 +285,13 @@ def plane_pieces(planes: list[Plane], centres: np.ndarray, size: float) -> list[
     return pieces
 
 
-def lowest(planes: list[Plane], centres: np.ndarray) -> Plane | None:
-    """The plane of ``planes`` with the lowest median inlier height (None when there is none)."""
-    return min(planes, key=lambda p: float(np.median(centres[p.inliers, 2])), default=None)
+def floor_plane(planes: list[Plane], centres: np.ndarray, config: GeometricMaskConfig
+                ) -> Plane | None:
+    """The floor among ``planes``: the horizontal room-structure plane with the lowest median
+    inlier height (None when there is none)."""
+    return min((p for p in planes if is_horizontal(p, config)
+                and is_room_structure(p, centres, config)),
+               key=lambda p: float(np.median(centres[p.inliers, 2])), default=None)
 
 
 def floor_height(frames: list[RGBDFrame], config: GeometricMaskConfig) -> float | None:
@@ -299,9 +303,8 @@ def floor_height(frames: list[RGBDFrame], config: GeometricMaskConfig) -> float 
     if not frames:
         return None
     centres = build_voxel_map(frames, config).centres
-    planes = plane_pieces(fit_planes(centres, config), centres, config.voxel_size)
-    floor = lowest([p for p in planes if is_horizontal(p, config)
-                    and is_room_structure(p, centres, config)], centres)
+    floor = floor_plane(plane_pieces(fit_planes(centres, config), centres, config.voxel_size),
+                        centres, config)
     if floor is None:
         return None
     near = []
@@ -323,14 +326,12 @@ def support_and_structure(centres: np.ndarray, config: GeometricMaskConfig
     """``support_mask`` and the room-structure plane pieces (floor, walls, ceiling)."""
     planes = plane_pieces(fit_planes(centres, config), centres, config.voxel_size)
     support = np.zeros(len(centres), bool)
-    floors, structure = [], []
+    structure = []
     for plane in planes:
         if is_room_structure(plane, centres, config):
             support[plane.inliers] = True
             structure.append(plane)
-            if is_horizontal(plane, config):
-                floors.append(plane)
-    floor = lowest(floors, centres)
+    floor = floor_plane(structure, centres, config)
     if floor is not None:
         support |= centres @ floor.coefficients[:3] + floor.coefficients[3] < config.floor_margin
         floor_z = float(np.median(centres[floor.inliers, 2]))
