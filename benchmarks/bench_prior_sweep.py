@@ -54,24 +54,30 @@ def _cd_table(rows: list[dict], views: list[int]) -> str:
     def is_baseline(setting: str) -> bool:
         return setting.startswith(("init ", "reference no-prior"))
 
-    baseline = {(objects(r), r["init_latent"]): r["cd"] for r in rows if is_baseline(r["setting"])}
-    header = ["setting", "mode", "pose"] + [f"IoU {v}v" for v in views] + \
+    def prior(r: dict) -> str:
+        return r.get("prior") or "bundled"
+
+    baseline = {(objects(r), r["init_latent"], prior(r)): r["cd"] for r in rows
+                if is_baseline(r["setting"])}
+    header = ["setting", "prior", "mode", "pose"] + [f"IoU {v}v" for v in views] + \
              [f"CD {v}v (cm)" for v in views] + [f"CD better {v}v" for v in views]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    keys = list(dict.fromkeys((r["setting"], r["mode"], r["pose_source"]) for r in rows))
-    for setting, mode, pose in keys:
-        sel = [r for r in rows if (r["setting"], r["mode"], r["pose_source"]) == (setting, mode, pose)
-               and not r["error"]]
+    keys = list(dict.fromkeys((r["setting"], prior(r), r["mode"], r["pose_source"]) for r in rows))
+    for setting, prior_name, mode, pose in keys:
+        sel = [r for r in rows if (r["setting"], prior(r), r["mode"], r["pose_source"])
+               == (setting, prior_name, mode, pose) and not r["error"]]
         ious, cds, wins = [], [], []
         for v in views:
             at = [r for r in sel if r["views"] == v]
             ious.append(f"{np.mean([r['iou_aabb'] for r in at]):.3f}" if at else "-")
             cds.append(f"{100 * np.mean([r['cd'] for r in at]):.2f}" if at else "-")
-            paired = [(r["cd"], baseline.get((objects(r), r["init_latent"]))) for r in at]
+            paired = [(r["cd"], baseline.get((objects(r), r["init_latent"], prior(r))))
+                      for r in at]
             paired = [(a, b) for a, b in paired if b is not None]
             wins.append(f"{np.mean([a < b for a, b in paired]):.0%}"
                         if paired and not setting.startswith(("init ", "reference")) else "-")
-        lines.append("| " + " | ".join([setting, mode, pose] + ious + cds + wins) + " |")
+        lines.append("| " + " | ".join([setting, prior_name, mode, pose] + ious + cds + wins)
+                     + " |")
     return "\n".join(lines)
 
 
@@ -105,7 +111,7 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
     base = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects,
                               skip_objects=args.skip_objects)
     default_mapper = benchmark_mapper_config(args.iterations)
-    prior = BundledPrior.load(guidance_scale=args.guidance_scale)
+    prior = BundledPrior.load(args.prior, guidance_scale=args.guidance_scale)
     rows: list[dict] = []
     done_baselines: set[str] = set()
     for name, overrides in map(parse_setting, args.setting):
@@ -116,7 +122,8 @@ def run_sweep(args: argparse.Namespace) -> list[dict]:
             done_baselines.add(mapper.init_latent)
         for trial in run_setting(sequences, prior, base, mapper, modes, args.recon):
             setting = name if trial.mode in args.modes else f"init {mapper.init_latent}"
-            rows.append({**asdict(trial), "setting": setting, "init_latent": mapper.init_latent})
+            rows.append({**asdict(trial), "setting": setting, "init_latent": mapper.init_latent,
+                         "prior": args.prior_name})
     return rows
 
 
@@ -135,6 +142,11 @@ def main() -> None:
                         help="also run from the ground-truth pose at 3 views (pose fixed)")
     parser.add_argument("--guidance-scale", type=float, default=None,
                         help="the prior's classifier-free guidance (default: the weights' 1.5)")
+    parser.add_argument("--prior", type=Path, default=None, metavar="PRIOR_PT",
+                        help="bundled prior weights (prior.pt, or its folder, with its "
+                             "decoder.pt); default the package's")
+    parser.add_argument("--prior-name", default="bundled",
+                        help="the prior's name in the table (baselines pair within a prior)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_prior_sweep"))
@@ -157,9 +169,9 @@ def main() -> None:
     rows += [row for d in args.reference
              for row in reference_rows(d / "trials.csv", objects, args.views)]
     args.out.mkdir(parents=True, exist_ok=True)
-    fields = list(rows[0])
+    fields = list(dict.fromkeys(k for row in rows for k in row))  # older runs: no "prior"
     atomic_write_text(args.out / "sweep.csv",
-                      csv_text(fields, ([row[k] for k in fields] for row in rows)))
+                      csv_text(fields, ([row.get(k, "") for k in fields] for row in rows)))
     command = "python benchmarks/bench_prior_sweep.py " + shlex.join(sys.argv[1:])
     settings = "\n".join(f"- `{n}`: {o or 'benchmark defaults'}"
                          for n, o in map(parse_setting, args.setting))

@@ -154,7 +154,7 @@ def summary_table(summary: Any) -> Table:
     for obj in summary.result.objects:
         m = summary.object_metrics.get(obj.object_id, {})
         centre = ",".join(f"{v:.2f}" for v in obj.pose.t_world_obj)
-        size = "x".join(f"{2 * v:.2f}" for v in obj.pose.scale)
+        size = "x".join(f"{2 * v:.2f}" for v in obj.world_box().scale)
         table.add_row(str(obj.object_id), obj.category, centre, size, str(len(obj.observed_frames)),
                       _fmt(m.get("chamfer"), 100, 2), _fmt(m.get("fscore")), _fmt(m.get("iou_aabb")))
     return table

@@ -34,6 +34,14 @@ class MappedObject:
     decoded latent alone."""
     base: str = "decoder"
     """Base field under the detail grids ("decoder" or "sphere")."""
+    box: ObjectPose | None = None
+    """World box of the object when it is not the pose itself (a shape model with a
+    proportion-keeping canonical frame: the box of the mesh in the pose's rotation); None: the
+    pose is the box (``world_box``)."""
+
+    def world_box(self) -> ObjectPose:
+        """The object's world box: ``box``, else the pose (scale = half-extents)."""
+        return self.box if self.box is not None else self.pose
 
     def code(self) -> torch.Tensor:
         """What the object's field reads: the code ``[latent | base | detail]`` of

@@ -38,6 +38,7 @@ from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.results import MappedObject
 from gom_graph.prior.base import ShapePrior
+from gom_graph.shape.frames import true_pose_in_frame
 from gom_graph.types import GroundTruthObject, ObjectPose
 
 log = logging.getLogger(__name__)
@@ -178,8 +179,9 @@ def score(mapped: MappedObject, ref_box: ObjectPose, ref_geometry, samples: int 
           tau: float = 0.05) -> dict[str, float]:
     """World-frame scores of a mapped object against a reference box and a reference mesh or
     point set: box IoUs, and (when the object has a mesh) Chamfer distance and F-score at tau."""
-    out = {"iou_aabb": metrics.box_iou_aabb(mapped.pose, ref_box),
-           "iou_oriented": metrics.box_iou_oriented(mapped.pose, ref_box),
+    box = mapped.world_box()
+    out = {"iou_aabb": metrics.box_iou_aabb(box, ref_box),
+           "iou_oriented": metrics.box_iou_oriented(box, ref_box),
            "yaw_error": metrics.yaw_error_deg(mapped.pose.R_world_obj, ref_box.R_world_obj)}
     if mapped.mesh_world is not None:
         out["cd"] = metrics.chamfer_distance(mapped.mesh_world, ref_geometry, samples)
@@ -231,7 +233,9 @@ def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTrut
         try:
             if pose_source == "ground-truth":
                 mapped = mapper.map_object(observations, prompt, mode=mode, object_id=gt.object_id,
-                                           category=gt.category, init_pose=gt.pose,
+                                           category=gt.category,
+                                           init_pose=true_pose_in_frame(
+                                               gt.pose, mapper.shape.canonical_frame),
                                            optimise_pose=False)
             else:
                 mapped = mapper.map_object(observations, prompt, mode=mode, object_id=gt.object_id,

@@ -245,6 +245,22 @@ def test_weak_links_split_two_objects_but_not_one():
     assert len(geometric.split_weak_links(table, weak_spots, config)) == 1
 
 
+def test_a_sparsely_seen_object_cut_by_weak_voxels_is_joined_again():
+    # a sofa behind a bed: few points per voxel everywhere, and a band of voxels with fewer
+    # still cuts it into two parts that would each pass as an object
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    sofa = box_surface([0, 0, 0], [1.8, 0.8, 0.8], v)
+    counts = np.full(len(sofa), 4)
+    counts[np.abs(sofa[:, 0] - 0.9) < 1.2 * v] = 1   # the cut, right across the object
+    strong = counts >= config.link_min_points
+    labels = geometric.connected_clusters(sofa[strong], v)
+    assert len(np.unique(labels)) == 2                  # the strong voxels alone: two pieces
+    assert len(geometric.split_weak_links(sofa, counts, config)) == 1
+    unjoined = dataclasses.replace(config, rejoin_contact=None)
+    assert len(geometric.split_weak_links(sofa, counts, unjoined)) == 2
+
+
 def test_remnants_next_to_the_floor_are_room_structure():
     config = GeometricMaskConfig()
     v = config.voxel_size

@@ -5,13 +5,14 @@ import math
 import pytest
 import torch
 
-from gom_graph.errors import PriorUnavailableError
+from gom_graph.errors import InputError, PriorUnavailableError
 from gom_graph.prior.base import Condition, ShapePrior
 from gom_graph.prior.bundled import (DECODER_FILE, PRIOR_FILE, BundledPrior, DenoiserConfig,
                                      LatentNormaliser, save_bundled)
 from gom_graph.prior.schedule import CosineSchedule
 from gom_graph.prior.text import category_prompt
-from gom_graph.prior.training import BundledTrainConfig, PriorTrainConfig, train_bundled, train_prior
+from gom_graph.prior.training import (BundledTrainConfig, PriorTrainConfig, category_centre,
+                                      train_bundled, train_prior)
 from gom_graph.registry import PRIORS
 from gom_graph.shape.field import LatentSpec, ShapeDecoder
 from gom_graph.shape.model import ShapeModel
@@ -194,6 +195,27 @@ def test_mean_latent_by_category(trained):
     z = trained.shape_model.normalise(lat)
     torch.testing.assert_close(trained.mean_latent("a table"), z[48:].mean(0))
     torch.testing.assert_close(trained.mean_latent("a thing"), z.mean(0), atol=1e-5, rtol=0)
+
+
+def test_a_proportional_decoders_categories_start_from_their_medoid():
+    z = torch.tensor([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0]])
+    torch.testing.assert_close(category_centre(z, "mean"), torch.tensor([11.0 / 3, 0.0]))
+    torch.testing.assert_close(category_centre(z, "medoid"), torch.tensor([1.0, 0.0]))
+    with pytest.raises(InputError):
+        category_centre(z, "median")
+    lat, cats = two_category_latents()
+    fast = PriorTrainConfig(network=DenoiserConfig(width=32, n_blocks=1, time_dim=16), steps=2,
+                            batch_size=8, warmup_steps=1, threads=1)
+    decoder = ShapeDecoder(SPEC, hidden=16, canonical_frame="proportional")
+    prior = train_prior(lat, cats, fast, decoder=decoder, encoder=fake_encoder)
+    assert prior.metadata["category_centre"] == "medoid"
+    z = prior.shape_model.normalise(lat)
+    tables = z[48:]
+    medoid = tables[int(torch.argmin(((tables - tables.mean(0)) ** 2).sum(1)))]
+    torch.testing.assert_close(prior.mean_latent("a table"), medoid)
+    # no category: one of the category medoids, not their average
+    unconditional = prior.mean_latent("a thing")
+    assert any(torch.equal(unconditional, prior.mean_latent(f"a {c}")) for c in CATS)
 
 
 def test_save_load_round_trip(trained, tmp_path):

@@ -23,11 +23,19 @@ import numpy as np
 import trimesh
 
 from gom_graph.errors import InputError
+from gom_graph.shape.frames import CANONICAL_FRAMES as _FRAMES
 
 CATEGORIES: tuple[str, ...] = ("chair", "table", "sofa", "cabinet", "bookshelf", "bed", "bathtub")
 
 MIN_HALF_SIZE = 0.031
 """Smallest half-size of a part along any axis, canonical units (full thickness ~0.06)."""
+
+CANONICAL_FRAMES = _FRAMES
+"""Canonical frames a shape can be built in (``gom_graph.shape.frames``): ``per-axis`` (the
+union's AABB is [-1, 1]^3, the proportions live in the pose's scale) or ``proportional`` (the
+per-axis frame scaled by ``half_extents_m / max(half_extents_m)``: the longest axis spans
+[-1, 1], the others keep the object's proportions, and the pose's scale is
+``max(half_extents_m)`` on every axis)."""
 
 TEST_SEED_OFFSET = 1_000_000
 """Test seeds start here; train seeds are 0 .. TEST_SEED_OFFSET - 1."""
@@ -718,15 +726,30 @@ _DESIGNS: dict[str, Callable[[np.random.Generator], list[Part]]] = {
 
 
 # ----------------------------------------------------------------------------- public API
-def make_shape(category: str, seed: int) -> ProceduralShape:
-    """The procedural instance ``seed`` of ``category``; deterministic in (category, seed)."""
+def make_shape(category: str, seed: int, frame: str = "per-axis") -> ProceduralShape:
+    """The procedural instance ``seed`` of ``category`` in the canonical ``frame`` (one of
+    ``CANONICAL_FRAMES``); deterministic in (category, seed)."""
+    if frame not in CANONICAL_FRAMES:
+        raise InputError(f"unknown canonical frame '{frame}'; known: {', '.join(CANONICAL_FRAMES)}")
     if category not in _DESIGNS:
         raise InputError(f"unknown procedural category '{category}'; known: {', '.join(CATEGORIES)}")
     if int(seed) != seed or seed < 0:
         raise InputError(f"shape seeds are non-negative integers, got {seed!r}")
     rng = np.random.default_rng(np.random.SeedSequence([CATEGORIES.index(category), int(seed)]))
     parts, half_extents = normalise_parts(_DESIGNS[category](rng))
-    return ProceduralShape(category, int(seed), parts, half_extents)
+    shape = ProceduralShape(category, int(seed), parts, half_extents)
+    return proportional_shape(shape) if frame == "proportional" else shape
+
+
+def proportional_shape(shape: ProceduralShape) -> ProceduralShape:
+    """``shape`` (per-axis frame) in the proportion-keeping frame: scaled per axis by
+    ``half_extents_m / max(half_extents_m)``; its ``half_extents_m`` (the pose's scale) is
+    ``max(half_extents_m)`` on every axis. The metric geometry is the per-axis shape's (thin
+    parts keep the thickness they had there, so along short axes they may be thinner than
+    ``MIN_HALF_SIZE`` in this frame); cylinders become circular again."""
+    h = shape.half_extents_m
+    parts = _rescale(shape.parts, np.zeros(3), h / h.max())
+    return ProceduralShape(shape.category, shape.seed, parts, np.full(3, h.max()))
 
 
 _SPLIT_OFFSETS = {"train": 0, "test": TEST_SEED_OFFSET}

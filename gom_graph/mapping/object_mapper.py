@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Sequence
 
+import numpy as np
 import torch
 from torch.func import functional_call
 
@@ -35,6 +36,7 @@ from gom_graph.prior.base import Condition, ShapePrior
 from gom_graph.prior.sizes import SizeDistribution
 from gom_graph.shape.detail import (DetailConfig, DetailField, detail_regulariser, object_code,
                                     split_detail, zero_detail)
+from gom_graph.shape.frames import box_to_frame, canonical_box, mesh_box
 from gom_graph.shape.renderer import RenderConfig, RenderOutput, render_rays
 from gom_graph.types import ObjectPose
 from gom_graph.viz.sink import NullSink, Sink
@@ -88,6 +90,12 @@ class MapperConfig:
     """Axes the size term acts on: "all", or "hidden": only the horizontal box axes whose
     extent the views do not see in full at the start of the refinement
     (``initialisation.hidden_axes``; the observations pin the others)."""
+    aspect_weight: float = 1.0
+    """With a shape model whose canonical frame keeps proportions (``shape.frames``,
+    "proportional"), the weight of ``sum_i (log s_i - mean(log s))^2`` on the pose's scale in
+    every observation step: the scale is pulled towards one size on all axes, so the object's
+    proportions are left to the latent, where the prior judges them. Ignored by per-axis shape
+    models (their scale *is* the proportions)."""
     size_prior_everywhere: bool = False
     """Apply the size term in every mode that optimises the pose, with or without a prior
     step (an ablation: what the size statistics alone give the no-prior baseline)."""
@@ -166,6 +174,8 @@ class MapperConfig:
         if not 0.0 <= self.prior_observed_weight <= 1.0:
             raise InputError("prior_observed_weight must be in [0, 1], "
                              f"got {self.prior_observed_weight}")
+        if not (self.aspect_weight >= 0.0 and math.isfinite(self.aspect_weight)):
+            raise InputError(f"aspect_weight must be finite and >= 0, got {self.aspect_weight}")
         if self.rays_per_iteration < 1 or self.iterations < 0:
             raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
 
@@ -241,8 +251,19 @@ class ObjectMapper:
             self._icp_config.template_resolution, seed=self.config.seed)
         typical = typical_half_extents(self.prior, prompt, self._icp_config)
         aspect = typical_aspect(self.prior, prompt, self._icp_config)
+        proportional = self.shape.canonical_frame == "proportional"
+        if proportional:
+            # ICP fits boxes to a template that fills [-1, 1]^3; the template's own box then
+            # maps each fitted box back to a pose of the proportion-keeping frame.
+            centre, half = canonical_box(points_obj)
+            points_obj = (points_obj - centre) / half
+            normals_obj = normals_obj * half
+            normals_obj /= np.linalg.norm(normals_obj, axis=1, keepdims=True).clip(1e-12)
         _, hypotheses = initialise_pose(batch, points_obj, normals_obj, aspect,
                                         self._icp_config, typical)
+        if proportional:
+            for h in hypotheses:
+                h.pose = box_to_frame(h.pose, centre, half)
         best = hypotheses[0]
         log.debug("ICP init: yaw %.2f fitness %.2f rmse %.3f violation %.2f (of %d)",
                   best.yaw, best.fitness, best.rmse, best.violation, len(hypotheses))
@@ -300,12 +321,15 @@ class ObjectMapper:
         latent = self.shape.denormalise(state.z).detach()
         pose = state.pose()
         detail = state.detail()
+        mesh_world = self._world_mesh(latent, pose, detail, state.base)
+        box = None
+        if self.shape.canonical_frame == "proportional" and mesh_world is not None:
+            box = mesh_box(mesh_world, pose)
         mapped = MappedObject(
             object_id=object_id, category=category or cond.category or "object", prompt=prompt,
-            pose=pose, latent=latent,
-            mesh_world=self._world_mesh(latent, pose, detail, state.base),
+            pose=pose, latent=latent, mesh_world=mesh_world,
             loss_history=history, observed_frames=list(batch.frame_indices),
-            detail=detail, base=state.base)
+            detail=detail, base=state.base, box=box)
         self.sink.log_object(mapped)
         return mapped
 
@@ -467,6 +491,10 @@ class ObjectMapper:
         if state.detail_sdf is not None and state.detail_sdf.requires_grad:
             terms["detail"] = self.detail_penalty(state)
             total = total + terms["detail"]
+        if self.shape.canonical_frame == "proportional" and self.config.aspect_weight > 0:
+            log_s = state.log_scale
+            terms["aspect"] = self.config.aspect_weight * ((log_s - log_s.mean()) ** 2).sum()
+            total = total + terms["aspect"]
         if size is not None:
             distribution, axes = size
             terms["size"] = self.config.size_prior_weight * distribution.nll(state.log_scale, axes)

@@ -85,6 +85,11 @@ class GeometricMaskConfig:
     own depth noise)."""
     holding_min_voxels: int = 30
     """Voxels above a table top's footprint that make it a support."""
+    rejoin_contact: float | None = 0.04
+    """Parts of a weak-link split (``link_min_points``) are joined again when at least this
+    fraction of the smaller part's voxels lie next to the other part (a broad seam: the pieces
+    of a sparsely seen, occluded object), not along a thin line (mixed depth between two
+    objects). None: never rejoined."""
     stack_gap: float = 0.2
     """Clusters stacked closer than this (metres), one's footprint within the other's, are one
     object (a table top over its legs)."""
@@ -388,7 +393,37 @@ def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMa
     seeds = np.concatenate(parts)
     owner = np.concatenate([np.full(len(part), k) for k, part in enumerate(parts)])
     nearest = owner[cKDTree(points[seeds]).query(points, k=1)[1]]
-    return [np.flatnonzero(nearest == k) for k in range(len(parts))]
+    nearest = rejoin_seams(points, nearest, config)
+    return [np.flatnonzero(nearest == k) for k in np.unique(nearest)]
+
+
+def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
+    """``owner`` (the part of each voxel) with parts joined again where they meet along a broad
+    seam: at least ``rejoin_contact`` of the smaller part's voxels lie next to the other part.
+    Mixed depth between two objects links them along a thin line; the pieces of a sparsely
+    seen object (behind another, with few points per voxel everywhere) meet all along their
+    cut."""
+    if config.rejoin_contact is None or len(np.unique(owner)) < 2:
+        return owner
+    pairs = cKDTree(points).query_pairs(1.75 * config.voxel_size, output_type="ndarray")
+    pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
+    ids = np.unique(owner)
+    sizes = {int(k): int(np.sum(owner == k)) for k in ids}
+    contact: dict[tuple[int, int], set[int]] = {}
+    for a, b in pairs:
+        key = (int(min(owner[a], owner[b])), int(max(owner[a], owner[b])))
+        contact.setdefault(key, set()).update((int(a), int(b)))
+    parent = {int(k): int(k) for k in ids}
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            k = parent[k]
+        return k
+
+    for (k, l), voxels in contact.items():
+        if len(voxels) >= config.rejoin_contact * min(sizes[k], sizes[l]):
+            parent[root(l)] = root(k)
+    return np.array([root(int(k)) for k in owner])
 
 
 def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:

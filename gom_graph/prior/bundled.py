@@ -142,7 +142,8 @@ class BundledPrior(ShapePrior):
                  category_sizes: dict[str, SizeDistribution] | None = None) -> None:
         """``shape_model``: the decoder of the latents with the prior's normalisation
         (``shape_model.normaliser``, the training latents' statistics); ``category_means``:
-        normalised mean latent (D,) per category; ``category_sizes``: the training shapes'
+        normalised mean latent (D,) per category (the medoid for a proportion-keeping
+        decoder, ``training.category_centre``); ``category_sizes``: the training shapes'
         size distribution per category (None: those of the procedural train split, which the
         shipped weights were trained on)."""
         if shape_model.normaliser is None:
@@ -209,7 +210,11 @@ class BundledPrior(ShapePrior):
         cond = self.encode_prompt(prompt)
         if cond.category is not None and cond.category in self.category_means:
             return self.category_means[cond.category].clone()
-        return torch.stack(list(self.category_means.values())).mean(0)
+        centres = torch.stack(list(self.category_means.values()))
+        if self.metadata.get("category_centre") == "medoid":
+            # an average of medoids is no shape either: the category medoid nearest it
+            return centres[int(torch.argmin(((centres - centres.mean(0)) ** 2).sum(1)))].clone()
+        return centres.mean(0)
 
     @property
     def normaliser(self) -> LatentNormaliser:

@@ -212,13 +212,28 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
         denoiser, stats = _fit_denoiser(z, cat_emb[index], config)
     finally:
         torch.set_num_threads(threads)
-    means = {c: z[index == i].mean(0) for i, c in enumerate(names)}
+    centre = "medoid" if getattr(decoder, "canonical_frame", "per-axis") == "proportional" else "mean"
+    means = {c: category_centre(z[index == i], centre) for i, c in enumerate(names)}
     metadata = {"train_config": _plain(asdict(config)), "n_latents": int(z.shape[0]),
+                "category_centre": centre,
                 "category_counts": {c: int((index == i).sum()) for i, c in enumerate(names)},
                 "category_prompts": {c: category_prompt(c) for c in names}, **stats}
     return BundledPrior(denoiser, ShapeModel(decoder, spec, normaliser), prompts, means,
                         guidance_scale=config.guidance_scale, metadata=metadata,
                         category_sizes=category_sizes)
+
+
+def category_centre(z: torch.Tensor, how: str) -> torch.Tensor:
+    """The normalised latent a category starts from (its ``mean_latent``): the mean of its
+    latents ``z`` (N, D), or, for ``how="medoid"``, the latent nearest that mean. Latents of a
+    proportion-keeping decoder put thin parts in different places for different proportions,
+    so their average decodes to little or no surface; the medoid is a real training shape."""
+    mean = z.mean(0)
+    if how == "mean":
+        return mean
+    if how != "medoid":
+        raise InputError(f"unknown category centre '{how}'; known: mean, medoid")
+    return z[int(torch.argmin(((z - mean) ** 2).sum(1)))].clone()
 
 
 def _plain(value):

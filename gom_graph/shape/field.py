@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from gom_graph.errors import InputError
+from gom_graph.shape.frames import CANONICAL_FRAMES
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "decoder.pt"
 """The bundled decoder, trained on the procedural categories (see docs/shape_model.md)."""
@@ -92,11 +93,17 @@ class ShapeDecoder(nn.Module):
     """Shared decoder: (latent grid, canonical points) -> (sdf, rgb)."""
 
     def __init__(self, spec: LatentSpec = LatentSpec(), hidden: int = 64, n_layers: int = 3,
-                 n_freqs: int = 3) -> None:
+                 n_freqs: int = 3, canonical_frame: str = "per-axis") -> None:
         super().__init__()
         if spec.size > 4096:
             raise InputError(f"latent of {spec.size} values is larger than the 4096 allowed")
+        if canonical_frame not in CANONICAL_FRAMES:
+            raise InputError(f"unknown canonical frame '{canonical_frame}'; known: "
+                             f"{', '.join(CANONICAL_FRAMES)}")
         self.spec = spec
+        self.canonical_frame = canonical_frame
+        """The frame of the training shapes (``gom_graph.data.procedural.CANONICAL_FRAMES``):
+        ``per-axis`` (each shape fills [-1, 1]^3) or ``proportional`` (the longest axis does)."""
         self.hidden = hidden
         self.n_layers = n_layers
         self.n_freqs = n_freqs
@@ -135,12 +142,13 @@ class ShapeDecoder(nn.Module):
     def hyper_parameters(self) -> dict:
         """Plain-dict description from which ``from_hyper_parameters`` rebuilds the network."""
         return {"spec": asdict(self.spec), "hidden": self.hidden, "n_layers": self.n_layers,
-                "n_freqs": self.n_freqs}
+                "n_freqs": self.n_freqs, "canonical_frame": self.canonical_frame}
 
     @staticmethod
     def from_hyper_parameters(hp: dict) -> "ShapeDecoder":
         return ShapeDecoder(LatentSpec(**hp["spec"]), hidden=int(hp["hidden"]),
-                            n_layers=int(hp["n_layers"]), n_freqs=int(hp["n_freqs"]))
+                            n_layers=int(hp["n_layers"]), n_freqs=int(hp["n_freqs"]),
+                           canonical_frame=str(hp.get("canonical_frame", "per-axis")))
 
 
 def save_decoder(decoder: ShapeDecoder, path: Path, extra: dict | None = None) -> None:

@@ -80,6 +80,12 @@ class ShapeModel:
         self.normaliser = normaliser
 
     @property
+    def canonical_frame(self) -> str:
+        """The frame the decoder's shapes live in (``gom_graph.shape.frames``): "per-axis"
+        (the default; analytic stand-ins too) or "proportional"."""
+        return getattr(self.decoder, "canonical_frame", "per-axis")
+
+    @property
     def is_network(self) -> bool:
         """The decoder is a torch module (not an analytic field)."""
         return isinstance(self.decoder, torch.nn.Module)

@@ -77,6 +77,10 @@ class TrainConfig:
     """Positional-encoding frequencies."""
     spec: LatentSpec = LatentSpec()
     """Latent grid."""
+    canonical_frame: str = "per-axis"
+    """Frame the training shapes are built in (``procedural.CANONICAL_FRAMES``): ``per-axis``
+    (each fills [-1, 1]^3; proportions only in the pose's scale) or ``proportional`` (the
+    longest axis spans [-1, 1]: the latent, and a prior on it, carries the aspect ratio)."""
     samples: SampleConfig = SampleConfig()
     """Samples drawn per shape (once, before training)."""
     loss: LossConfig = LossConfig()
@@ -125,7 +129,7 @@ def build_train_data(config: TrainConfig) -> TrainData:
     seeds: list[int] = []
     for category in categories:
         for seed in procedural.split_seeds("train", config.shapes_per_category):
-            shape = procedural.make_shape(category, int(seed))
+            shape = procedural.make_shape(category, int(seed), config.canonical_frame)
             parts.append(sample_shape(shape, rng, config.samples))
             cats.append(category)
             seeds.append(int(seed))
@@ -148,7 +152,8 @@ def train_on_data(data: TrainData, config: TrainConfig) -> tuple[ShapeDecoder, t
     n_shapes, n_samples = data.sdf.shape
     if n_shapes == 0:
         raise InputError("no training shapes")
-    decoder = ShapeDecoder(config.spec, config.hidden, config.n_layers, config.n_freqs)
+    decoder = ShapeDecoder(config.spec, config.hidden, config.n_layers, config.n_freqs,
+                           config.canonical_frame)
     embedding = torch.nn.Embedding(n_shapes, config.spec.size, sparse=True)
     torch.nn.init.normal_(embedding.weight, 0.0, config.latent_init_std)
     opt_dec = torch.optim.Adam(decoder.parameters(), lr=config.lr_decoder)

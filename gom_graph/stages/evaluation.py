@@ -45,8 +45,8 @@ def evaluate(result: MapResult, sequence: LoadedSequence, config: GomConfig
         if gt is None:
             continue
         row = {"ground_truth_id": float(gt.object_id),
-               "iou_aabb": metrics.box_iou_aabb(obj.pose, gt.pose),
-               "iou_oriented": metrics.box_iou_oriented(obj.pose, gt.pose)}
+               "iou_aabb": metrics.box_iou_aabb(obj.world_box(), gt.pose),
+               "iou_oriented": metrics.box_iou_oriented(obj.world_box(), gt.pose)}
         if obj.mesh_world is not None and gt.mesh_world is not None:
             row["chamfer"] = metrics.chamfer_distance(obj.mesh_world, gt.mesh_world, ev.num_samples)
             row["fscore"] = metrics.fscore(obj.mesh_world, gt.mesh_world, ev.fscore_tau,

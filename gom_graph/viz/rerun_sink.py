@@ -123,7 +123,11 @@ class RerunSink:
         self._rec.log(entity, rr.Transform3D(translation=pose.t_world_obj, mat3x3=pose.R_world_obj,
                                              scale=pose.scale))
         colour = _id_colour(obj.object_id)
-        self._rec.log(f"{entity}/box", rr.Boxes3D(half_sizes=[[1.0, 1.0, 1.0]], colors=[colour],
+        box = obj.world_box()  # in the object's frame: [-1, 1]^3 unless the box is not the pose
+        centre = pose.to_object(box.t_world_obj[None])[0]
+        self._rec.log(f"{entity}/box", rr.Boxes3D(centers=[centre],
+                                                  half_sizes=[box.scale / pose.scale],
+                                                  colors=[colour],
                                                   labels=[f"{obj.object_id}: {obj.category}"]))
         mesh = obj.mesh_world
         if mesh is not None and len(getattr(mesh, "faces", [])) > 0:
