@@ -89,6 +89,13 @@ class FloorConfig:
     contact: float = 0.5
     """Boxes whose observed bottom is at most this far (metres) above the estimated floor are
     extended to it (``mapper.icp.floor_contact``); higher ones (on a table) keep their own."""
+    walls: bool = False
+    """Also estimate the room's direction (``masks.geometric.wall_yaw``: the vertical surfaces'
+    dominant yaw, modulo 90 degrees) and give it to the ICP as ``mapper.icp.room_yaw``: its
+    yaw hypotheses then include the four directions square to the walls. Off by default: on
+    the synthetic scenes it found 2 more objects of 73 but lowered the mean box IoU of the
+    matched ones (0.708 -> 0.682; benchmarks/RESULTS.md, "Yaw hypotheses square to the
+    walls"). None found: none added, logged."""
 
 
 @dataclass

@@ -358,6 +358,20 @@ def test_prior_sizes_give_the_size_distributions_mean_after_the_table() -> None:
     assert np.allclose(typical_half_extents(sized, "a chair", table), (0.3, 0.25, 0.4))
 
 
+def test_room_yaw_adds_four_hypotheses_square_to_the_walls() -> None:
+    prior = tiny_prior()
+    batch = prepare_observations(list(scene()), ObjectMapper(prior).config.observations)
+    points, normals = chair_surface(800, np.random.default_rng(0))
+    aspect = np.ones(3)
+    plain = initialise_pose(batch, points, normals, aspect, PoseInitConfig(n_yaw_hypotheses=4))[1]
+    walls = initialise_pose(batch, points, normals, aspect,
+                            PoseInitConfig(n_yaw_hypotheses=4, room_yaw=0.6))[1]
+    assert len(plain) == 4 and len(walls) == 8
+    assert sum(abs(h.yaw % (np.pi / 2) - 0.6) < 1e-9 for h in walls) == 4
+    best = walls[0]
+    assert yaw_error(best.pose.R_world_obj, TRUE_POSE.R_world_obj) < 10.0
+
+
 def test_floor_option_extends_the_box_down() -> None:
     rng = np.random.default_rng(0)
     top = np.stack([rng.uniform(-0.3, 0.3, 500), rng.uniform(-0.3, 0.3, 500),

@@ -136,6 +136,36 @@ def test_the_floor_stage_sets_the_mappers_floor_unless_given(scene_frames):
     assert apply_floor(scene_frames, off).mapper.icp.floor_z is None
 
 
+def test_the_floor_stage_gives_the_walls_yaw_when_asked(scene_frames):
+    from gom_graph.config import GomConfig, load_config
+    from gom_graph.stages.floor import apply_floor
+
+    assert apply_floor(scene_frames, GomConfig()).mapper.icp.room_yaw is None   # off by default
+    walls = load_config(overrides=["floor.walls=true"])
+    yaw = apply_floor(scene_frames, walls).mapper.icp.room_yaw
+    assert yaw is not None
+    # the generated room's walls are axis-aligned: 0 or 90 degrees, modulo 90
+    assert min(np.degrees(yaw), 90.0 - np.degrees(yaw)) < 5.0
+    given = load_config(overrides=["floor.walls=true", "mapper.icp.room_yaw=0.3"])
+    assert apply_floor(scene_frames, given).mapper.icp.room_yaw == 0.3
+    off = load_config(overrides=["floor.walls=true", "floor.estimate=false"])
+    assert apply_floor(scene_frames, off).mapper.icp.room_yaw is None
+
+
+def test_wall_yaw_is_the_rooms_direction_modulo_90_degrees():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    room = np.concatenate([box_surface([-2.0, -1.5, 0.0], [2.0, 1.5, 2.4], v),
+                           box_surface([0.2, 0.1, 0.0], [0.8, 0.5, 0.7], v)])   # a cabinet
+    for degrees in (20.0, 75.0):
+        a = np.radians(degrees)
+        R = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        yaw = geometric.wall_yaw(room @ R.T, config)
+        assert np.degrees(yaw) == pytest.approx(degrees, abs=2.0)
+    assert geometric.wall_yaw(room[:100], config) is None
+    assert geometric.wall_yaw(floor(2.0, v), config) is None   # no vertical surface
+
+
 def test_a_run_gives_the_floor_to_the_mapping_not_to_the_category_fits(scene_frames, tmp_path):
     from fakes_io import fake_map_sequence
     from gom_graph.config import load_config

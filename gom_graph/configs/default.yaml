@@ -32,6 +32,7 @@ masks:                     # gom_graph.masks: the keyframes' instance masks
 floor:                     # the floor under the objects, for the boxes' initialisation
   estimate: true           # fit it to the keyframes (unless mapper.icp.floor_z is set)
   contact: 0.5             # metres: boxes whose bottom is this close extend down to it
+  walls: false             # true: also give the ICP yaw hypotheses square to the walls (mapper.icp.room_yaw)
 input:
   min_mask_pixels: 50      # smaller instance masks are dropped (logged)
   min_views: 2             # objects seen in fewer frames are skipped (logged)

@@ -96,6 +96,11 @@ class PoseInitConfig:
     extends down to it (the lower part of an object is often occluded by what stands in front).
     Off by default: objects on tables break the assumption (see ``floor_contact``). The
     pipeline's floor stage sets it (``floor.estimate``)."""
+    room_yaw: float | None = None
+    """Yaw (radians) of the room's walls: the yaw hypotheses then also include
+    ``room_yaw + k * 90 deg`` (most furniture stands square to the walls; ICP refines each and
+    the usual cost picks). None: only the hypotheses from the points' principal axis. The
+    pipeline's floor stage sets it (``floor.walls``)."""
     floor_contact: float | None = None
     """Only boxes whose observed bottom is at most this far (metres) above ``floor_z`` are
     extended down to it: an object on a table keeps its own bottom. None: every box."""
@@ -358,9 +363,12 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
               - np.percentile(points, config.extent_percentile, axis=0))
     eval_threshold = max(config.icp_thresholds[-1] * float(np.mean(spread)) / 2.0,
                          config.icp_min_threshold)
+    yaws = [yaw0 + 2.0 * np.pi * k / config.n_yaw_hypotheses
+            for k in range(config.n_yaw_hypotheses)]
+    if config.room_yaw is not None:
+        yaws += [config.room_yaw + 0.5 * np.pi * k for k in range(4)]
     hypotheses = []
-    for k in range(config.n_yaw_hypotheses):
-        yaw = yaw0 + 2.0 * np.pi * k / config.n_yaw_hypotheses
+    for yaw in yaws:
         box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
         pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config,
                                                    eval_threshold)

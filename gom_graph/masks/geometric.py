@@ -108,6 +108,11 @@ class GeometricMaskConfig:
     structure_band: float = 0.15
     """Clusters with 90% of their voxels this close (metres) to a room-structure plane (floor,
     wall), next to its voxels, are what the plane fit left of it and dropped (0: kept)."""
+    wall_min_voxels: int = 500
+    """Fewest vertical-surface voxels for a wall direction (``wall_yaw``)."""
+    wall_min_agreement: float = 0.3
+    """Least agreement (0-1) of the vertical surfaces' directions, modulo 90 degrees, for a
+    wall direction."""
     structure_reach: float = 0.3
     """"Next to": the median distance (metres) from a cluster's voxels to the plane's own."""
 
@@ -183,7 +188,19 @@ def fit_planes(centres: np.ndarray, config: GeometricMaskConfig) -> list[Plane]:
     """Up to ``max_planes`` planes, largest first; each plane's inliers leave the pool."""
     import open3d as o3d
 
+    # open3d's RANSAC draws its samples from one shared generator on all its threads (it does
+    # not follow OMP_NUM_THREADS): on several threads the draws depend on the scheduling, and
+    # a loaded machine gives other planes. One thread, seeded, gives the same planes every run.
+    threads = o3d.utility.get_max_threads()
+    o3d.utility.set_max_threads(1)
     o3d.utility.random.seed(0)
+    try:
+        return _ransac_planes(o3d, centres, config)
+    finally:
+        o3d.utility.set_max_threads(threads)
+
+
+def _ransac_planes(o3d, centres: np.ndarray, config: GeometricMaskConfig) -> list[Plane]:
     remaining, planes = np.arange(len(centres)), []
     for _ in range(config.max_planes):
         if len(remaining) < config.min_plane_voxels:
@@ -299,17 +316,61 @@ def floor_plane(planes: list[Plane], centres: np.ndarray, config: GeometricMaskC
                key=lambda p: float(np.median(centres[p.inliers, 2])), default=None)
 
 
+@dataclass(frozen=True)
+class RoomLayout:
+    """What the keyframes show of the room: the floor's height and the walls' yaw."""
+
+    floor_z: float | None
+    """World height (metres) of the floor (``floor_height``); None: no floor found."""
+    wall_yaw: float | None
+    """Yaw (radians, in [0, pi/2)) of the room's dominant horizontal direction (``wall_yaw``);
+    None: none clear."""
+
+
+def wall_yaw(centres: np.ndarray, config: GeometricMaskConfig) -> float | None:
+    """The room's dominant horizontal direction, modulo 90 degrees (a Manhattan frame): the
+    circular mean of 4 x the yaw of the normals of the vertical surfaces of the voxel map
+    (walls, and the faces of furniture standing square to them). None when fewer than
+    ``wall_min_voxels`` voxels are vertical surface or their directions agree less than
+    ``wall_min_agreement`` (the length of that mean, 0 to 1)."""
+    import open3d as o3d
+
+    if len(centres) < config.wall_min_voxels:
+        return None
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(centres))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(3.0 * config.voxel_size, 30))
+    normals = np.asarray(cloud.normals)
+    vertical = np.abs(normals[:, 2]) < np.sin(np.deg2rad(config.horizontal_deg))
+    if vertical.sum() < config.wall_min_voxels:
+        return None
+    theta = np.arctan2(normals[vertical, 1], normals[vertical, 0])
+    mean = np.mean(np.exp(4j * theta))
+    if abs(mean) < config.wall_min_agreement:
+        return None
+    return float(np.mod(np.angle(mean) / 4.0, np.pi / 2))
+
+
+def room_layout(frames: list[RGBDFrame], config: GeometricMaskConfig) -> RoomLayout:
+    """Floor height and wall yaw of the keyframes' voxel map (one plane fit for both)."""
+    if not frames:
+        return RoomLayout(None, None)
+    centres = build_voxel_map(frames, config).centres
+    planes = fit_planes(centres, config)
+    return RoomLayout(_floor_height(frames, planes, centres, config), wall_yaw(centres, config))
+
+
 def floor_height(frames: list[RGBDFrame], config: GeometricMaskConfig) -> float | None:
     """World height (metres) of the floor under the keyframes: the lowest horizontal plane of
     their voxel map that is room structure (larger than any object along both in-plane
     axes), or None when no such plane is found (no floor in view, or the world is not z up).
     The height is the median of the keyframes' own points within one voxel of that plane, not
     of the voxel centres (which are quantised to the voxel size)."""
-    if not frames:
-        return None
-    centres = build_voxel_map(frames, config).centres
-    floor = floor_plane(plane_pieces(fit_planes(centres, config), centres, config.voxel_size),
-                        centres, config)
+    return room_layout(frames, config).floor_z
+
+
+def _floor_height(frames: list[RGBDFrame], planes: list[Plane], centres: np.ndarray,
+                  config: GeometricMaskConfig) -> float | None:
+    floor = floor_plane(plane_pieces(planes, centres, config.voxel_size), centres, config)
     if floor is None:
         return None
     near = []
