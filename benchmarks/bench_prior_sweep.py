@@ -7,7 +7,10 @@ Each ``--setting NAME:KEY=VALUE,KEY.SUB=VALUE`` overrides fields of the benchmar
 (values are YAML). Every setting maps the same objects from the same views in the ``joint`` mode;
 ``--baseline`` modes (default ``no-prior``) run once per distinct ``init_latent``. The table gives
 mean IoU and CD per number of views and the share of objects whose CD the setting lowers against
-the baseline with the same starting latent. Results go to ``--out``/sweep.csv and sweep.md.
+the baseline with the same starting latent. ``--prior DIR --prior-name NAME`` maps with other
+bundled weights (e.g. a proportion-keeping decoder and prior from ``gom-graph train-prior``);
+baselines pair within a prior name, so runs of several priors can be merged. Results go to
+``--out``/sweep.csv and sweep.md.
 """
 
 from __future__ import annotations

@@ -468,23 +468,15 @@ def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskCon
         return owner
     pairs = cKDTree(points).query_pairs(1.75 * config.voxel_size, output_type="ndarray")
     pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
-    ids = np.unique(owner)
-    sizes = {int(k): int(np.sum(owner == k)) for k in ids}
+    ids, index = np.unique(owner, return_inverse=True)
+    sizes = np.bincount(index)
     contact: dict[tuple[int, int], set[int]] = {}
     for a, b in pairs:
-        key = (int(min(owner[a], owner[b])), int(max(owner[a], owner[b])))
+        key = (int(min(index[a], index[b])), int(max(index[a], index[b])))
         contact.setdefault(key, set()).update((int(a), int(b)))
-    parent = {int(k): int(k) for k in ids}
-
-    def root(k: int) -> int:
-        while parent[k] != k:
-            k = parent[k]
-        return k
-
-    for (k, l), voxels in contact.items():
-        if len(voxels) >= config.rejoin_contact * min(sizes[k], sizes[l]):
-            parent[root(l)] = root(k)
-    return np.array([root(int(k)) for k in owner])
+    links = [(k, l) for (k, l), voxels in contact.items()
+             if len(voxels) >= config.rejoin_contact * min(sizes[k], sizes[l])]
+    return ids[joined(len(ids), links)][index]
 
 
 def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
@@ -494,13 +486,7 @@ def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMask
     ids = np.unique(labels)
     lo = np.array([centres[labels == i].min(0) for i in ids])
     hi = np.array([centres[labels == i].max(0) for i in ids])
-    parent = np.arange(len(ids))
-
-    def root(i: int) -> int:
-        while parent[i] != i:
-            i = parent[i]
-        return i
-
+    links = []
     big = np.flatnonzero([np.sum(labels == i) >= config.holding_min_voxels for i in ids])
     for a in big:
         for b in big:
@@ -508,9 +494,23 @@ def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMask
             area_b = np.prod(np.maximum(hi[b, :2] - lo[b, :2], config.voxel_size))
             gap = max(lo[a, 2] - hi[b, 2], lo[b, 2] - hi[a, 2])
             if a != b and np.prod(overlap) > 0.8 * area_b and gap < config.stack_gap:
-                parent[root(b)] = root(a)
-    roots = np.array([root(i) for i in range(len(ids))])
-    return roots[np.searchsorted(ids, labels)]
+                links.append((a, b))
+    return joined(len(ids), links)[np.searchsorted(ids, labels)]
+
+
+def joined(n: int, links: list[tuple[int, int]]) -> np.ndarray:
+    """(n,) the root of each of ``n`` items after joining every pair of ``links`` (the first
+    item of a pair becomes the root of the second's group)."""
+    parent = np.arange(n)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    for a, b in links:
+        parent[root(b)] = root(a)
+    return np.array([root(i) for i in range(n)])
 
 
 def rejection(points: np.ndarray, config: GeometricMaskConfig) -> str | None:
