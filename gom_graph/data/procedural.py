@@ -24,6 +24,7 @@ import trimesh
 
 from gom_graph.errors import InputError
 from gom_graph.shape.frames import CANONICAL_FRAMES as _FRAMES
+from gom_graph.shape.frames import check_frame
 
 CATEGORIES: tuple[str, ...] = ("chair", "table", "sofa", "cabinet", "bookshelf", "bed", "bathtub")
 
@@ -729,8 +730,7 @@ _DESIGNS: dict[str, Callable[[np.random.Generator], list[Part]]] = {
 def make_shape(category: str, seed: int, frame: str = "per-axis") -> ProceduralShape:
     """The procedural instance ``seed`` of ``category`` in the canonical ``frame`` (one of
     ``CANONICAL_FRAMES``); deterministic in (category, seed)."""
-    if frame not in CANONICAL_FRAMES:
-        raise InputError(f"unknown canonical frame '{frame}'; known: {', '.join(CANONICAL_FRAMES)}")
+    check_frame(frame)
     if category not in _DESIGNS:
         raise InputError(f"unknown procedural category '{category}'; known: {', '.join(CATEGORIES)}")
     if int(seed) != seed or seed < 0:

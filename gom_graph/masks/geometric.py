@@ -350,13 +350,15 @@ def wall_yaw(centres: np.ndarray, config: GeometricMaskConfig) -> float | None:
     return float(np.mod(np.angle(mean) / 4.0, np.pi / 2))
 
 
-def room_layout(frames: list[RGBDFrame], config: GeometricMaskConfig) -> RoomLayout:
-    """Floor height and wall yaw of the keyframes' voxel map (one plane fit for both)."""
+def room_layout(frames: list[RGBDFrame], config: GeometricMaskConfig, walls: bool = True
+                ) -> RoomLayout:
+    """Floor height and (``walls``, else None) wall yaw of the keyframes' voxel map, from one
+    voxel map."""
     if not frames:
         return RoomLayout(None, None)
     centres = build_voxel_map(frames, config).centres
-    planes = fit_planes(centres, config)
-    return RoomLayout(_floor_height(frames, planes, centres, config), wall_yaw(centres, config))
+    floor_z = _floor_height(frames, fit_planes(centres, config), centres, config)
+    return RoomLayout(floor_z, wall_yaw(centres, config) if walls else None)
 
 
 def floor_height(frames: list[RGBDFrame], config: GeometricMaskConfig) -> float | None:
@@ -365,7 +367,7 @@ def floor_height(frames: list[RGBDFrame], config: GeometricMaskConfig) -> float 
     axes), or None when no such plane is found (no floor in view, or the world is not z up).
     The height is the median of the keyframes' own points within one voxel of that plane, not
     of the voxel centres (which are quantised to the voxel size)."""
-    return room_layout(frames, config).floor_z
+    return room_layout(frames, config, walls=False).floor_z
 
 
 def _floor_height(frames: list[RGBDFrame], planes: list[Plane], centres: np.ndarray,

@@ -210,11 +210,9 @@ class BundledPrior(ShapePrior):
         cond = self.encode_prompt(prompt)
         if cond.category is not None and cond.category in self.category_means:
             return self.category_means[cond.category].clone()
+        # with medoids, an average of them is no shape either: the category medoid nearest it
         centres = torch.stack(list(self.category_means.values()))
-        if self.metadata.get("category_centre") == "medoid":
-            # an average of medoids is no shape either: the category medoid nearest it
-            return centres[int(torch.argmin(((centres - centres.mean(0)) ** 2).sum(1)))].clone()
-        return centres.mean(0)
+        return category_centre(centres, self.metadata.get("category_centre", "mean"))
 
     @property
     def normaliser(self) -> LatentNormaliser:
@@ -317,6 +315,19 @@ def save_bundled(prior: BundledPrior, directory: Path | None = None) -> tuple[Pa
     dec = dec_dir / DECODER_FILE
     save_decoder(prior.shape_model.decoder, dec, {"written_with_prior": True})
     return dec, prior.save(prior_dir / PRIOR_FILE)
+
+
+def category_centre(z: torch.Tensor, how: str) -> torch.Tensor:
+    """The normalised latent a category starts from (its ``mean_latent``): the mean of its
+    latents ``z`` (N, D), or, for ``how="medoid"``, the latent nearest that mean. Latents of a
+    proportion-keeping decoder put thin parts in different places for different proportions,
+    so their average decodes to little or no surface; the medoid is a real training shape."""
+    mean = z.mean(0)
+    if how == "mean":
+        return mean
+    if how != "medoid":
+        raise InputError(f"unknown category centre '{how}'; known: mean, medoid")
+    return z[int(torch.argmin(((z - mean) ** 2).sum(1)))].clone()
 
 
 @PRIORS.register("bundled")

@@ -30,7 +30,7 @@ import torch
 
 from gom_graph.errors import InputError
 from gom_graph.prior.bundled import (WEIGHTS_DIR, BundledPrior, Denoiser, DenoiserConfig,
-                                     save_bundled)
+                                     category_centre, save_bundled)
 from gom_graph.prior.schedule import CosineSchedule
 from gom_graph.prior.sizes import SizeDistribution, shape_sizes
 from gom_graph.prior.text import PromptEncoder, TextEncoderFn, category_prompt
@@ -221,19 +221,6 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
     return BundledPrior(denoiser, ShapeModel(decoder, spec, normaliser), prompts, means,
                         guidance_scale=config.guidance_scale, metadata=metadata,
                         category_sizes=category_sizes)
-
-
-def category_centre(z: torch.Tensor, how: str) -> torch.Tensor:
-    """The normalised latent a category starts from (its ``mean_latent``): the mean of its
-    latents ``z`` (N, D), or, for ``how="medoid"``, the latent nearest that mean. Latents of a
-    proportion-keeping decoder put thin parts in different places for different proportions,
-    so their average decodes to little or no surface; the medoid is a real training shape."""
-    mean = z.mean(0)
-    if how == "mean":
-        return mean
-    if how != "medoid":
-        raise InputError(f"unknown category centre '{how}'; known: mean, medoid")
-    return z[int(torch.argmin(((z - mean) ** 2).sum(1)))].clone()
 
 
 def _plain(value):

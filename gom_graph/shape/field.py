@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from gom_graph.errors import InputError
-from gom_graph.shape.frames import CANONICAL_FRAMES
+from gom_graph.shape.frames import check_frame
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "decoder.pt"
 """The bundled decoder, trained on the procedural categories (see docs/shape_model.md)."""
@@ -97,9 +97,7 @@ class ShapeDecoder(nn.Module):
         super().__init__()
         if spec.size > 4096:
             raise InputError(f"latent of {spec.size} values is larger than the 4096 allowed")
-        if canonical_frame not in CANONICAL_FRAMES:
-            raise InputError(f"unknown canonical frame '{canonical_frame}'; known: "
-                             f"{', '.join(CANONICAL_FRAMES)}")
+        check_frame(canonical_frame)
         self.spec = spec
         self.canonical_frame = canonical_frame
         """The frame of the training shapes (``gom_graph.data.procedural.CANONICAL_FRAMES``):

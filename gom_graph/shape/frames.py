@@ -23,6 +23,13 @@ from gom_graph.types import ObjectPose
 CANONICAL_FRAMES: tuple[str, ...] = ("per-axis", "proportional")
 
 
+def check_frame(frame: str) -> str:
+    """``frame`` when it is one of ``CANONICAL_FRAMES``, else InputError naming them."""
+    if frame not in CANONICAL_FRAMES:
+        raise InputError(f"unknown canonical frame '{frame}'; known: {', '.join(CANONICAL_FRAMES)}")
+    return frame
+
+
 def canonical_box(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(centre, half-extents) of the axis-aligned box of canonical ``points`` (N, 3)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -51,9 +58,7 @@ def true_pose_in_frame(box: ObjectPose, frame: str) -> ObjectPose:
     """The pose, in ``frame``, of a procedural object whose true box is ``box``: the box itself
     for ``per-axis``; for ``proportional`` the same centre and rotation with the longest
     half-extent on every axis (``procedural.proportional_shape``)."""
-    if frame not in CANONICAL_FRAMES:
-        raise InputError(f"unknown canonical frame '{frame}'; known: {', '.join(CANONICAL_FRAMES)}")
-    if frame == "per-axis":
+    if check_frame(frame) == "per-axis":
         return box
     return ObjectPose(box.R_world_obj, box.t_world_obj, np.full(3, float(box.scale.max())))
 

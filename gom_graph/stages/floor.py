@@ -25,7 +25,7 @@ def apply_floor(frames: list[RGBDFrame], config: GomConfig) -> GomConfig:
     want_walls = config.floor.estimate and config.floor.walls and icp.room_yaw is None
     if not (want_floor or want_walls):
         return config
-    layout = room_layout(frames, config.masks.geometric)
+    layout = room_layout(frames, config.masks.geometric, walls=want_walls)
     changes = {}
     if want_floor:
         if layout.floor_z is None:
