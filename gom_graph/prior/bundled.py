@@ -143,7 +143,7 @@ class BundledPrior(ShapePrior):
         """``shape_model``: the decoder of the latents with the prior's normalisation
         (``shape_model.normaliser``, the training latents' statistics); ``category_means``:
         normalised mean latent (D,) per category (the medoid for a proportion-keeping
-        decoder, ``training.category_centre``); ``category_sizes``: the training shapes'
+        decoder, ``category_centre``); ``category_sizes``: the training shapes'
         size distribution per category (None: those of the procedural train split, which the
         shipped weights were trained on)."""
         if shape_model.normaliser is None:
