@@ -12,6 +12,7 @@ import torch
 from gom_graph.geometry import so3_log
 from gom_graph.errors import InputError
 from gom_graph.graph.backend_config import BackendConfig
+from gom_graph.graph.step_check import StepCheckConfig
 from gom_graph.graph.batch import map_sequence
 from gom_graph.graph.incremental import IncrementalMapper, isam2_params, map_incremental
 from gom_graph.graph.object_layer import ObjectLayer
@@ -301,12 +302,13 @@ def test_graph_never_makes_near_perfect_odometry_clearly_worse():
 
 
 def test_a_solve_that_moves_cameras_implausibly_far_is_not_taken():
-    """``max_camera_correction`` below the corrections the solve wants: the odometry is kept."""
+    """``max_camera_correction`` below the corrections the solve wants: the initial cameras
+    (here the odometry: the step check, which would start from its own, is off) are kept."""
     frames, objects = default_scene(n_cameras=3, n_objects=1, width=128, height=96)
     prior = AnalyticPrior()
     odometry = _odometry(frames)
     config = BackendConfig(rounds=2, refine_iterations=1, association=AssociationConfig(min_frames=2),
-                           max_camera_correction=1e-4)
+                           max_camera_correction=1e-4, step_check=StepCheckConfig(enabled=False))
     result = map_sequence(frames, odometry, (0.01, 0.03), prior, config,
                           mapper=PerturbedTruthMapper(prior, objects))
     assert result.stats["solves_rejected"] >= 1

@@ -10,6 +10,7 @@ from gom_graph.graph.association import AssociationConfig
 from gom_graph.graph.objects import ObjectPriorConfig
 from gom_graph.graph.observation_factors import ObservationFactorConfig
 from gom_graph.graph.reanchor import ReanchorConfig
+from gom_graph.graph.step_check import StepCheckConfig
 
 
 @dataclass(frozen=True)
@@ -43,11 +44,15 @@ class BackendConfig:
     slack lets the prior step trade a little data fit for a likelier shape. 0: strictly
     monotone; None: keep every refinement."""
     max_camera_correction: float | None = 1.0
-    """A graph solve that moves any camera farther than this (metres) from its odometry pose is
+    """A graph solve that moves any camera farther than this (metres) from its initial pose (the
+    odometry's, with the step check's corrections) is
     not taken (logged; ``stats.solves_rejected``): on real data with few objects a diverged solve
     flung cameras metres away. None: take every solve."""
     reanchor: ReanchorConfig = ReanchorConfig()
     """Offer objects their cameras' correction after each solve (``graph.reanchor``)."""
+    step_check: StepCheckConfig = StepCheckConfig()
+    """Odometry steps checked against the objects' depth before association; the steps the
+    objects contradict are replaced (``graph.step_check``; batch mode)."""
     association: AssociationConfig = AssociationConfig()
     """Data association (incremental mode: objects enter the graph when first seen, held by
     weak priors; ``min_frames`` only decides which of them the result keeps)."""

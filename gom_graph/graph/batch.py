@@ -34,6 +34,7 @@ from gom_graph.graph.observation_factors import (ObjectFactorKeys, add_observati
 from gom_graph.graph.odometry_noise import robust_odometry, step_noise_models
 from gom_graph.graph.reanchor import anchored_pose, better_pose, mean_correction, needs_reanchor
 from gom_graph.graph.refinement import Refinement
+from gom_graph.graph.step_check import CheckedStep, check_steps, failure_covariance, step_factor
 from gom_graph.results import MapResult
 from gom_graph.types import RGBDFrame
 from gom_graph.viz.sink import NullSink, Sink
@@ -50,8 +51,9 @@ class BatchProblem:
         self.frames = {f.index: f for f in frames}
         self.order = [f.index for f in frames]
         self.odometry = {f.index: np.asarray(T, dtype=np.float64) for f, T in zip(frames, odometry_poses)}
+        self.base_step_noises = step_noise_models(odometry_noise, len(frames) - 1)
         self.step_noises = [robust_odometry(n, config.odometry_robust_k)
-                            for n in step_noise_models(odometry_noise, len(frames) - 1)]
+                            for n in self.base_step_noises]
         """Noise model of each odometry step (``order[i]`` -> ``order[i + 1]``)."""
         self.prior = prior
         self.config = config
@@ -60,15 +62,36 @@ class BatchProblem:
         self.detail_spec = detail_spec(prior, mapper_config)
         self.field_model = object_field(prior, self.detail_spec)
         self.cameras: dict[int, np.ndarray] = dict(self.odometry)
+        self.initial_cameras: dict[int, np.ndarray] = dict(self.odometry)
+        """Where the graph's cameras start: the odometry, with the step check's corrections."""
         self.objects: dict[int, ObjectRecord] = {}
         self.last_graph: gtsam.NonlinearFactorGraph | None = None
         self.last_values: gtsam.Values | None = None
         self.n_reanchored = 0
         self.n_refinements_undone = 0
         self.n_solves_rejected = 0
+        self.checked_steps: list[CheckedStep] = []
+        """Keyframe steps the objects' depth measured (``check_odometry``): each is a factor of
+        the chain; the odometry factor of a step they contradict has the failure covariance."""
         """Graph solves not taken because they moved a camera implausibly far (``implausible``)."""
         """Latent refinements undone because they raised the objective (``keep_better``)."""
         """Objects that took their re-anchored pose, over all solves."""
+
+    def check_odometry(self) -> None:
+        """``graph.step_check``: steps the objects' depth contradicts are replaced, and the
+        cameras after them moved with the correction (before association)."""
+        if not self.config.step_check.enabled or len(self.order) < 2:
+            return
+        frames = [self.frames[f] for f in self.order]
+        covariances = [np.asarray(m.covariance()) for m in self.base_step_noises]
+        check = check_steps(frames, [self.odometry[f] for f in self.order], covariances,
+                            self.config.step_check)
+        self.cameras = {f: T for f, T in zip(self.order, check.cameras)}
+        self.initial_cameras = dict(self.cameras)
+        self.checked_steps = check.steps
+        failure = gtsam.noiseModel.Gaussian.Covariance(failure_covariance(self.config.step_check))
+        for step in check.contradicted:
+            self.step_noises[step.index] = robust_odometry(failure, self.config.odometry_robust_k)
 
     def observations_of(self, record: ObjectRecord) -> list:
         """The object's observations, placed with the current camera estimates."""
@@ -85,6 +108,10 @@ class BatchProblem:
         for a, b, noise in zip(self.order[:-1], self.order[1:], self.step_noises):
             graph.add(odometry_factor(keys.camera_key(a), keys.camera_key(b), self.odometry[a],
                                       self.odometry[b], noise))
+        for step in self.checked_steps:
+            graph.add(step_factor(keys.camera_key(self.order[step.index]),
+                                  keys.camera_key(self.order[step.index + 1]), step,
+                                  self.config.odometry_robust_k))
 
     def object_factors(self, record: ObjectRecord, graph: gtsam.NonlinearFactorGraph,
                        values: gtsam.Values, batches: tuple[FactorBatch, PointFactorBatch]) -> None:
@@ -146,16 +173,18 @@ class BatchProblem:
         return graph.error(values), graph.error(result), float(moved)
 
     def implausible(self, result: gtsam.Values) -> bool:
-        """Whether the solve moved a camera farther from its odometry pose than
-        ``max_camera_correction`` (a diverged solve: the result is then not taken)."""
+        """Whether the solve moved a camera farther from its initial pose (the odometry's, or the
+        step check's where the objects measured the step) than ``max_camera_correction`` (a
+        diverged solve: the result is then not taken)."""
         limit = self.config.max_camera_correction
         if limit is None:
             return False
         worst = max(float(np.linalg.norm(result.atPose3(keys.camera_key(k)).translation()
-                                         - self.odometry[k][:3, 3])) for k in self.order)
+                                         - self.initial_cameras[k][:3, 3])) for k in self.order)
         if worst > limit:
-            log.warning("graph solve rejected: it moved a camera %.2f m from its odometry pose "
-                        "(backend.max_camera_correction = %.2f m); the odometry is kept", worst, limit)
+            log.warning("graph solve rejected: it moved a camera %.2f m from its initial pose "
+                        "(backend.max_camera_correction = %.2f m); the cameras are kept", worst,
+                        limit)
             return True
         return False
 
@@ -264,11 +293,14 @@ def map_sequence(frames: list[RGBDFrame], odometry_poses: list[np.ndarray], odom
     refinement = resolve_refinement(prior, sink, mapper, refinement)
     problem = BatchProblem(frames, odometry_poses, odometry_noise, prior, config,
                            refinement.mapper_config)
+    problem.check_odometry()
     tracks = associate(frames, [problem.cameras[f.index] for f in frames], config.association)
     for record in records_from_tracks(tracks, problem.frames):
         record.state = refinement.initialise(problem.observations_of(record), record.label)
         problem.objects[record.object_id] = record
     stats = run_rounds(problem, refinement, config, sink)
+    stats["steps_checked"] = float(len(problem.checked_steps))
+    stats["steps_contradicted"] = float(sum(s.contradicted for s in problem.checked_steps))
     result = batch_result(problem, frames, config, refinement)
     stats["seconds"] = time.perf_counter() - started
     result.stats.update(stats)
