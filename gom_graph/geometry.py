@@ -60,6 +60,17 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
+def nearest_rigid(T: np.ndarray) -> np.ndarray:
+    """``T`` with its rotation block replaced by the nearest rotation (SVD projection): chained
+    registrations drift off SO(3) by rounding, and ``invert_T`` (the transpose) amplifies it."""
+    T = np.array(T, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    T[:3, :3] = U @ D @ Vt
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
+
+
 def check_rigid(T: np.ndarray, what: str = "pose", tol: float = 1e-3) -> np.ndarray:
     """Return ``T`` as float64 4x4 after checking it is a finite rigid transform.
 

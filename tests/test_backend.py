@@ -321,3 +321,24 @@ def test_a_solve_that_moves_cameras_implausibly_far_is_not_taken():
     assert free.stats["solves_rejected"] == 0
     assert max(np.linalg.norm(free.T_world_cam[f.index][:3, 3] - T[:3, 3])
                for f, T in zip(frames, odometry)) > 1e-4, "the unconstrained solve does move"
+
+
+def test_object_priors_scale_with_the_observation_weight():
+    """The weight sets objects against the odometry: an object's priors scale with it, so their
+    strength against the object's own observations does not change."""
+    from gom_graph.graph.objects import ObjectPriorConfig, object_prior_factors, object_values
+
+    state = AnalyticState(z=torch.ones(3), t=torch.tensor([1.0, 0.5, 0.3]),
+                          rotvec=torch.tensor([0.1, -0.05, 0.4]), log_scale=torch.zeros(3))
+    record = ObjectRecord(1, "chair", state)
+    values = object_values(record)
+    moved = gtsam.Values()
+    moved.insert(record.pose_key, values.atPose3(record.pose_key).retract(
+        np.array([0.1, 0.05, -0.02, 0.2, -0.1, 0.05])))
+    moved.insert(record.scale_key, values.atVector(record.scale_key) + 0.1)
+    errors = [object_prior_factors(record, ObjectPriorConfig(), weight=w).error(moved)
+              for w in (1.0, 0.1)]
+    assert errors[0] > 0
+    assert errors[1] == pytest.approx(0.1 * errors[0], rel=1e-9)
+    with pytest.raises(InputError, match="weight"):
+        object_prior_factors(record, ObjectPriorConfig(), weight=0.0)

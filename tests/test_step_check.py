@@ -59,6 +59,8 @@ def test_a_step_the_objects_contradict_is_replaced_and_the_cameras_after_it_repa
         moved, turned = _error(frame.T_world_cam, camera)
         assert moved < 0.03 and turned < 1.0, (frame.index, moved, turned)
     assert _error(keyframes[-1].T_world_cam, odometry[-1])[0] > 0.25  # the odometry was off
+    for camera in check.cameras:  # chained registrations stay rigid
+        np.testing.assert_allclose(camera[:3, :3].T @ camera[:3, :3], np.eye(3), atol=1e-12)
     step = check.contradicted[0]
     assert step.correction_translation == pytest.approx(np.linalg.norm(jump[:3, 3]), abs=0.03)
     assert step.mahalanobis2 > StepCheckConfig().gate
@@ -143,3 +145,39 @@ def test_an_odometry_more_precise_than_the_objects_can_measure_is_left_alone(key
     assert check.steps == []
     for T, camera in zip(truth, check.cameras):
         np.testing.assert_allclose(camera, T, atol=1e-9)
+
+
+def test_a_step_too_far_off_for_icp_is_registered_again_from_no_motion(keyframes):
+    jump = make_T(rot_z(np.radians(25.0)), np.array([0.9, -0.6, 0.0]))
+    odometry = _odometry_with_a_jump(keyframes, 2, jump)
+    covariances = _covariances(len(keyframes) - 1)
+    covariances[2] = np.diag([np.radians(30.0) ** 2] * 3 + [1.0] * 3)  # the front-end gave up
+    without = check_steps(keyframes, odometry, covariances, StepCheckConfig(fallback_guesses=False))
+    assert 2 not in [s.index for s in without.steps]
+    check = check_steps(keyframes, odometry, covariances)
+    assert 2 in [s.index for s in check.steps]
+    for frame, camera in zip(keyframes, check.cameras):
+        moved, turned = _error(frame.T_world_cam, camera)
+        assert moved < 0.03 and turned < 1.0, (frame.index, moved, turned)
+
+
+def test_the_incremental_mapper_measures_the_steps_too(keyframes):
+    from gom_graph.graph.association import AssociationConfig
+    from gom_graph.graph.incremental import map_incremental
+    from gom_graph.testing import StaticMapper
+
+    odometry = _odometry_with_a_jump(keyframes, 2, make_T(np.eye(3), np.array([0.3, 0.0, 0.1])))
+    prior = AnalyticPrior()
+
+    def run(enabled: bool):
+        config = BackendConfig(association=AssociationConfig(min_frames=2), mesh_resolution=0,
+                               compute_covariances=False,
+                               step_check=StepCheckConfig(enabled=enabled))
+        return map_incremental(keyframes, odometry, (0.005, 0.02), prior, config,
+                               mapper=StaticMapper(prior))
+
+    checked, plain = run(True), run(False)
+    assert checked.stats["steps_contradicted"] >= 1 and plain.stats["steps_checked"] == 0
+    last = keyframes[-1]
+    assert _error(last.T_world_cam, checked.T_world_cam[last.index])[0] < 0.05
+    assert _error(last.T_world_cam, plain.T_world_cam[last.index])[0] > 0.15

@@ -51,8 +51,8 @@ class BackendConfig:
     reanchor: ReanchorConfig = ReanchorConfig()
     """Offer objects their cameras' correction after each solve (``graph.reanchor``)."""
     step_check: StepCheckConfig = StepCheckConfig()
-    """Odometry steps checked against the objects' depth before association; the steps the
-    objects contradict are replaced (``graph.step_check``; batch mode)."""
+    """Odometry steps measured by the objects' depth before association; the steps the objects
+    contradict are weakened (``graph.step_check``; batch and incremental mode)."""
     association: AssociationConfig = AssociationConfig()
     """Data association (incremental mode: objects enter the graph when first seen, held by
     weak priors; ``min_frames`` only decides which of them the result keeps)."""

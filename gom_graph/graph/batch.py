@@ -118,7 +118,8 @@ class BatchProblem:
         """One object's values, its weak priors and its observation factors (rendering and
         point-to-surface, weighted as the shared observation model's objective)."""
         values.insert(object_values(record))
-        graph.push_back(object_prior_factors(record, self.config.object_priors))
+        graph.push_back(object_prior_factors(record, self.config.object_priors,
+                                             weight=self.factor_config.observation_weight))
         self.observation_factors(record, graph, batches)
 
     def observation_factors(self, record: ObjectRecord, graph: gtsam.NonlinearFactorGraph,

@@ -24,6 +24,8 @@ from gom_graph.graph.object_layer import ObjectLayer, ObjectLayerConfig
 from gom_graph.graph.odometry_noise import step_noise_model, step_noise_models
 from gom_graph.graph.objects import LatentRefiner
 from gom_graph.graph.refinement import Refinement
+from gom_graph.graph.step_check import (CheckedStep, failure_covariance, measure_step,
+                                        object_points, step_factor)
 from gom_graph.results import MappedObject, MapResult
 from gom_graph.types import RGBDFrame
 from gom_graph.viz.sink import NullSink, Sink
@@ -62,9 +64,13 @@ class IncrementalMapper:
         """(frame index, odometry T_world_cam) of the previous frame."""
         self.n_frames = 0
         self.timestamps: dict[int, float] = {}
+        """Frame index -> timestamp of every frame added."""
         self.odometry: dict[int, np.ndarray] = {}
         """The front-end's pose of each keyframe (before the graph)."""
-        """Frame index -> timestamp of every frame added."""
+        self.checked_steps: list[CheckedStep] = []
+        """Odometry steps the objects measured (``graph.step_check``, ``backend.step_check``)."""
+        self._window: list[tuple[int, np.ndarray]] = []
+        """(frame index, object points) of the last ``step_check.window`` keyframes."""
 
     def add_frame(self, frame: RGBDFrame, T_world_cam_odometry: np.ndarray,
                   odometry_noise: Any = None) -> gtsam.ISAM2Result:
@@ -73,6 +79,8 @@ class IncrementalMapper:
         key = keys.camera_key(frame.index)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         T_odom = np.asarray(T_world_cam_odometry, dtype=np.float64)
+        check = self.config.step_check
+        points = object_points(frame, check.max_depth) if check.enabled else None
         if self._last is None:
             T_init = T_odom
             graph.add(pose_prior(key, T_odom, self.config.gauge_sigma, self.config.gauge_sigma))
@@ -82,7 +90,17 @@ class IncrementalMapper:
             step = gtsam.Pose3(prev_odom).between(gtsam.Pose3(T_odom))
             T_init = prev_est.compose(step).matrix()
             noise = self.odometry_noise if odometry_noise is None else step_noise_model(odometry_noise)
+            measured = self._measure_step(frame, points, step.matrix(), noise)
+            if measured is not None:
+                T_init = prev_est.matrix() @ measured.T_prev_cur
+                graph.add(step_factor(keys.camera_key(prev_index), key, measured,
+                                      self.config.odometry_robust_k))
+                if measured.contradicted:
+                    noise = gtsam.noiseModel.Gaussian.Covariance(
+                        failure_covariance(self.config.step_check))
             graph.add(odometry_factor(keys.camera_key(prev_index), key, prev_odom, T_odom, noise))
+        if points is not None:
+            self._window = (self._window + [(frame.index, points)])[-check.window:]
         values.insert(key, gtsam.Pose3(T_init))
         n_host = graph.size()
         update = self.layer.add_keyframe(key, frame, T_init)
@@ -99,6 +117,22 @@ class IncrementalMapper:
         for _ in range(self.config.isam_extra_updates):
             result = self.isam.update()
         return result
+
+    def _measure_step(self, frame: RGBDFrame, points: np.ndarray | None, odo_step: np.ndarray,
+                      noise: gtsam.noiseModel.Base) -> CheckedStep | None:
+        """The step to ``frame`` as its object points measure it against the last keyframes
+        (at their current estimates); None when off, when the step's noise has no covariance
+        (a robust model) or when the objects cannot judge it."""
+        if points is None or not self._window or not hasattr(noise, "covariance"):
+            return None
+        window = [(self.isam.calculateEstimatePose3(keys.camera_key(f)).matrix(), p)
+                  for f, p in self._window]
+        step = measure_step(points, window, odo_step, np.asarray(noise.covariance()),
+                            len(self.checked_steps), self.config.step_check,
+                            f"keyframe {frame.index}")
+        if step is not None:
+            self.checked_steps.append(step)
+        return step
 
     def _refine_latents(self) -> gtsam.ISAM2Result:
         update = self.layer.refine(self.isam.calculateEstimate(), self.config.refine_iterations)
@@ -162,5 +196,7 @@ def map_incremental(frames: list[RGBDFrame], odometry_poses: list[np.ndarray], o
     error = inc.graph_error()
     sink.log_scalar("graph/error", error, 0)
     result.stats.update({"n_objects": float(len(result.objects)), "graph_error": error,
-                         "frames": float(inc.n_frames), "seconds": time.perf_counter() - started})
+                         "frames": float(inc.n_frames), "seconds": time.perf_counter() - started,
+                         "steps_checked": float(len(inc.checked_steps)),
+                         "steps_contradicted": float(sum(s.contradicted for s in inc.checked_steps))})
     return result

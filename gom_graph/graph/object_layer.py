@@ -174,7 +174,8 @@ class ObjectLayer:
         values = object_values(record)
         update.values.insert(pose_key, values.atPose3(record.pose_key))
         update.values.insert(scale_key, values.atVector(record.scale_key))
-        priors = object_prior_factors(record, self.config.object_priors, pose_key, scale_key)
+        priors = object_prior_factors(record, self.config.object_priors, pose_key, scale_key,
+                                      self.factor_config.observation_weight)
         update.factors.push_back(priors)
         update.owners.extend([(track_id, None)] * priors.size())
         log.info("new object %d (%s) from frame %d", track_id, label, frame.index)

@@ -17,6 +17,7 @@ import gtsam
 import numpy as np
 import torch
 
+from gom_graph.errors import InputError
 from gom_graph.factors.priors import log_scale_prior, pose_prior, up_axis_factor
 from gom_graph.factors.rendering import float64_field
 from gom_graph.geometry import make_T, so3_exp, so3_log
@@ -168,16 +169,23 @@ def object_values(record: ObjectRecord) -> gtsam.Values:
 
 
 def object_prior_factors(record: ObjectRecord, config: ObjectPriorConfig,
-                         pose_key: int | None = None, scale_key: int | None = None) -> gtsam.NonlinearFactorGraph:
-    """Weak pose and log-scale priors at the object's initialisation (+ the up-axis prior)."""
+                         pose_key: int | None = None, scale_key: int | None = None,
+                         weight: float = 1.0) -> gtsam.NonlinearFactorGraph:
+    """Weak pose and log-scale priors at the object's initialisation (+ the up-axis prior), with
+    their information times ``weight``: the observations' weight against the odometry
+    (``RenderFactorConfig.observation_weight``), so that an object's priors keep their strength
+    against its own observations whatever that weight."""
+    if not weight > 0:
+        raise InputError(f"the object priors' weight must be > 0, got {weight}")
     pose_key = record.pose_key if pose_key is None else pose_key
     scale_key = record.scale_key if scale_key is None else scale_key
     pose, log_scale = state_pose(record.state)
+    k = 1.0 / np.sqrt(weight)
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(pose_prior(pose_key, pose, config.sigma_rot, config.sigma_trans))
-    graph.add(log_scale_prior(scale_key, log_scale, config.sigma_log_scale))
+    graph.add(pose_prior(pose_key, pose, k * config.sigma_rot, k * config.sigma_trans))
+    graph.add(log_scale_prior(scale_key, log_scale, k * config.sigma_log_scale))
     if config.up_axis_sigma is not None:
-        graph.add(up_axis_factor(pose_key, config.up_axis_sigma))
+        graph.add(up_axis_factor(pose_key, k * config.up_axis_sigma))
     return graph
 
 

@@ -10,7 +10,8 @@ same objects.
 ``check_steps`` walks the keyframes in order, before association. Each keyframe's object points
 (the depth of every instance mask, in the camera) are registered (open3d point-to-plane ICP,
 coarse to fine) against the object points of the ``window`` keyframes before it, placed with the
-cameras already walked, starting from the odometry step. The registration *measures* the step
+cameras already walked, starting from the odometry step (and, when that fails, from no motion
+and from the previous keyframe's motion). The registration *measures* the step
 when most of the keyframe's points find a partner (``min_fitness``) closely (``max_rmse``) and
 its covariance (the pairs' point-to-plane information, the front-end's residual model) is no
 tighter in translation than the odometry's: an odometry that claims more than the objects can
@@ -35,7 +36,7 @@ import gtsam
 import numpy as np
 
 from gom_graph.errors import InputError
-from gom_graph.geometry import backproject, invert_T, so3_log, transform_points
+from gom_graph.geometry import backproject, invert_T, nearest_rigid, so3_log, transform_points
 from gom_graph.odometry.step_noise import (ResidualNoiseConfig, information_covariance,
                                            pose3_log)
 from gom_graph.types import RGBDFrame
@@ -58,6 +59,10 @@ class StepCheckConfig:
     the fitness and the inlier RMSE."""
     icp_iterations: int = 30
     """ICP iterations per stage."""
+    fallback_guesses: bool = True
+    """When the registration from the odometry's prediction is not trusted, start it again from
+    no motion since the keyframe before, then from that keyframe's motion once more (a failed
+    odometry step can be too far off for ICP's basin)."""
     min_points: int = 200
     """Keyframes (and windows) with fewer object points are not checked."""
     min_fitness: float = 0.6
@@ -177,13 +182,13 @@ def register(source_cam: np.ndarray, target_world: np.ndarray, T_init: np.ndarra
 
     source = _cloud(source_cam, config.voxel_size, normals=False)
     target = _cloud(target_world, config.voxel_size, normals=True)
-    T = np.asarray(T_init, dtype=np.float64)
+    T = nearest_rigid(T_init)
     estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
     for distance in config.correspondence:
         T = o3d.pipelines.registration.registration_icp(source, target, distance, T, estimation,
                                                         criteria).transformation
-    T = np.array(T)
+    T = nearest_rigid(T)
     result = o3d.pipelines.registration.evaluate_registration(source, target,
                                                               config.correspondence[-1], T)
     pairs = np.asarray(result.correspondence_set)
@@ -200,10 +205,78 @@ def register(source_cam: np.ndarray, target_world: np.ndarray, T_init: np.ndarra
     return Registration(T, float(result.fitness), rmse, cov)
 
 
+def _trusted(reg: Registration, config: StepCheckConfig) -> bool:
+    return (reg.fitness >= config.min_fitness and reg.rmse <= config.max_rmse
+            and reg.covariance is not None)
+
+
+def _guesses(cameras: list[np.ndarray], predicted: np.ndarray, fallback: bool
+             ) -> list[np.ndarray]:
+    """Starting poses of a keyframe's registration: the odometry's prediction, then (when
+    ``fallback``) no motion since the last of ``cameras`` (the window, oldest first) and that
+    keyframe's own motion once more."""
+    guesses = [predicted]
+    if fallback:
+        guesses.append(cameras[-1])
+        if len(cameras) >= 2:
+            guesses.append(cameras[-1] @ invert_T(cameras[-2]) @ cameras[-1])
+    return guesses
+
+
 def _contradiction(odo_step: np.ndarray, odo_cov: np.ndarray, reg_step: np.ndarray,
                    reg_cov: np.ndarray) -> float:
     e = pose3_log(invert_T(odo_step) @ reg_step)
     return float(e @ np.linalg.solve(odo_cov + reg_cov, e))
+
+
+def measure_step(points: np.ndarray, window: list[tuple[np.ndarray, np.ndarray]],
+                 odo_step: np.ndarray, odo_covariance: np.ndarray, index: int,
+                 config: StepCheckConfig = StepCheckConfig(), name: str = "keyframe"
+                 ) -> CheckedStep | None:
+    """One keyframe's step from the one before, as its object points measure it.
+
+    ``points``: the keyframe's object points (camera frame, ``object_points``); ``window``: the
+    (T_world_cam, object points) of the keyframes before it, oldest first, the last one the
+    step's start; ``odo_step`` and ``odo_covariance``: the odometry's step and its covariance.
+    None when the objects cannot judge the step (too few points, no trusted registration, or an
+    odometry tighter than the registration). ``index`` is the step's index in the result."""
+    if not window:
+        return None
+    cameras = [T for T, _ in window]
+    previous = cameras[-1]
+    predicted = previous @ odo_step
+    target = [transform_points(T, p) for T, p in window if len(p)]
+    n_target = sum(map(len, target))
+    if len(points) < config.min_points or n_target < config.min_points:
+        log.debug("%s: %d object points (window %d), not checked", name, len(points), n_target)
+        return None
+    target_points = np.concatenate(target)
+    for guess in _guesses(cameras, predicted, config.fallback_guesses):
+        reg = register(points, target_points, guess, config)
+        if _trusted(reg, config):
+            break
+    if not _trusted(reg, config):
+        log.debug("%s: registration not trusted (fitness %.2f, rmse %.4f m)", name, reg.fitness,
+                  reg.rmse)
+        return None
+    reg_step = nearest_rigid(invert_T(previous) @ reg.T_world_cam)
+    reg_cov = reg.covariance + config.noise.floor(reg_step)
+    reg_cov = 0.5 * (reg_cov + reg_cov.T)
+    if np.trace(odo_covariance[3:, 3:]) < np.trace(reg_cov[3:, 3:]):
+        log.debug("%s: the odometry step is tighter than the registration, kept", name)
+        return None
+    d2 = _contradiction(odo_step, odo_covariance, reg_step, reg_cov)
+    correction = invert_T(predicted) @ reg.T_world_cam
+    moved = float(np.linalg.norm(correction[:3, 3]))
+    turned = float(np.degrees(np.linalg.norm(so3_log(correction[:3, :3]))))
+    contradicted = d2 > config.gate and (moved > config.min_translation
+                                          or turned > config.min_rotation_deg)
+    if contradicted:
+        log.info("%s: the objects contradict the odometry step by %.3f m, %.2f deg "
+                 "(Mahalanobis^2 %.0f, fitness %.2f, rmse %.4f m)", name, moved, turned, d2,
+                 reg.fitness, reg.rmse)
+    return CheckedStep(index, reg_step, reg_cov, reg.fitness, reg.rmse, d2, moved, turned,
+                       contradicted)
 
 
 def check_steps(frames: list[RGBDFrame], odometry_poses: list[np.ndarray],
@@ -220,35 +293,13 @@ def check_steps(frames: list[RGBDFrame], odometry_poses: list[np.ndarray],
     steps: list[CheckedStep] = []
     for k in range(1, len(frames)):
         odo_step = invert_T(odometry_poses[k - 1]) @ odometry_poses[k]
-        predicted = cameras[k - 1] @ odo_step
-        cameras.append(predicted)
-        window = range(max(0, k - config.window), k)
-        target = [transform_points(cameras[j], points[j]) for j in window if len(points[j])]
-        if len(points[k]) < config.min_points or sum(map(len, target)) < config.min_points:
-            continue
-        reg = register(points[k], np.concatenate(target), predicted, config)
-        if reg.fitness < config.min_fitness or not reg.rmse <= config.max_rmse \
-                or reg.covariance is None:
-            continue
-        reg_step = invert_T(cameras[k - 1]) @ reg.T_world_cam
-        reg_cov = reg.covariance + config.noise.floor(reg_step)
-        reg_cov = 0.5 * (reg_cov + reg_cov.T)
-        if np.trace(step_covariances[k - 1][3:, 3:]) < np.trace(reg_cov[3:, 3:]):
-            continue  # the odometry claims more than the objects can measure
-        d2 = _contradiction(odo_step, step_covariances[k - 1], reg_step, reg_cov)
-        correction = invert_T(predicted) @ reg.T_world_cam
-        moved = float(np.linalg.norm(correction[:3, 3]))
-        turned = float(np.degrees(np.linalg.norm(so3_log(correction[:3, :3]))))
-        contradicted = d2 > config.gate and (moved > config.min_translation
-                                              or turned > config.min_rotation_deg)
-        if contradicted:
-            log.info("keyframe step %d -> %d: the objects contradict the odometry by %.3f m, "
-                     "%.2f deg (Mahalanobis^2 %.0f, fitness %.2f, rmse %.4f m)",
-                     frames[k - 1].index, frames[k].index, moved, turned, d2, reg.fitness,
-                     reg.rmse)
-        steps.append(CheckedStep(k - 1, reg_step, reg_cov, reg.fitness, reg.rmse, d2, moved,
-                                 turned, contradicted))
-        cameras[k] = reg.T_world_cam
+        window = [(cameras[j], points[j]) for j in range(max(0, k - config.window), k)]
+        step = measure_step(points[k], window, odo_step, step_covariances[k - 1], k - 1, config,
+                            f"keyframe step {frames[k - 1].index} -> {frames[k].index}")
+        if step is not None:
+            steps.append(step)
+        cameras.append(nearest_rigid(cameras[k - 1] @ (odo_step if step is None
+                                                     else step.T_prev_cur)))
     return StepCheck(cameras, steps)
 
 
