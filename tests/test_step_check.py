@@ -181,3 +181,12 @@ def test_the_incremental_mapper_measures_the_steps_too(keyframes):
     last = keyframes[-1]
     assert _error(last.T_world_cam, checked.T_world_cam[last.index])[0] < 0.05
     assert _error(last.T_world_cam, plain.T_world_cam[last.index])[0] > 0.15
+
+
+def test_a_robust_odometry_model_without_a_covariance_is_not_checked(keyframes):
+    robust = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(3.0),
+                                            gtsam.noiseModel.Isotropic.Sigma(6, 0.02))
+    odometry = _odometry_with_a_jump(keyframes, 2, make_T(np.eye(3), np.array([0.3, 0, 0])))
+    problem = BatchProblem(keyframes, odometry, robust, AnalyticPrior(), BackendConfig())
+    problem.check_odometry()
+    assert problem.checked_steps == []

@@ -31,7 +31,7 @@ from gom_graph.graph.objects import (LatentRefiner, ObjectRecord, default_refine
                                      object_values, state_pose, with_camera, with_pose)
 from gom_graph.graph.observation_factors import (ObjectFactorKeys, add_observation_factors,
                                                  factor_config, point_config)
-from gom_graph.graph.odometry_noise import robust_odometry, step_noise_models
+from gom_graph.graph.odometry_noise import noise_covariance, robust_odometry, step_noise_models
 from gom_graph.graph.reanchor import anchored_pose, better_pose, mean_correction, needs_reanchor
 from gom_graph.graph.refinement import Refinement
 from gom_graph.graph.step_check import CheckedStep, check_steps, failure_covariance, step_factor
@@ -83,7 +83,7 @@ class BatchProblem:
         if not self.config.step_check.enabled or len(self.order) < 2:
             return
         frames = [self.frames[f] for f in self.order]
-        covariances = [np.asarray(m.covariance()) for m in self.base_step_noises]
+        covariances = [noise_covariance(m) for m in self.base_step_noises]
         check = check_steps(frames, [self.odometry[f] for f in self.order], covariances,
                             self.config.step_check)
         self.cameras = {f: T for f, T in zip(self.order, check.cameras)}

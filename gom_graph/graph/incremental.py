@@ -21,7 +21,7 @@ from gom_graph.factors.priors import odometry_factor, pose_prior
 from gom_graph.graph import keys
 from gom_graph.graph.backend_config import BackendConfig
 from gom_graph.graph.object_layer import ObjectLayer, ObjectLayerConfig
-from gom_graph.graph.odometry_noise import step_noise_model, step_noise_models
+from gom_graph.graph.odometry_noise import noise_covariance, step_noise_model, step_noise_models
 from gom_graph.graph.objects import LatentRefiner
 from gom_graph.graph.refinement import Refinement
 from gom_graph.graph.step_check import (CheckedStep, failure_covariance, measure_step,
@@ -123,11 +123,12 @@ class IncrementalMapper:
         """The step to ``frame`` as its object points measure it against the last keyframes
         (at their current estimates); None when off, when the step's noise has no covariance
         (a robust model) or when the objects cannot judge it."""
-        if points is None or not self._window or not hasattr(noise, "covariance"):
+        covariance = noise_covariance(noise)
+        if points is None or not self._window or covariance is None:
             return None
         window = [(self.isam.calculateEstimatePose3(keys.camera_key(f)).matrix(), p)
                   for f, p in self._window]
-        step = measure_step(points, window, odo_step, np.asarray(noise.covariance()),
+        step = measure_step(points, window, odo_step, covariance,
                             len(self.checked_steps), self.config.step_check,
                             f"keyframe {frame.index}")
         if step is not None:

@@ -49,3 +49,10 @@ def robust_odometry(noise: gtsam.noiseModel.Base, k: float | None) -> gtsam.nois
     if k < 0:
         raise InputError(f"odometry robust threshold must be positive, got {k}")
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), noise)
+
+
+def noise_covariance(noise: gtsam.noiseModel.Base) -> np.ndarray | None:
+    """The 6 x 6 covariance of a Gaussian step model; None for one without (a robust model)."""
+    if not hasattr(noise, "covariance"):
+        return None
+    return np.asarray(noise.covariance(), dtype=np.float64)

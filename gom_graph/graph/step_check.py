@@ -230,7 +230,7 @@ def _contradiction(odo_step: np.ndarray, odo_cov: np.ndarray, reg_step: np.ndarr
 
 
 def measure_step(points: np.ndarray, window: list[tuple[np.ndarray, np.ndarray]],
-                 odo_step: np.ndarray, odo_covariance: np.ndarray, index: int,
+                 odo_step: np.ndarray, odo_covariance: np.ndarray | None, index: int,
                  config: StepCheckConfig = StepCheckConfig(), name: str = "keyframe"
                  ) -> CheckedStep | None:
     """One keyframe's step from the one before, as its object points measure it.
@@ -239,8 +239,9 @@ def measure_step(points: np.ndarray, window: list[tuple[np.ndarray, np.ndarray]]
     (T_world_cam, object points) of the keyframes before it, oldest first, the last one the
     step's start; ``odo_step`` and ``odo_covariance``: the odometry's step and its covariance.
     None when the objects cannot judge the step (too few points, no trusted registration, or an
-    odometry tighter than the registration). ``index`` is the step's index in the result."""
-    if not window:
+    odometry tighter than the registration, or no odometry covariance: a robust model).
+    ``index`` is the step's index in the result."""
+    if not window or odo_covariance is None:
         return None
     cameras = [T for T, _ in window]
     previous = cameras[-1]
@@ -280,11 +281,11 @@ def measure_step(points: np.ndarray, window: list[tuple[np.ndarray, np.ndarray]]
 
 
 def check_steps(frames: list[RGBDFrame], odometry_poses: list[np.ndarray],
-                step_covariances: list[np.ndarray], config: StepCheckConfig = StepCheckConfig()
-                ) -> StepCheck:
+                step_covariances: list[np.ndarray | None],
+                config: StepCheckConfig = StepCheckConfig()) -> StepCheck:
     """The keyframes' cameras placed by the objects where they can judge, and every registered
     step (module docstring). ``step_covariances[i]`` is the odometry covariance of step
-    ``i`` -> ``i + 1``."""
+    ``i`` -> ``i + 1`` (None: that step is not checked)."""
     if len(odometry_poses) != len(frames) or len(step_covariances) != max(len(frames) - 1, 0):
         raise InputError(f"{len(frames)} keyframes need as many poses and one covariance per "
                          f"step, got {len(odometry_poses)} and {len(step_covariances)}")
