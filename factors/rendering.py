@@ -79,7 +79,8 @@ class RenderFactorConfig:
     not independent measurements (the shape's misfit is shared by all of them), so one per pixel
     (1.0) made the objects pull precise odometry off: host drift of 0.7 cm became 1.0 cm on the
     graph benchmark's synthetic scenes; 0.1 gives 0.6 cm there and the lowest ATE for kiss-icp and
-    open3d odometry too, 0.03 a larger IoU gap (benchmarks/RESULTS.md)."""
+    open3d odometry too, 0.03 a larger IoU gap (benchmarks/RESULTS.md). The back-end scales the
+    objects' weak priors with it (``graph.objects.object_prior_factors``)."""
     render: RenderConfig = RenderConfig(n_samples=32)
     """Volume-rendering settings used inside the factor (the back-end passes the mapper's)."""
     seed: int = 0

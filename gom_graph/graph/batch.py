@@ -68,18 +68,19 @@ class BatchProblem:
         self.last_graph: gtsam.NonlinearFactorGraph | None = None
         self.last_values: gtsam.Values | None = None
         self.n_reanchored = 0
+        """Objects that took their re-anchored pose, over all solves."""
         self.n_refinements_undone = 0
+        """Latent refinements undone because they raised the objective (``keep_better``)."""
         self.n_solves_rejected = 0
+        """Graph solves not taken because they moved a camera implausibly far (``implausible``)."""
         self.checked_steps: list[CheckedStep] = []
         """Keyframe steps the objects' depth measured (``check_odometry``): each is a factor of
         the chain; the odometry factor of a step they contradict has the failure covariance."""
-        """Graph solves not taken because they moved a camera implausibly far (``implausible``)."""
-        """Latent refinements undone because they raised the objective (``keep_better``)."""
-        """Objects that took their re-anchored pose, over all solves."""
 
     def check_odometry(self) -> None:
-        """``graph.step_check``: steps the objects' depth contradicts are replaced, and the
-        cameras after them moved with the correction (before association)."""
+        """``graph.step_check``, before association: the steps the objects' depth measures
+        become factors of the chain and start the cameras; the odometry factor of a step they
+        contradict gets the failure covariance."""
         if not self.config.step_check.enabled or len(self.order) < 2:
             return
         frames = [self.frames[f] for f in self.order]
