@@ -178,10 +178,14 @@ def register(source_cam: np.ndarray, target_world: np.ndarray, T_init: np.ndarra
     """``T_world_cam`` that lays the camera-frame ``source_cam`` on ``target_world``
     (point-to-plane ICP from ``T_init``, one stage per correspondence distance), with the fit
     of the last stage's pairs."""
+    return _register_clouds(_cloud(source_cam, config.voxel_size, normals=False),
+                            _cloud(target_world, config.voxel_size, normals=True), T_init, config)
+
+
+def _register_clouds(source, target, T_init: np.ndarray, config: StepCheckConfig) -> Registration:
+    """``register`` on clouds already thinned (the target with normals)."""
     import open3d as o3d
 
-    source = _cloud(source_cam, config.voxel_size, normals=False)
-    target = _cloud(target_world, config.voxel_size, normals=True)
     T = nearest_rigid(T_init)
     estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
     criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=config.icp_iterations)
@@ -251,9 +255,10 @@ def measure_step(points: np.ndarray, window: list[tuple[np.ndarray, np.ndarray]]
     if len(points) < config.min_points or n_target < config.min_points:
         log.debug("%s: %d object points (window %d), not checked", name, len(points), n_target)
         return None
-    target_points = np.concatenate(target)
+    source_cloud = _cloud(points, config.voxel_size, normals=False)
+    target_cloud = _cloud(np.concatenate(target), config.voxel_size, normals=True)
     for guess in _guesses(cameras, predicted, config.fallback_guesses):
-        reg = register(points, target_points, guess, config)
+        reg = _register_clouds(source_cloud, target_cloud, guess, config)
         if _trusted(reg, config):
             break
     if not _trusted(reg, config):
