@@ -94,6 +94,16 @@ def found(summary: pipeline.RunSummary) -> dict[int, dict]:
             if m["iou_aabb"] >= FOUND_IOU}
 
 
+def right_categories(path: Path, summary: pipeline.RunSummary, ids: set[int]) -> int:
+    """How many of the ground-truth objects ``ids`` were matched by a mapped object of their
+    own category (the dataset's label or the one ``--prompt auto`` chose)."""
+    truth = {g.object_id: g.category for g in SyntheticSequence(path).ground_truth(load_meshes=False)}
+    category = {o.object_id: o.category for o in summary.result.objects}
+    return sum(int(m["ground_truth_id"]) in ids
+               and category.get(k) == truth.get(int(m["ground_truth_id"]))
+               for k, m in summary.object_metrics.items() if m["iou_aabb"] >= FOUND_IOU)
+
+
 def synthetic(args: argparse.Namespace) -> None:
     rows, cd_pairs = [], []
     with tempfile.TemporaryDirectory() as tmp:
@@ -107,8 +117,9 @@ def synthetic(args: argparse.Namespace) -> None:
                 hits = {k: v for k, v in found(summary).items() if k in visible}
                 false = len(summary.result.objects) - len(summary.object_metrics)
                 runs[name] = hits
+                named = right_categories(path, summary, set(hits))
                 rows.append([path.name, name, len(visible), len(hits), false,
-                             len(summary.result.objects), time.perf_counter() - start])
+                             len(summary.result.objects), time.perf_counter() - start, named])
                 ious = {int(m["ground_truth_id"]): round(float(m["iou_aabb"]), 3)
                         for m in summary.object_metrics.values()}
                 missed = sorted(visible - set(hits))
@@ -122,15 +133,17 @@ def synthetic(args: argparse.Namespace) -> None:
             cd_pairs += [(runs["dataset"][k]["chamfer"], runs["geometric"][k]["chamfer"]) for k in both
                          if "chamfer" in runs["dataset"][k] and "chamfer" in runs["geometric"][k]]
     print(f"\nCommand: `{command_line()}`\n")
-    print("| scene | masks | visible objects | found (IoU >= 0.5) | false objects | mapped | s |")
-    print("|---|---|---|---|---|---|---|")
+    print("| scene | masks | visible objects | found (IoU >= 0.5) | false objects | mapped | "
+          "found with the true category | s |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[6]:.0f} |")
+        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[7]} | {r[6]:.0f} |")
     for name in args.sources:
         sel = [r for r in rows if r[1] == name]
         print(f"\n{name}: found {sum(r[3] for r in sel)}/{sum(r[2] for r in sel)} "
               f"({sum(r[3] for r in sel) / max(sum(r[2] for r in sel), 1):.0%}), false objects per "
-              f"scene mean {np.mean([r[4] for r in sel]):.2f} max {max(r[4] for r in sel)}")
+              f"scene mean {np.mean([r[4] for r in sel]):.2f} max {max(r[4] for r in sel)}, "
+              f"true category {sum(r[7] for r in sel)} of the {sum(r[3] for r in sel)} found")
     if cd_pairs:
         d, g = np.array(cd_pairs).T
         print(f"CD on the {len(cd_pairs)} objects both found: dataset {100 * d.mean():.2f} cm, "
@@ -222,18 +235,25 @@ def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tup
     return list(prior.categories), fits
 
 
-def chosen_with(scores: list, weight: float) -> str:
-    """The candidate an energy weight of ``weight`` chooses from the same fits."""
-    return min(scores, key=lambda s: s.observation_loss + weight * s.energy
-               if np.isfinite(s.observation_loss + weight * s.energy) else float("inf")).category
+def chosen_with(scores: list, weight: float, size_weight: float = 0.0) -> str:
+    """The candidate an energy weight of ``weight`` and a size weight of ``size_weight``
+    choose from the same fits."""
+    def score(s) -> float:
+        value = s.observation_loss + weight * s.energy + size_weight * s.size_nll
+        return value if np.isfinite(value) else float("inf")
+
+    return min(scores, key=score).category
 
 
 def categorise(args: argparse.Namespace) -> None:
-    cat_config = CategoriseConfig(iterations=args.iterations, energy_weight=args.energy_weight)
+    cat_config = CategoriseConfig(iterations=args.iterations, energy_weight=args.energy_weight,
+                                  size_weight=args.size_weight)
     categories, fits = category_fits(args, cat_config)
-    pairs = [(true, chosen_with(scores, cat_config.energy_weight)) for true, scores in fits]
+    pairs = [(true, chosen_with(scores, cat_config.energy_weight, cat_config.size_weight))
+             for true, scores in fits]
     print(f"\nCommand: `{command_line()}`\n\n{len(pairs)} objects, energy weight "
-          f"{cat_config.energy_weight:g}, rows: true, columns: chosen\n")
+          f"{cat_config.energy_weight:g}, size weight {cat_config.size_weight:g}, rows: true, "
+          f"columns: chosen\n")
     print("| true \\ chosen | " + " | ".join(categories) + " |")
     print("|---" * (len(categories) + 1) + "|")
     for true in categories:
@@ -242,12 +262,19 @@ def categorise(args: argparse.Namespace) -> None:
     accuracy = np.mean([t == c for t, c in pairs]) if pairs else float("nan")
     print(f"\naccuracy {accuracy:.1%} ({sum(t == c for t, c in pairs)}/{len(pairs)}), "
           f"chance {1 / len(categories):.0%}")
-    if args.energy_weights:
-        print("\nThe same fits scored with other energy weights (the fit does not depend on it):\n")
-        print("| energy weight | accuracy |\n|---|---|")
-        for weight in args.energy_weights:
-            hits = sum(true == chosen_with(scores, weight) for true, scores in fits)
-            print(f"| {weight:g} | {hits / max(len(fits), 1):.1%} ({hits}/{len(fits)}) |")
+    if args.energy_weights or args.size_weights:
+        energies = args.energy_weights or [cat_config.energy_weight]
+        sizes = args.size_weights or [cat_config.size_weight]
+        print("\nThe same fits scored with other weights (the fit does not depend on them; "
+              "rows: energy weight, columns: size weight):\n")
+        print("| energy \\ size | " + " | ".join(f"{w:g}" for w in sizes) + " |")
+        print("|---" * (len(sizes) + 1) + "|")
+        for weight in energies:
+            cells = []
+            for size_weight in sizes:
+                hits = sum(true == chosen_with(scores, weight, size_weight) for true, scores in fits)
+                cells.append(f"{hits / max(len(fits), 1):.1%} ({hits}/{len(fits)})")
+            print(f"| {weight:g} | " + " | ".join(cells) + " |")
 
 
 def timing(args: argparse.Namespace) -> None:
@@ -339,6 +366,9 @@ def main() -> None:
     p.add_argument("--max-objects", type=int, default=35)
     p.add_argument("--iterations", type=int, default=CategoriseConfig.iterations)
     p.add_argument("--energy-weight", type=float, default=CategoriseConfig.energy_weight)
+    p.add_argument("--size-weight", type=float, default=CategoriseConfig.size_weight)
+    p.add_argument("--size-weights", type=float, nargs="*", default=[],
+                   help="also score the same fits with these size weights")
     p.add_argument("--energy-weights", type=float, nargs="*", default=[],
                    help="also score the same fits with these energy weights")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",

@@ -22,6 +22,7 @@ from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.data.trajectory import make_trajectory
 from gom_graph.errors import InputError
 from gom_graph.geometry import rot_z
+from gom_graph.mapping.initialisation import PoseInitConfig
 from gom_graph.masks import geometric, run_mask_stage
 from gom_graph.masks.auto import auto_choice
 from gom_graph.masks.base import UNLABELLED
@@ -412,6 +413,46 @@ def test_prompt_auto_picks_the_lowest_posterior_score():
     assert best == "chair"  # with a weak prior term the observation loss decides
     assert isinstance(scores[0], CandidateScore) and scores[0].score == pytest.approx(1.5)
 
+
+
+def test_size_nll_counts_only_the_seen_axes_and_the_spread():
+    from gom_graph.masks.categorise import size_nll
+    from gom_graph.prior.sizes import SizeDistribution
+
+    sizes = SizeDistribution((1.0, 0.5, 0.4), tuple(np.log([1.0, 0.5, 0.4])), (0.1, 0.1, 0.1))
+    assert size_nll(None, np.ones(3), [False] * 3) == 0.0
+    at_mean = size_nll(sizes, np.array([1.0, 0.5, 0.4]), [False] * 3)
+    assert at_mean == pytest.approx(np.log(0.1))
+    # a wrong depth that the views did not see does not count; a wrong height does
+    assert size_nll(sizes, np.array([3.0, 0.5, 0.4]), [True, False, False]) == pytest.approx(at_mean)
+    assert size_nll(sizes, np.array([1.0, 0.5, 1.2]), [True, False, False]) > at_mean + 10
+    wide = SizeDistribution((1.0, 0.5, 0.4), tuple(np.log([1.0, 0.5, 0.4])), (0.5, 0.5, 0.5))
+    assert size_nll(wide, np.array([1.0, 0.5, 0.4]), [False] * 3) > at_mean  # broader, less likely
+
+
+def test_prompt_auto_size_vote_picks_the_category_of_the_seen_size():
+    from gom_graph.prior.sizes import SizeDistribution
+    from gom_graph.types import ObjectPose
+
+    mapper = ScoringMapper({"chair": 0.5, "table": 0.5}, liked="none")
+    sizes = {"chair": SizeDistribution((0.25, 0.25, 0.45), tuple(np.log([0.25, 0.25, 0.45])),
+                                       (0.1, 0.1, 0.1)),
+             "table": SizeDistribution((0.5, 0.8, 0.37), tuple(np.log([0.5, 0.8, 0.37])),
+                                       (0.1, 0.1, 0.1))}
+    mapper.prior.size_distribution = lambda prompt: sizes[prompt]
+    mapper.config = SimpleNamespace(icp=PoseInitConfig())
+    table_pose = ObjectPose(np.eye(3), np.array([0.0, 0.0, 0.37]), np.array([0.5, 0.8, 0.37]))
+    mapper.initialise = lambda batch, prompt: SimpleNamespace(z=prompt, category=prompt,
+                                                              pose=lambda: table_pose)
+    mapper.prepare = lambda observations: SimpleNamespace(
+        points_world=np.zeros((4, 3)), camera_centres=np.array([[3.0, 0.5, 1.5], [3.0, -0.5, 1.5]]))
+    best, scores = choose_category(mapper, [object()], CategoriseConfig(size_weight=0.0))
+    assert all(s.size_nll != 0 for s in scores) and best == "chair"  # a tie: the first
+    best, scores = choose_category(mapper, [object()], CategoriseConfig(size_weight=0.1))
+    assert best == "table"
+    by = {s.category: s for s in scores}
+    assert by["chair"].score == pytest.approx(by["chair"].observation_loss
+                                              + 3.0 * by["chair"].energy + 0.1 * by["chair"].size_nll)
 
 # ----------------------------------------------------------------------------- CLI
 def test_a_map_without_objects_says_why_and_exits_2(tmp_path, monkeypatch):

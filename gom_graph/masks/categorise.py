@@ -3,9 +3,12 @@
 For each candidate category the object is fitted briefly (ICP initialisation with the
 category's mean shape, then ``iterations`` observation + prior steps of the joint mode) and
 scored by the posterior: the final observation loss plus ``energy_weight`` times the prior's
-energy of the fitted latent under the category (``ShapePrior.energy``, lower = more probable).
-Every candidate is scored on the same ray batches and the same diffusion noise, so the scores
-differ only by the fit. The lowest score wins.
+energy of the fitted latent under the category (``ShapePrior.energy``, lower = more probable),
+plus ``size_weight`` times the negative log-likelihood of the fitted box's *seen* extents under
+the category's size distribution (``ShapePrior.size_distribution``; the extents the views leave
+hidden were completed from the candidate's own typical size, so they would vote for it). Every
+candidate is scored on the same ray batches and the same diffusion noise, so the scores differ
+only by the fit. The lowest score wins.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import numpy as np
 
 from gom_graph.errors import GomGraphError, InputError
 from gom_graph.mapping.hypotheses import observation_score
+from gom_graph.mapping.initialisation import hidden_axes
 from gom_graph.mapping.observations import ObjectObservation
 
 log = logging.getLogger(__name__)
@@ -33,6 +37,10 @@ class CategoriseConfig:
     energy_weight: float = 3.0
     """Weight of the prior's energy against the final observation loss (3 and 10 scored best
     of 0-1000 on the tuning objects, benchmarks/RESULTS.md)."""
+    size_weight: float = 0.1
+    """Weight of the seen extents' size negative log-likelihood (``size_nll``; 0: the size does
+    not vote). 0.1 scored best of 0-3 on the tuning objects (66.7 -> 76.2 %) and raised the
+    untuned seed from 85 to 90 % (benchmarks/RESULTS.md)."""
     energy_t_range: tuple[int, int] = (200, 800)
     """Diffusion steps the energy is averaged over."""
     energy_steps: int = 8
@@ -55,7 +63,10 @@ class CandidateScore:
     observation_loss: float
     energy: float
     score: float
-    """observation_loss + energy_weight * energy (inf when the fit failed)."""
+    """observation_loss + energy_weight * energy + size_weight * size_nll (inf when the fit
+    failed)."""
+    size_nll: float = 0.0
+    """``size_nll`` of the fitted box under the category (0 without a size distribution)."""
 
 
 def candidates_of(prior, config: CategoriseConfig) -> list[str]:
@@ -65,6 +76,19 @@ def candidates_of(prior, config: CategoriseConfig) -> list[str]:
         raise InputError("prompt auto needs candidate categories: the prior lists none, set "
                          "masks.categorise.candidates")
     return candidates
+
+
+def size_nll(sizes, half_extents: np.ndarray, hidden: list[bool]) -> float:
+    """Mean over the seen box axes of the log-normal negative log-likelihood of the metric
+    half-extents, normaliser included (``0.5 z^2 + log std``: categories differ in spread);
+    0 when ``sizes`` is None."""
+    if sizes is None:
+        return 0.0
+    seen = [i for i in range(3) if not hidden[i]] or [0, 1, 2]
+    log_h = np.log(np.clip(np.asarray(half_extents, dtype=np.float64), 1e-6, None))
+    mu, sd = np.asarray(sizes.mean_log), np.asarray(sizes.std_log)
+    return float(np.mean([0.5 * ((log_h[i] - mu[i]) / sd[i]) ** 2 + np.log(sd[i])
+                          for i in seen]))
 
 
 def score_candidate(mapper, batch, category: str, config: CategoriseConfig) -> CandidateScore:
@@ -81,8 +105,15 @@ def score_candidate(mapper, batch, category: str, config: CategoriseConfig) -> C
                                        t_range=tuple(config.energy_t_range),
                                        n_steps=config.energy_steps, n_noise=config.energy_noise,
                                        seed=config.seed))
-    score = loss + config.energy_weight * energy
-    return CandidateScore(category, loss, energy, score if np.isfinite(score) else float("inf"))
+    sizes = getattr(mapper.prior, "size_distribution", lambda prompt: None)(category)
+    size = 0.0
+    if sizes is not None:
+        pose = state.pose()
+        size = size_nll(sizes, pose.scale, hidden_axes(pose, batch.camera_centres,
+                                                       mapper.config.icp))
+    score = loss + config.energy_weight * energy + config.size_weight * size
+    return CandidateScore(category, loss, energy, score if np.isfinite(score) else float("inf"),
+                          size)
 
 
 def choose_category(mapper, observations: list[ObjectObservation], config: CategoriseConfig
