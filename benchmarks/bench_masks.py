@@ -235,11 +235,20 @@ def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tup
     return list(prior.categories), fits
 
 
-def chosen_with(scores: list, weight: float, size_weight: float = 0.0) -> str:
+def chosen_with(scores: list, weight: float, size_weight: float = 0.0,
+                size_term: str | None = None, prior=None) -> str:
     """The candidate an energy weight of ``weight`` and a size weight of ``size_weight``
-    choose from the same fits."""
+    choose from the same fits (the size term ``size_term`` recomputed from each fit's box
+    with ``prior``'s size distributions; None: the one the fits were scored with)."""
+    from gom_graph.masks.categorise import SIZE_TERMS
+
+    def size(s) -> float:
+        if size_term is None or s.half_extents is None:
+            return s.size_nll
+        return SIZE_TERMS[size_term](prior.size_distribution(s.category), s.half_extents, s.hidden)
+
     def score(s) -> float:
-        value = s.observation_loss + weight * s.energy + size_weight * s.size_nll
+        value = s.observation_loss + weight * s.energy + size_weight * size(s)
         return value if np.isfinite(value) else float("inf")
 
     return min(scores, key=score).category
@@ -247,7 +256,7 @@ def chosen_with(scores: list, weight: float, size_weight: float = 0.0) -> str:
 
 def categorise(args: argparse.Namespace) -> None:
     cat_config = CategoriseConfig(iterations=args.iterations, energy_weight=args.energy_weight,
-                                  size_weight=args.size_weight)
+                                  size_weight=args.size_weight, max_views=args.max_views)
     categories, fits = category_fits(args, cat_config)
     pairs = [(true, chosen_with(scores, cat_config.energy_weight, cat_config.size_weight))
              for true, scores in fits]
@@ -262,19 +271,24 @@ def categorise(args: argparse.Namespace) -> None:
     accuracy = np.mean([t == c for t, c in pairs]) if pairs else float("nan")
     print(f"\naccuracy {accuracy:.1%} ({sum(t == c for t, c in pairs)}/{len(pairs)}), "
           f"chance {1 / len(categories):.0%}")
-    if args.energy_weights or args.size_weights:
+    if args.energy_weights or args.size_weights or args.size_terms:
+        from gom_graph.prior.bundled import BundledPrior
+
+        prior = BundledPrior.load()
         energies = args.energy_weights or [cat_config.energy_weight]
         sizes = args.size_weights or [cat_config.size_weight]
-        print("\nThe same fits scored with other weights (the fit does not depend on them; "
-              "rows: energy weight, columns: size weight):\n")
-        print("| energy \\ size | " + " | ".join(f"{w:g}" for w in sizes) + " |")
-        print("|---" * (len(sizes) + 1) + "|")
-        for weight in energies:
-            cells = []
-            for size_weight in sizes:
-                hits = sum(true == chosen_with(scores, weight, size_weight) for true, scores in fits)
-                cells.append(f"{hits / max(len(fits), 1):.1%} ({hits}/{len(fits)})")
-            print(f"| {weight:g} | " + " | ".join(cells) + " |")
+        for term in args.size_terms or [cat_config.size_term]:
+            print(f"\nThe same fits scored with other weights, size term {term} (the fit does "
+                  "not depend on them; rows: energy weight, columns: size weight):\n")
+            print("| energy \\ size | " + " | ".join(f"{w:g}" for w in sizes) + " |")
+            print("|---" * (len(sizes) + 1) + "|")
+            for weight in energies:
+                cells = []
+                for size_weight in sizes:
+                    hits = sum(true == chosen_with(scores, weight, size_weight, term, prior)
+                               for true, scores in fits)
+                    cells.append(f"{hits / max(len(fits), 1):.1%} ({hits}/{len(fits)})")
+                print(f"| {weight:g} | " + " | ".join(cells) + " |")
 
 
 def timing(args: argparse.Namespace) -> None:
@@ -365,10 +379,13 @@ def main() -> None:
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--max-objects", type=int, default=35)
     p.add_argument("--iterations", type=int, default=CategoriseConfig.iterations)
+    p.add_argument("--max-views", type=int, default=CategoriseConfig.max_views)
     p.add_argument("--energy-weight", type=float, default=CategoriseConfig.energy_weight)
     p.add_argument("--size-weight", type=float, default=CategoriseConfig.size_weight)
     p.add_argument("--size-weights", type=float, nargs="*", default=[],
                    help="also score the same fits with these size weights")
+    p.add_argument("--size-terms", nargs="*", default=[], help="also score the same fits with "
+                   "these size terms (masks.categorise.SIZE_TERMS names)")
     p.add_argument("--energy-weights", type=float, nargs="*", default=[],
                    help="also score the same fits with these energy weights")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",

@@ -430,6 +430,22 @@ def test_size_nll_counts_only_the_seen_axes_and_the_spread():
     assert size_nll(wide, np.array([1.0, 0.5, 0.4]), [False] * 3) > at_mean  # broader, less likely
 
 
+def test_size_lower_bound_charges_boxes_larger_than_the_category_only():
+    from gom_graph.masks.categorise import SIZE_TERMS, size_lower_bound_nll
+    from gom_graph.prior.sizes import SizeDistribution
+
+    sizes = SizeDistribution((0.25, 0.25, 0.45), tuple(np.log([0.25, 0.25, 0.45])), (0.1, 0.1, 0.1))
+    seen = [False] * 3
+    assert size_lower_bound_nll(None, np.ones(3), seen) == 0.0
+    at_mean = size_lower_bound_nll(sizes, np.array([0.25, 0.25, 0.45]), seen)
+    assert at_mean == pytest.approx(np.log(2.0))  # half the category is at least this large
+    small = size_lower_bound_nll(sizes, np.array([0.05, 0.05, 0.1]), seen)
+    large = size_lower_bound_nll(sizes, np.array([1.0, 1.0, 1.0]), seen)
+    assert small < 1e-3 < at_mean < large  # an occluded glimpse costs nothing, a bed-sized box does
+    assert set(SIZE_TERMS) == {"two-sided", "lower-bound"}
+    with pytest.raises(InputError, match="size_term"):
+        CategoriseConfig(size_term="both")
+
 def test_prompt_auto_size_vote_picks_the_category_of_the_seen_size():
     from gom_graph.prior.sizes import SizeDistribution
     from gom_graph.types import ObjectPose

@@ -41,6 +41,9 @@ class CategoriseConfig:
     """Weight of the seen extents' size negative log-likelihood (``size_nll``; 0: the size does
     not vote). 0.1 scored best of 0-3 on the tuning objects (66.7 -> 76.2 %) and raised the
     untuned seed from 85 to 90 % (benchmarks/RESULTS.md)."""
+    size_term: str = "two-sided"
+    """How the seen extents vote (``SIZE_TERMS``): ``two-sided``, their log-normal density;
+    ``lower-bound``, the chance that the category's objects are at least that large."""
     energy_t_range: tuple[int, int] = (200, 800)
     """Diffusion steps the energy is averaged over."""
     energy_steps: int = 8
@@ -54,6 +57,13 @@ class CategoriseConfig:
     seed: int = 0
     """Seed of the energy's noise and the loss batches (shared by every candidate)."""
 
+    def __post_init__(self) -> None:
+        if self.size_term not in SIZE_TERMS:
+            raise InputError(f"masks.categorise.size_term must be one of "
+                             f"{', '.join(SIZE_TERMS)}, got '{self.size_term}'")
+        if self.size_weight < 0 or self.energy_weight < 0:
+            raise InputError("masks.categorise weights must be >= 0")
+
 
 @dataclass(frozen=True)
 class CandidateScore:
@@ -66,7 +76,12 @@ class CandidateScore:
     """observation_loss + energy_weight * energy + size_weight * size_nll (inf when the fit
     failed)."""
     size_nll: float = 0.0
-    """``size_nll`` of the fitted box under the category (0 without a size distribution)."""
+    """The size term (``SIZE_TERMS[size_term]``) of the fitted box under the category (0
+    without a size distribution)."""
+    half_extents: tuple[float, float, float] | None = None
+    """The fitted box's metric half-extents (None when the fit failed)."""
+    hidden: tuple[bool, bool, bool] | None = None
+    """Which of its axes the views leave hidden (``initialisation.hidden_axes``)."""
 
 
 def candidates_of(prior, config: CategoriseConfig) -> list[str]:
@@ -91,6 +106,25 @@ def size_nll(sizes, half_extents: np.ndarray, hidden: list[bool]) -> float:
                           for i in seen]))
 
 
+def size_lower_bound_nll(sizes, half_extents: np.ndarray, hidden: list[bool]) -> float:
+    """Mean over the seen box axes of ``-log P(H >= h)`` under the log-normal: each seen
+    extent as a lower bound of the true one (occlusion and one-sided views only shorten what is
+    seen), so a box larger than the category's objects costs and a smaller one hardly does;
+    0 when ``sizes`` is None."""
+    from scipy.special import log_ndtr
+
+    if sizes is None:
+        return 0.0
+    seen = [i for i in range(3) if not hidden[i]] or [0, 1, 2]
+    log_h = np.log(np.clip(np.asarray(half_extents, dtype=np.float64), 1e-6, None))
+    mu, sd = np.asarray(sizes.mean_log), np.asarray(sizes.std_log)
+    return float(np.mean([-log_ndtr(-(log_h[i] - mu[i]) / sd[i]) for i in seen]))
+
+
+SIZE_TERMS = {"two-sided": size_nll, "lower-bound": size_lower_bound_nll}
+"""The size terms by name (``CategoriseConfig.size_term``)."""
+
+
 def score_candidate(mapper, batch, category: str, config: CategoriseConfig) -> CandidateScore:
     """The short fit of one candidate and its posterior score."""
     try:
@@ -106,14 +140,15 @@ def score_candidate(mapper, batch, category: str, config: CategoriseConfig) -> C
                                        n_steps=config.energy_steps, n_noise=config.energy_noise,
                                        seed=config.seed))
     sizes = getattr(mapper.prior, "size_distribution", lambda prompt: None)(category)
-    size = 0.0
+    size, extents, hidden = 0.0, None, None
     if sizes is not None:
         pose = state.pose()
-        size = size_nll(sizes, pose.scale, hidden_axes(pose, batch.camera_centres,
-                                                       mapper.config.icp))
+        hidden = tuple(hidden_axes(pose, batch.camera_centres, mapper.config.icp))
+        extents = tuple(float(v) for v in pose.scale)
+        size = SIZE_TERMS[config.size_term](sizes, pose.scale, hidden)
     score = loss + config.energy_weight * energy + config.size_weight * size
     return CandidateScore(category, loss, energy, score if np.isfinite(score) else float("inf"),
-                          size)
+                          size, extents, hidden)
 
 
 def choose_category(mapper, observations: list[ObjectObservation], config: CategoriseConfig
