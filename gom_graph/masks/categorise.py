@@ -93,17 +93,24 @@ def candidates_of(prior, config: CategoriseConfig) -> list[str]:
     return candidates
 
 
+def _seen_scores(sizes, half_extents: np.ndarray, hidden: list[bool]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(z, log std) of the log half-extents under the log-normal, on the seen axes (every
+    axis when none is seen)."""
+    seen = [i for i in range(3) if not hidden[i]] or [0, 1, 2]
+    log_h = np.log(np.clip(np.asarray(half_extents, dtype=np.float64), 1e-6, None))[seen]
+    mu, sd = np.asarray(sizes.mean_log)[seen], np.asarray(sizes.std_log)[seen]
+    return (log_h - mu) / sd, np.log(sd)
+
+
 def size_nll(sizes, half_extents: np.ndarray, hidden: list[bool]) -> float:
     """Mean over the seen box axes of the log-normal negative log-likelihood of the metric
     half-extents, normaliser included (``0.5 z^2 + log std``: categories differ in spread);
     0 when ``sizes`` is None."""
     if sizes is None:
         return 0.0
-    seen = [i for i in range(3) if not hidden[i]] or [0, 1, 2]
-    log_h = np.log(np.clip(np.asarray(half_extents, dtype=np.float64), 1e-6, None))
-    mu, sd = np.asarray(sizes.mean_log), np.asarray(sizes.std_log)
-    return float(np.mean([0.5 * ((log_h[i] - mu[i]) / sd[i]) ** 2 + np.log(sd[i])
-                          for i in seen]))
+    z, log_sd = _seen_scores(sizes, half_extents, hidden)
+    return float(np.mean(0.5 * z ** 2 + log_sd))
 
 
 def size_lower_bound_nll(sizes, half_extents: np.ndarray, hidden: list[bool]) -> float:
@@ -115,10 +122,8 @@ def size_lower_bound_nll(sizes, half_extents: np.ndarray, hidden: list[bool]) ->
 
     if sizes is None:
         return 0.0
-    seen = [i for i in range(3) if not hidden[i]] or [0, 1, 2]
-    log_h = np.log(np.clip(np.asarray(half_extents, dtype=np.float64), 1e-6, None))
-    mu, sd = np.asarray(sizes.mean_log), np.asarray(sizes.std_log)
-    return float(np.mean([-log_ndtr(-(log_h[i] - mu[i]) / sd[i]) for i in seen]))
+    z, _ = _seen_scores(sizes, half_extents, hidden)
+    return float(np.mean(-log_ndtr(-z)))
 
 
 SIZE_TERMS = {"two-sided": size_nll, "lower-bound": size_lower_bound_nll}
