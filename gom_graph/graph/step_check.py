@@ -209,7 +209,9 @@ def _register_clouds(source, target, T_init: np.ndarray, config: StepCheckConfig
     return Registration(T, float(result.fitness), rmse, cov)
 
 
-def _trusted(reg: Registration, config: StepCheckConfig) -> bool:
+def trusted(reg: Registration, config: StepCheckConfig) -> bool:
+    """Whether a registration is good enough to measure a step (``min_fitness``, ``max_rmse``,
+    a covariance)."""
     return (reg.fitness >= config.min_fitness and reg.rmse <= config.max_rmse
             and reg.covariance is not None)
 
@@ -259,9 +261,9 @@ def measure_step(points: np.ndarray, window: list[tuple[np.ndarray, np.ndarray]]
     target_cloud = _cloud(np.concatenate(target), config.voxel_size, normals=True)
     for guess in _guesses(cameras, predicted, config.fallback_guesses):
         reg = _register_clouds(source_cloud, target_cloud, guess, config)
-        if _trusted(reg, config):
+        if trusted(reg, config):
             break
-    if not _trusted(reg, config):
+    if not trusted(reg, config):
         log.debug("%s: registration not trusted (fitness %.2f, rmse %.4f m)", name, reg.fitness,
                   reg.rmse)
         return None
