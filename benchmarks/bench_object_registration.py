@@ -19,15 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gom_graph.geometry import invert_T, so3_log
+from gom_graph.geometry import invert_T
+from gom_graph.metrics import pose_error
 from gom_graph.graph.step_check import StepCheckConfig, object_points, register, trusted
 from gom_graph_bench.graph import DEFAULT_TUM, cabinet_frames, run_odometry
-
-
-def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
-    """(translation m, rotation deg) of ``T_true^-1 T_est``."""
-    E = invert_T(T_true) @ T_est
-    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(E[:3, :3]))))
 
 
 def main() -> None:

@@ -28,18 +28,26 @@ from gom_graph.geometry import rot_z
 from gom_graph.mapping.object_mapper import ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.prior.bundled import BundledPrior
-from gom_graph_bench.mapping import benchmark_mapper_config, spread_views, visible_frames
-
-
-def signed_yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
-    R = np.asarray(R_est).T @ np.asarray(R_true)
-    return float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+from gom_graph_bench.mapping import benchmark_mapper_config, select_views
 
 
 def turned(mesh, centre: np.ndarray, degrees: float):
     out = mesh.copy()
     out.vertices = (np.asarray(mesh.vertices) - centre) @ rot_z(np.radians(degrees)).T + centre
     return out
+
+
+def first_objects(data: Path, limit: int):
+    """(sequence folder, sequence, ground truth) of the first ``limit`` ground-truth objects,
+    counted as the mapping benchmark counts them (with or without enough views)."""
+    n = 0
+    for path in sorted(p for p in data.iterdir() if p.is_dir()):
+        sequence = SyntheticSequence(path)
+        for gt in sequence.ground_truth():
+            if n >= limit:
+                return
+            n += 1
+            yield path, sequence, gt
 
 
 def main() -> None:
@@ -54,33 +62,27 @@ def main() -> None:
     torch.set_num_threads(1)
     prior = BundledPrior.load()
     mapper = ObjectMapper(prior, benchmark_mapper_config(200))
-    rows, n = [], 0
-    for path in sorted(p for p in args.data.iterdir() if p.is_dir()):
-        sequence = SyntheticSequence(path)
-        for gt in sequence.ground_truth():
-            if n >= args.max_objects:
-                break
-            n += 1
-            frames = spread_views(visible_frames(sequence, gt.object_id, args.min_pixels),
-                                  args.views)
-            if not frames:
-                continue
-            observations = [ObjectObservation.from_instance(sequence[i], gt.object_id)
-                            for i in frames]
-            prompt = f"a {gt.category}"
-            best = mapper.pose_hypotheses(observations, prompt, prior.mean_latent(prompt))[0]
-            error = signed_yaw_error_deg(best.pose.R_world_obj, gt.pose.R_world_obj)
-            row = dict(scene=path.name, object=gt.object_id, category=gt.category,
-                       error=abs(error), flip_cd=metrics.chamfer_distance(
-                           turned(gt.mesh_world, gt.pose.t_world_obj, 180.0), gt.mesh_world))
-            if abs(error) > args.within:
-                row["turned_cd"] = metrics.chamfer_distance(
-                    turned(gt.mesh_world, gt.pose.t_world_obj, error), gt.mesh_world)
-                row["floor"] = metrics.chamfer_distance(gt.mesh_world, gt.mesh_world)
-                print(f"{path.name} object {gt.object_id} ({gt.category}): heading error "
-                      f"{abs(error):.1f} deg, turned truth {100 * row['turned_cd']:.2f} cm from "
-                      f"the truth (floor {100 * row['floor']:.2f} cm)", flush=True)
-            rows.append(row)
+    rows = []
+    for path, sequence, gt in first_objects(args.data, args.max_objects):
+        frames = select_views(sequence, gt.object_id, args.views, args.min_pixels)
+        if not frames:
+            continue
+        observations = [ObjectObservation.from_instance(sequence[i], gt.object_id)
+                        for i in frames]
+        prompt = f"a {gt.category}"
+        best = mapper.pose_hypotheses(observations, prompt, prior.mean_latent(prompt))[0]
+        error = metrics.signed_yaw_error_deg(best.pose.R_world_obj, gt.pose.R_world_obj)
+        row = dict(scene=path.name, object=gt.object_id, category=gt.category,
+                   error=abs(error), flip_cd=metrics.chamfer_distance(
+                       turned(gt.mesh_world, gt.pose.t_world_obj, 180.0), gt.mesh_world))
+        if abs(error) > args.within:
+            row["turned_cd"] = metrics.chamfer_distance(
+                turned(gt.mesh_world, gt.pose.t_world_obj, error), gt.mesh_world)
+            row["floor"] = metrics.chamfer_distance(gt.mesh_world, gt.mesh_world)
+            print(f"{path.name} object {gt.object_id} ({gt.category}): heading error "
+                  f"{abs(error):.1f} deg, turned truth {100 * row['turned_cd']:.2f} cm from "
+                  f"the truth (floor {100 * row['floor']:.2f} cm)", flush=True)
+        rows.append(row)
     misses = [r for r in rows if r["error"] > args.within]
     print(f"\nCommand: `python benchmarks/bench_yaw.py --data {args.data} --views {args.views} "
           f"--max-objects {args.max_objects}`\n")

@@ -119,11 +119,17 @@ def box_iou_aabb(a: ObjectPose, b: ObjectPose) -> float:
     return _aabb_iou(*world_aabb(a), *world_aabb(b))
 
 
+def signed_yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
+    """Heading (degrees, -180..180) about the world z axis that turns ``R_est`` onto ``R_true``
+    (``R_est^T R_true``): the signed yaw error of an upright object."""
+    R = np.asarray(R_est).T @ np.asarray(R_true)
+    return float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+
+
 def yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
     """Absolute difference (degrees, 0..180) of the headings about the world z axis of two
     rotations: the yaw error of an upright object, no symmetry taken into account."""
-    R = np.asarray(R_est).T @ np.asarray(R_true)
-    return abs(float(np.degrees(np.arctan2(R[1, 0], R[0, 0]))))
+    return abs(signed_yaw_error_deg(R_est, R_true))
 
 
 def _is_yaw_only(box: ObjectPose, tol: float = 1e-6) -> bool:
@@ -322,6 +328,12 @@ class RPEResult:
     rot_mean_deg: float
 
 
+def pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) of ``T_true^-1 T_est`` (4 x 4 poses)."""
+    E = np.linalg.inv(np.asarray(T_true, float)) @ np.asarray(T_est, float)
+    return float(np.linalg.norm(E[:3, 3])), float(np.degrees(np.linalg.norm(so3_log(E[:3, :3]))))
+
+
 def rpe(estimate, reference, delta: int = 1) -> RPEResult:
     """Relative pose error over frame pairs ``(i, i + delta)`` of K x 4 x 4 trajectories."""
     P, Q = np.asarray(estimate, float), np.asarray(reference, float)
@@ -329,13 +341,8 @@ def rpe(estimate, reference, delta: int = 1) -> RPEResult:
         raise InputError(f"RPE: trajectories must both be K x 4 x 4, got {P.shape}, {Q.shape}")
     if not 1 <= delta < len(P):
         raise InputError(f"RPE: delta {delta} must be in [1, {len(P) - 1}]")
-    trans, rots = [], []
-    for i in range(len(P) - delta):
-        rel_p = np.linalg.inv(P[i]) @ P[i + delta]
-        rel_q = np.linalg.inv(Q[i]) @ Q[i + delta]
-        E = np.linalg.inv(rel_q) @ rel_p
-        trans.append(np.linalg.norm(E[:3, 3]))
-        rots.append(np.degrees(np.linalg.norm(so3_log(E[:3, :3]))))
-    trans, rots = np.array(trans), np.array(rots)
+    errors = [pose_error(np.linalg.inv(P[i]) @ P[i + delta], np.linalg.inv(Q[i]) @ Q[i + delta])
+              for i in range(len(P) - delta)]
+    trans, rots = np.array(errors).T
     return RPEResult(delta, float(np.sqrt((trans ** 2).mean())), float(trans.mean()),
                      float(np.sqrt((rots ** 2).mean())), float(rots.mean()))
