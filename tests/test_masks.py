@@ -292,6 +292,76 @@ def test_a_sparsely_seen_object_cut_by_weak_voxels_is_joined_again():
     assert len(geometric.split_weak_links(sofa, counts, unjoined)) == 2
 
 
+def test_the_pieces_of_a_concave_object_are_joined_again_within_one_footprint():
+    # a bathtub seen over its rim: the rim and what is seen of its inside meet only along a
+    # line of mixed-depth voxels, yet most of the inside lies within the rim's floor box (70%:
+    # not the 80% of a stack, ``merge_stacked``)
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    rim = box_surface([0, 0, 0.3], [1.59, 0.9, 0.54], v)
+    inside = box_surface([0.3, 0.21, 0.0], [1.29, 1.2, 0.21], v)
+    zs = np.arange(0.21 + v, 0.3 - v / 2, v)             # mixed-depth voxels between them
+    bridge = np.stack([np.full(len(zs), 0.8), np.full(len(zs), 0.45), zs], 1)
+    points = np.concatenate([rim, inside, bridge])
+    counts = np.concatenate([np.full(len(rim) + len(inside), 10), np.ones(len(bridge), int)])
+    assert len(np.unique(geometric.connected_clusters(points, v))) == 1
+    assert len(geometric.split_weak_links(points, counts, config)) == 1
+    side_by_side = dataclasses.replace(config, rejoin_overlap=None)
+    assert len(geometric.split_weak_links(points, counts, side_by_side)) == 2
+    lo, hi = np.array([[0.0, 0.0], [0.3, 0.2]]), np.array([[1.6, 0.9], [1.3, 0.7]])
+    assert geometric.footprint_overlap(lo, hi, v) == pytest.approx(1.0)
+    lo, hi = np.array([[0.0, 0.0], [1.2, 0.0]]), np.array([[0.9, 0.6], [1.5, 0.6]])
+    assert geometric.footprint_overlap(lo, hi, v) == 0.0
+
+
+def seen_floor_around(points: np.ndarray, v: float, hidden=None) -> np.ndarray:
+    """The cell codes of a floor seen everywhere within 1 m of ``points`` but under them and
+    ``hidden`` ((lo, hi) x-y boxes)."""
+    lo, hi = points[:, :2].min(0) - 1.0, points[:, :2].max(0) + 1.0
+    xy = np.stack(np.meshgrid(np.arange(lo[0], hi[0], v), np.arange(lo[1], hi[1], v),
+                              indexing="ij"), -1).reshape(-1, 2)
+    under = geometric.cKDTree(points[:, :2]).query(xy, k=1)[0] < v
+    for box_lo, box_hi in hidden or []:
+        under |= np.all((xy >= box_lo) & (xy <= box_hi), 1)
+    return np.unique(geometric.cell_codes(xy[~under], v))
+
+
+def test_two_objects_touching_at_a_corner_are_cut_where_the_floor_between_is_seen():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    bathtub = box_surface([0, 0, 0], [1.59, 0.81, 0.54], v)
+    chair = box_surface([1.62, 0.81, 0], [2.13, 1.32, 0.9], v)  # at the tub's corner
+    points = np.concatenate([bathtub, chair])
+    assert len(np.unique(geometric.connected_clusters(points, v))) == 1
+    parts = geometric.split_footprints(points, seen_floor_around(points, v), config)
+    assert len(parts) == 2
+    in_chair = [np.isin(np.arange(len(bathtub), len(points)), p).mean() for p in parts]
+    assert max(in_chair) > 0.95 and min(in_chair) < 0.05
+    # the same L seen as two faces of one box at its corner: the box's inside is not seen
+    hidden = [(np.array([0.0, 0.0]), np.array([2.13, 1.32]))]
+    assert len(geometric.split_footprints(points, seen_floor_around(points, v, hidden), config)) == 1
+    assert len(geometric.split_footprints(bathtub, seen_floor_around(bathtub, v), config)) == 1
+    off = dataclasses.replace(config, split_footprint=None)
+    assert len(geometric.split_footprints(points, seen_floor_around(points, v), off)) == 1
+    with pytest.raises(InputError, match="split_footprint"):
+        GeometricMaskConfig(split_footprint=1.5)
+    with pytest.raises(InputError, match="split_angles"):
+        GeometricMaskConfig(split_angles=0)
+
+
+def test_room_structure_is_not_stacked_with_the_objects_in_its_footprint():
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    ceiling = np.stack(np.meshgrid(np.arange(-2, 2, v), np.arange(-2, 2, v), [0.9], indexing="ij"),
+                       -1).reshape(-1, 3)
+    table = box_surface([0, 0, 0], [0.9, 0.6, 0.75], v)
+    centres = np.concatenate([ceiling, table])
+    labels = np.r_[np.zeros(len(ceiling), int), np.ones(len(table), int)]
+    assert len(np.unique(geometric.merge_stacked(centres, labels, config))) == 2
+    small = dataclasses.replace(config, max_extent=10.0)  # as if it were an object: stacked
+    assert len(np.unique(geometric.merge_stacked(centres, labels, small))) == 1
+
+
 def test_remnants_next_to_the_floor_are_room_structure():
     config = GeometricMaskConfig()
     v = config.voxel_size

@@ -5,7 +5,10 @@
    along both in-plane axes: floor, walls, ceiling), everything at or below the floor, and
    horizontal planes that hold something inside their footprint (table tops with objects).
 3. The remaining voxels are clustered by 26-connectivity; clusters too small, too flat or too
-   large to be objects are dropped. A cluster is one instance in every keyframe.
+   large to be objects are dropped. A cluster is split where only sparsely seen voxels join
+   its parts (mixed depth between two objects), and cut where its footprint is two boxes with
+   seen floor between them (two objects touching at a corner). A cluster is one instance in
+   every keyframe.
 4. Each keyframe's mask: a pixel takes the instance of the voxel its own depth point falls in,
    so a cluster only claims the pixels where it is the visible surface (depth-tested).
 """
@@ -90,6 +93,21 @@ class GeometricMaskConfig:
     fraction of the smaller part's voxels lie next to the other part (a broad seam: the pieces
     of a sparsely seen, occluded object), not along a thin line (mixed depth between two
     objects). None: never rejoined."""
+    rejoin_overlap: float | None = 0.5
+    """Parts of a weak-link split that meet are joined again, whatever their seam, when the
+    floor footprint of their boxes overlap by at least this fraction of the smaller one's: the
+    pieces of a concave or occluded object (a bathtub's rim and its floor, seen through a gap)
+    lie within one box, two objects side by side do not. None: footprints are not compared."""
+    split_footprint: float | None = 0.7
+    """A cluster is cut in two by a vertical plane when the floor boxes of its two sides cover
+    at most this fraction of the smallest floor box of the whole (two objects touching at a
+    corner, an L; one object fills its box, seen from above) and the floor is seen in at
+    least ``split_seen_floor`` of what the cut leaves out of the box. None: never cut."""
+    split_seen_floor: float = 0.5
+    """See ``split_footprint``: what the cut leaves out must be seen empty, down to the floor
+    (the hidden inside of a box seen at a corner, two faces in an L, is not)."""
+    split_angles: int = 36
+    """Directions of the cutting plane tried, evenly over 180 degrees."""
     stack_gap: float = 0.2
     """Clusters stacked closer than this (metres), one's footprint within the other's, are one
     object (a table top over its legs)."""
@@ -116,6 +134,16 @@ class GeometricMaskConfig:
     structure_reach: float = 0.3
     """"Next to": the median distance (metres) from a cluster's voxels to the plane's own."""
 
+    def __post_init__(self) -> None:
+        for name in ("rejoin_overlap", "split_footprint"):
+            value = getattr(self, name)
+            if value is not None and not 0 < value <= 1:
+                raise InputError(f"masks.geometric.{name} must be in (0, 1] or null, got {value}")
+        if not 0 <= self.split_seen_floor <= 1:
+            raise InputError(f"masks.geometric.split_seen_floor must be in [0, 1], got "
+                             f"{self.split_seen_floor}")
+        if self.split_angles < 1:
+            raise InputError(f"masks.geometric.split_angles must be >= 1, got {self.split_angles}")
 
 @dataclass
 class VoxelMap:
@@ -461,13 +489,16 @@ def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMa
 
 
 def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
-    """``owner`` (the part of each voxel) with parts joined again where they meet along a broad
-    seam: at least ``rejoin_contact`` of the smaller part's voxels lie next to the other part.
-    Mixed depth between two objects links them along a thin line; the pieces of a sparsely
-    seen object (behind another, with few points per voxel everywhere) meet all along their
-    cut."""
-    if config.rejoin_contact is None or len(np.unique(owner)) < 2:
+    """``owner`` (the part of each voxel) with parts that meet joined again where they meet
+    along a broad seam (at least ``rejoin_contact`` of the smaller part's voxels lie next to
+    the other part) or lie within one floor box (``rejoin_overlap``). Mixed depth between two
+    objects links them along a thin line, side by side; the pieces of a sparsely seen object
+    (behind another, with few points per voxel everywhere) meet all along their cut, and the
+    pieces of a concave one (a tub's rim and its floor) share their footprint."""
+    if (config.rejoin_contact is None and config.rejoin_overlap is None) or len(np.unique(owner)) < 2:
         return owner
+    overlap = np.inf if config.rejoin_overlap is None else config.rejoin_overlap
+    contact_fraction = np.inf if config.rejoin_contact is None else config.rejoin_contact
     pairs = cKDTree(points).query_pairs(1.75 * config.voxel_size, output_type="ndarray")
     pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
     ids, index = np.unique(owner, return_inverse=True)
@@ -476,20 +507,33 @@ def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskCon
     for a, b in pairs:
         key = (int(min(index[a], index[b])), int(max(index[a], index[b])))
         contact.setdefault(key, set()).update((int(a), int(b)))
+    lo = np.array([points[index == k, :2].min(0) for k in range(len(ids))])
+    hi = np.array([points[index == k, :2].max(0) for k in range(len(ids))])
     links = [(k, l) for (k, l), voxels in contact.items()
-             if len(voxels) >= config.rejoin_contact * min(sizes[k], sizes[l])]
+             if len(voxels) >= contact_fraction * min(sizes[k], sizes[l])
+             or footprint_overlap(lo[[k, l]], hi[[k, l]], config.voxel_size) >= overlap]
     return ids[joined(len(ids), links)][index]
+
+
+def footprint_overlap(lo: np.ndarray, hi: np.ndarray, size: float) -> float:
+    """Overlap of two floor boxes (rows of ``lo``, ``hi``: their x-y corners) as a fraction of
+    the smaller box's area (sides at least one voxel ``size``)."""
+    side = np.maximum(hi - lo, size)
+    overlap = np.clip(np.minimum(hi[0], hi[1]) - np.maximum(lo[0], lo[1]), 0, None)
+    return float(np.prod(overlap) / np.prod(side, axis=1).min())
 
 
 def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
     """Labels with vertically stacked clusters joined: a cluster whose floor footprint lies
     mostly within another's and whose height range meets it within ``stack_gap`` (a table top
-    over its legs, whose joint the views do not see)."""
+    over its legs, whose joint the views do not see). Clusters larger than ``max_extent``
+    (room structure) are not stacked with anything."""
     ids = np.unique(labels)
     lo = np.array([centres[labels == i].min(0) for i in ids])
     hi = np.array([centres[labels == i].max(0) for i in ids])
     links = []
-    big = np.flatnonzero([np.sum(labels == i) >= config.holding_min_voxels for i in ids])
+    big = np.flatnonzero([np.sum(labels == i) >= config.holding_min_voxels for i in ids]
+                         & np.all(hi - lo <= config.max_extent, axis=1))  # room structure holds none
     for a in big:
         for b in big:
             overlap = np.clip(np.minimum(hi[a, :2], hi[b, :2]) - np.maximum(lo[a, :2], lo[b, :2]), 0, None)
@@ -557,9 +601,11 @@ def hugs_structure(points: np.ndarray, structure: list[tuple[Plane, cKDTree]],
 
 
 def object_clusters(vmap: VoxelMap, free: np.ndarray, structure: list[tuple[Plane, cKDTree]],
-                    config: GeometricMaskConfig) -> list[np.ndarray]:
+                    config: GeometricMaskConfig, floor: np.ndarray | None = None) -> list[np.ndarray]:
     """The clusters of the voxels ``free`` that may be objects (voxel indices), each split at
-    its weak links (``split_weak_links``)."""
+    its weak links (``split_weak_links``), then where its footprint is two boxes with seen
+    floor between them (``split_footprints``; ``floor``: the seen floor, ``floor_cells``;
+    None: not cut)."""
     labels = connected_clusters(vmap.centres[free], config.voxel_size)
     labels = merge_stacked(vmap.centres[free], labels, config) if len(labels) else labels
     out = []
@@ -572,8 +618,102 @@ def object_clusters(vmap: VoxelMap, free: np.ndarray, structure: list[tuple[Plan
             log.debug("geometric masks: dropped a cluster of %d voxels (%s)", len(members), why)
             continue
         counts = vmap.counts[members] if vmap.counts is not None else np.full(len(members), 1 << 30)
-        out += [members[part] for part in split_weak_links(vmap.centres[members], counts, config)]
+        for part in split_weak_links(vmap.centres[members], counts, config):
+            out += [members[part][cut] for cut in split_footprints(vmap.centres[members[part]],
+                                                                   floor, config)]
     return out
+
+
+def floor_cells(centres: np.ndarray, support: np.ndarray, structure: list[Plane],
+                config: GeometricMaskConfig) -> np.ndarray | None:
+    """Sorted codes (``cell_codes``) of the floor cells the keyframes see: support voxels
+    within ``floor_band`` of the floor's height. None when there is no floor."""
+    floor = floor_plane(structure, centres, config)
+    if floor is None:
+        return None
+    height = float(np.median(centres[floor.inliers, 2]))
+    seen = support & (np.abs(centres[:, 2] - height) < config.floor_band)
+    return np.unique(cell_codes(centres[seen, :2], config.voxel_size))
+
+
+def cell_codes(xy: np.ndarray, size: float) -> np.ndarray:
+    """int64 code of the floor cell (``size`` metres square) of each x-y point."""
+    ij = np.clip(np.floor(xy / size).astype(np.int64) + _OFFSET, 0, (1 << _BITS) - 1)
+    return (ij[:, 0] << _BITS) | ij[:, 1]
+
+
+def rotation_2d(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def best_footprint_cut(xy: np.ndarray, min_side: int, angles: int
+                       ) -> tuple[float, np.ndarray, float] | None:
+    """The vertical cut of the points ``xy`` whose two sides' floor boxes (in the cut's
+    frame) have the least total area: (that area over the smallest box of all points, the
+    mask of one side, the cut frame's angle), each side at least ``min_side`` points. None
+    when there are too few points."""
+    if len(xy) < 2 * min_side:
+        return None
+    best, whole = (np.inf, None), np.inf
+    for angle in np.arange(angles) * np.pi / angles:
+        uv = xy @ rotation_2d(angle)
+        whole = min(whole, float(np.prod(uv.max(0) - uv.min(0))))
+        for axis in (0, 1):
+            order = np.argsort(uv[:, axis], kind="stable")
+            u, v = uv[order, axis], uv[order, 1 - axis]
+            k = np.arange(min_side, len(xy) - min_side + 1)      # the first side: order[:k]
+            head = (np.maximum.accumulate(v) - np.minimum.accumulate(v))[k - 1]
+            tail = (np.maximum.accumulate(v[::-1]) - np.minimum.accumulate(v[::-1]))[::-1][k]
+            area = (u[k - 1] - u[0]) * head + (u[-1] - u[k]) * tail
+            i = int(np.argmin(area))
+            if area[i] < best[0]:
+                best = (float(area[i]), (angle, order[:k[i]]))
+    angle, first = best[1]
+    side = np.zeros(len(xy), bool)
+    side[first] = True
+    return best[0] / max(whole, 1e-12), side, angle
+
+
+def seen_floor_between(xy: np.ndarray, side: np.ndarray, angle: float, floor: np.ndarray,
+                       size: float) -> float:
+    """Share of the cells of the whole floor box (frame ``angle``) outside both sides' boxes
+    where the floor is seen (``floor``: sorted cell codes); 0 when there are none."""
+    uv = xy @ rotation_2d(angle)
+    lo, hi = uv.min(0), uv.max(0)
+    grid = np.stack(np.meshgrid(np.arange(lo[0], hi[0], size) + size / 2,
+                                np.arange(lo[1], hi[1], size) + size / 2, indexing="ij"), -1)
+    grid = grid.reshape(-1, 2)
+    inside = np.zeros(len(grid), bool)
+    for part in (uv[side], uv[~side]):
+        inside |= np.all((grid >= part.min(0)) & (grid <= part.max(0)), 1)
+    left = grid[~inside] @ rotation_2d(angle).T
+    if len(left) == 0 or len(floor) == 0:
+        return 0.0
+    codes = cell_codes(left, size)
+    pos = np.minimum(np.searchsorted(floor, codes), len(floor) - 1)
+    return float(np.mean(floor[pos] == codes))
+
+
+def split_footprints(points: np.ndarray, floor: np.ndarray | None, config: GeometricMaskConfig,
+                     depth: int = 2) -> list[np.ndarray]:
+    """Index arrays into ``points``: the cluster cut (``split_footprint``) where its footprint
+    is two boxes with seen floor between them and each side is an object by itself
+    (``rejection``), each side cut again while ``depth`` allows (2: up to 4 parts); the whole
+    cluster otherwise."""
+    whole = [np.arange(len(points))]
+    if config.split_footprint is None or floor is None or depth <= 0:
+        return whole
+    cut = best_footprint_cut(points[:, :2], config.min_cluster_voxels, config.split_angles)
+    if cut is None or cut[0] > config.split_footprint:
+        return whole
+    _, side, angle = cut
+    parts = [np.flatnonzero(side), np.flatnonzero(~side)]
+    if any(rejection(points[p], config) is not None for p in parts) or \
+            seen_floor_between(points[:, :2], side, angle, floor, config.voxel_size) \
+            < config.split_seen_floor:
+        return whole
+    return [p[q] for p in parts for q in split_footprints(points[p], floor, config, depth - 1)]
 
 
 def segment(frames: list[RGBDFrame], config: GeometricMaskConfig) -> VoxelInstances:
@@ -581,7 +721,8 @@ def segment(frames: list[RGBDFrame], config: GeometricMaskConfig) -> VoxelInstan
     vmap = build_voxel_map(frames, config)
     support, planes = support_and_structure(vmap.centres, config)
     structure = [(plane, cKDTree(vmap.centres[plane.inliers])) for plane in planes]
-    clusters = object_clusters(vmap, np.flatnonzero(~support), structure, config)
+    floor = floor_cells(vmap.centres, support, planes, config)
+    clusters = object_clusters(vmap, np.flatnonzero(~support), structure, config, floor)
     clusters.sort(key=len, reverse=True)
     if not clusters:
         return VoxelInstances(np.zeros(0, np.int64), np.zeros(0, np.int32))
