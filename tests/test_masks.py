@@ -257,15 +257,21 @@ def test_a_piece_of_wall_is_rejected_and_a_low_bed_is_not():
     assert geometric.rejection(bed, config) is None
 
 
+def weakly_joined(first: np.ndarray, second: np.ndarray, bridge: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Two well-seen parts (10 points per voxel) and a bridge of 1-point voxels between them."""
+    points = np.concatenate([first, second, bridge])
+    return points, np.concatenate([np.full(len(first) + len(second), 10), np.ones(len(bridge), int)])
+
+
 def test_weak_links_split_two_objects_but_not_one():
     config = GeometricMaskConfig()
     v = config.voxel_size
     table = box_surface([0, 0, 0], [0.9, 0.6, 0.75], v)
     shelf = box_surface([1.2, 0, 0], [1.5, 0.6, 1.0], v)
     xs = np.arange(0.9 + v, 1.2 - v / 2, v)              # mixed-depth voxels between them
-    bridge = np.stack([xs, np.full(len(xs), 0.3), np.full(len(xs), 0.6)], 1)
-    points = np.concatenate([table, shelf, bridge])
-    counts = np.concatenate([np.full(len(table) + len(shelf), 10), np.ones(len(bridge), int)])
+    points, counts = weakly_joined(table, shelf, np.stack([xs, np.full(len(xs), 0.3),
+                                                           np.full(len(xs), 0.6)], 1))
     assert len(np.unique(geometric.connected_clusters(points, v))) == 1  # one cluster by contact
     parts = geometric.split_weak_links(points, counts, config)
     assert len(parts) == 2 and sum(len(p) for p in parts) == len(points)
@@ -301,9 +307,8 @@ def test_the_pieces_of_a_concave_object_are_joined_again_within_one_footprint():
     rim = box_surface([0, 0, 0.3], [1.59, 0.9, 0.54], v)
     inside = box_surface([0.3, 0.21, 0.0], [1.29, 1.2, 0.21], v)
     zs = np.arange(0.21 + v, 0.3 - v / 2, v)             # mixed-depth voxels between them
-    bridge = np.stack([np.full(len(zs), 0.8), np.full(len(zs), 0.45), zs], 1)
-    points = np.concatenate([rim, inside, bridge])
-    counts = np.concatenate([np.full(len(rim) + len(inside), 10), np.ones(len(bridge), int)])
+    points, counts = weakly_joined(rim, inside, np.stack([np.full(len(zs), 0.8),
+                                                          np.full(len(zs), 0.45), zs], 1))
     assert len(np.unique(geometric.connected_clusters(points, v))) == 1
     assert len(geometric.split_weak_links(points, counts, config)) == 1
     side_by_side = dataclasses.replace(config, rejoin_overlap=None)
