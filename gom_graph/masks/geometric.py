@@ -164,6 +164,14 @@ def encode(points: np.ndarray, size: float) -> np.ndarray:
     return (ijk[:, 0] << (2 * _BITS)) | (ijk[:, 1] << _BITS) | ijk[:, 2]
 
 
+def lookup(sorted_codes: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where each of ``codes`` sits in ``sorted_codes`` (clipped to its range), and whether it
+    is there."""
+    pos = np.minimum(np.searchsorted(sorted_codes, codes), max(len(sorted_codes) - 1, 0))
+    hit = sorted_codes[pos] == codes if len(sorted_codes) else np.zeros(len(codes), bool)
+    return pos, hit
+
+
 def decode_centres(codes: np.ndarray, size: float) -> np.ndarray:
     mask = (1 << _BITS) - 1
     ijk = np.stack([(codes >> (2 * _BITS)) & mask, (codes >> _BITS) & mask, codes & mask], 1)
@@ -335,13 +343,18 @@ def plane_pieces(planes: list[Plane], centres: np.ndarray, size: float) -> list[
     return pieces
 
 
+def plane_height(plane: Plane, centres: np.ndarray) -> float:
+    """Median world height of a plane's inlier voxels, metres."""
+    return float(np.median(centres[plane.inliers, 2]))
+
+
 def floor_plane(planes: list[Plane], centres: np.ndarray, config: GeometricMaskConfig
                 ) -> Plane | None:
     """The floor among ``planes``: the horizontal room-structure plane with the lowest median
     inlier height (None when there is none)."""
     return min((p for p in planes if is_horizontal(p, config)
                 and is_room_structure(p, centres, config)),
-               key=lambda p: float(np.median(centres[p.inliers, 2])), default=None)
+               key=lambda p: plane_height(p, centres), default=None)
 
 
 @dataclass(frozen=True)
@@ -409,7 +422,7 @@ def _floor_height(frames: list[RGBDFrame], planes: list[Plane], centres: np.ndar
         near.append(points[np.abs(points @ floor.coefficients[:3] + floor.coefficients[3])
                            < config.voxel_size, 2])
     near = np.concatenate(near)
-    return float(np.median(near)) if len(near) else float(np.median(centres[floor.inliers, 2]))
+    return float(np.median(near)) if len(near) else plane_height(floor, centres)
 
 
 def support_mask(centres: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
@@ -430,10 +443,10 @@ def support_and_structure(centres: np.ndarray, config: GeometricMaskConfig
     floor = floor_plane(structure, centres, config)
     if floor is not None:
         support |= centres @ floor.coefficients[:3] + floor.coefficients[3] < config.floor_margin
-        floor_z = float(np.median(centres[floor.inliers, 2]))
+        floor_z = plane_height(floor, centres)
         for plane in planes:  # floor pieces of a not quite flat floor (depth distortion at range)
             if is_horizontal(plane, config) and \
-                    abs(float(np.median(centres[plane.inliers, 2])) - floor_z) < config.floor_band:
+                    abs(plane_height(plane, centres) - floor_z) < config.floor_band:
                 support[plane.inliers] = True
     for plane in planes:
         if (len(plane.inliers) >= config.holding_min_voxels and is_horizontal(plane, config)
@@ -631,8 +644,7 @@ def floor_cells(centres: np.ndarray, support: np.ndarray, structure: list[Plane]
     floor = floor_plane(structure, centres, config)
     if floor is None:
         return None
-    height = float(np.median(centres[floor.inliers, 2]))
-    seen = support & (np.abs(centres[:, 2] - height) < config.floor_band)
+    seen = support & (np.abs(centres[:, 2] - plane_height(floor, centres)) < config.floor_band)
     return np.unique(cell_codes(centres[seen, :2], config.voxel_size))
 
 
@@ -688,11 +700,9 @@ def seen_floor_between(xy: np.ndarray, side: np.ndarray, angle: float, floor: np
     for part in (uv[side], uv[~side]):
         inside |= np.all((grid >= part.min(0)) & (grid <= part.max(0)), 1)
     left = grid[~inside] @ rotation_2d(angle).T
-    if len(left) == 0 or len(floor) == 0:
+    if len(left) == 0:
         return 0.0
-    codes = cell_codes(left, size)
-    pos = np.minimum(np.searchsorted(floor, codes), len(floor) - 1)
-    return float(np.mean(floor[pos] == codes))
+    return float(np.mean(lookup(floor, cell_codes(left, size))[1]))
 
 
 def split_footprints(points: np.ndarray, floor: np.ndarray | None, config: GeometricMaskConfig,
@@ -738,9 +748,7 @@ def project(frame: RGBDFrame, instances: VoxelInstances, config: GeometricMaskCo
     if len(instances.codes) == 0:
         return mask
     points, pixels = frame_points(frame, config.max_depth)
-    codes = encode(points, config.voxel_size)
-    pos = np.minimum(np.searchsorted(instances.codes, codes), len(instances.codes) - 1)
-    hit = instances.codes[pos] == codes
+    pos, hit = lookup(instances.codes, encode(points, config.voxel_size))
     mask.ravel()[pixels[hit]] = instances.ids[pos[hit]]
     return mask
 
