@@ -520,8 +520,7 @@ def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskCon
     for a, b in pairs:
         key = (int(min(index[a], index[b])), int(max(index[a], index[b])))
         contact.setdefault(key, set()).update((int(a), int(b)))
-    lo = np.array([points[index == k, :2].min(0) for k in range(len(ids))])
-    hi = np.array([points[index == k, :2].max(0) for k in range(len(ids))])
+    lo, hi = part_boxes(points[:, :2], index, len(ids))
     links = [(k, l) for (k, l), voxels in contact.items()
              if len(voxels) >= contact_fraction * min(sizes[k], sizes[l])
              or footprint_overlap(lo[[k, l]], hi[[k, l]], config.voxel_size) >= overlap]
@@ -541,20 +540,28 @@ def merge_stacked(centres: np.ndarray, labels: np.ndarray, config: GeometricMask
     mostly within another's and whose height range meets it within ``stack_gap`` (a table top
     over its legs, whose joint the views do not see). Clusters larger than ``max_extent``
     (room structure) are not stacked with anything."""
-    ids = np.unique(labels)
-    lo = np.array([centres[labels == i].min(0) for i in ids])
-    hi = np.array([centres[labels == i].max(0) for i in ids])
+    ids, index = np.unique(labels, return_inverse=True)
+    lo, hi = part_boxes(centres, index, len(ids))
     links = []
-    big = np.flatnonzero([np.sum(labels == i) >= config.holding_min_voxels for i in ids]
+    big = np.flatnonzero((np.bincount(index) >= config.holding_min_voxels)
                          & np.all(hi - lo <= config.max_extent, axis=1))  # room structure holds none
     for a in big:
         for b in big:
-            overlap = np.clip(np.minimum(hi[a, :2], hi[b, :2]) - np.maximum(lo[a, :2], lo[b, :2]), 0, None)
-            area_b = np.prod(np.maximum(hi[b, :2] - lo[b, :2], config.voxel_size))
             gap = max(lo[a, 2] - hi[b, 2], lo[b, 2] - hi[a, 2])
-            if a != b and np.prod(overlap) > 0.8 * area_b and gap < config.stack_gap:
+            if a != b and gap < config.stack_gap and \
+                    footprint_overlap(lo[[a, b], :2], hi[[a, b], :2], config.voxel_size) > 0.8:
                 links.append((a, b))
-    return joined(len(ids), links)[np.searchsorted(ids, labels)]
+    return joined(len(ids), links)[index]
+
+
+def part_boxes(points: np.ndarray, index: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, D) lower and upper corners of the axis-aligned box of each part ``0..n-1`` of
+    ``points`` (``index``: the part of each point)."""
+    lo = np.full((n, points.shape[1]), np.inf)
+    hi = np.full((n, points.shape[1]), -np.inf)
+    np.minimum.at(lo, index, points)
+    np.maximum.at(hi, index, points)
+    return lo, hi
 
 
 def joined(n: int, links: list[tuple[int, int]]) -> np.ndarray:
