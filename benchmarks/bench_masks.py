@@ -3,7 +3,7 @@
 Usage:
   python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4] [--sources dataset geometric]
                                             [--settings demo|default] [--set KEY=VALUE ...]
-  python benchmarks/bench_masks.py segments --data DIR [--scenes 4] [--set KEY=VALUE ...]
+  python benchmarks/bench_masks.py segments --data DIR [DIR ...] [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
                                             [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
                                             [--set KEY=VALUE ...] [--floor]
@@ -17,7 +17,8 @@ scene, and the CD of the objects both runs found. Ground-truth poses; the demo's
 or with ``--settings default`` the main job's.
 segments: the geometric source alone on the keyframes of each scene of DIR, against the
 dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
-half of its pixels (within ``max_depth``); every other instance is false. Seconds, not minutes.
+half of its pixels (within ``max_depth``); every other instance is false; and every instance by
+the keyframes it is seen in. Seconds, not minutes.
 categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
 3 views each): confusion matrix and accuracy.
 timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
@@ -158,11 +159,18 @@ def keyframes(sequence: SyntheticSequence) -> list:
     return [frames[i] for i in select_keyframes([f.T_world_cam for f in frames], KeyframeConfig())]
 
 
-def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int]:
-    """Visible objects, objects segmented and false instances of one scene's keyframes."""
+KEYFRAME_BINS = ((1, 4), (5, 9), (10, 21), (22, 10_000))
+"""Keyframe-count bins of the segments suite's instance table."""
+
+
+def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tuple[str, bool, int]]]:
+    """Visible objects, objects segmented and false instances of one scene's keyframes, and
+    each instance's (kind, seen whole in some keyframe, keyframes with >= 50 of its pixels);
+    kind: ``true`` (the best instance of a visible object), ``structure`` (mostly background
+    pixels) or ``piece`` (any other: a piece or a merge)."""
     import dataclasses
 
-    from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
+    from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks, keyframes_seen
 
     frames = keyframes(SyntheticSequence(path))
     config = GeometricMaskConfig(**geometric)
@@ -186,21 +194,39 @@ def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int]:
             best[gt] = (instance, n)
     segmented = sum(n >= 0.5 * truth[gt] for gt, (_, n) in best.items())
     false = len(owner) - len(best)
-    return len(visible), segmented, false
+    true_ids = {instance for instance, _ in best.values()}
+    seen = keyframes_seen([m.instance_mask for m in masked], 50)
+    kinds = [("true" if instance in true_ids else "structure" if gt == 0 else "piece",
+              seen.get(instance, (0, 0))[1] > 0, seen.get(instance, (0, 0))[0])
+             for instance, (gt, _) in owner.items()]
+    return len(visible), segmented, false, kinds
 
 
 def segments(args: argparse.Namespace) -> None:
     import yaml
 
     geometric = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
-    rows = [(path.name, *segment_scene(path, geometric)) for path in scenes_of(args.data, args.scenes)]
+    rows = [(f"{data.name}/{path.name}" if len(args.data) > 1 else path.name,
+             *segment_scene(path, geometric))
+            for data in args.data for path in scenes_of(data, args.scenes)]
     print(f"\nCommand: `{command_line()}`\n")
     print("| scene | visible objects | segmented | false instances |\n|---|---|---|---|")
-    for name, visible, segmented, false in rows:
+    for name, visible, segmented, false, _ in rows:
         print(f"| {name} | {visible} | {segmented} | {false} |")
     total = [sum(r[k] for r in rows) for k in (1, 2)]
     print(f"\nsegmented {total[1]}/{total[0]}, false instances per scene "
           f"{', '.join(str(r[3]) for r in rows)}")
+    kinds = Counter((kind, whole, next(i for i, (lo, hi) in enumerate(KEYFRAME_BINS) if lo <= n <= hi))
+                    for *_, scene_kinds in rows for kind, whole, n in scene_kinds if n > 0)
+    print(f"\nInstances by the keyframes with >= 50 of their pixels ({sum(kinds.values())}; "
+          "'whole': not cut by the image border in some keyframe)\n")
+    print("| instances | " + " | ".join(f"{lo}-{hi}" if hi < 10_000 else f">= {lo}"
+                                       for lo, hi in KEYFRAME_BINS) + " |")
+    print("|---|" + "---|" * len(KEYFRAME_BINS))
+    for kind in ("true", "structure", "piece"):
+        for whole in (True, False):
+            print(f"| {kind}, {'whole' if whole else 'never whole'} | "
+                  + " | ".join(str(kinds[(kind, whole, b)]) for b in range(len(KEYFRAME_BINS))) + " |")
 
 
 def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tuple[list, list]:
@@ -371,7 +397,8 @@ def main() -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides of every run (e.g. floor.estimate=false)")
     p = sub.add_parser("segments")
-    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--data", type=Path, nargs="+", required=True,
+                   help="one or more generated datasets (their scenes in one table)")
     p.add_argument("--scenes", type=int, default=4)
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="GeometricMaskConfig overrides")

@@ -367,6 +367,34 @@ def test_room_structure_is_not_stacked_with_the_objects_in_its_footprint():
     assert len(np.unique(geometric.merge_stacked(centres, labels, small))) == 1
 
 
+def test_instances_seen_in_too_few_keyframes_are_dropped(caplog):
+    config = GeometricMaskConfig()  # min_keyframes 5, min_keyframes_cropped 10, 50 pixels
+    masks = [np.zeros((40, 40), np.int32) for _ in range(12)]
+    for k, mask in enumerate(masks):
+        mask[2:12, 2:12] = 1  # whole, in every keyframe
+        if k < 4:
+            mask[20:30, 20:30] = 2  # whole, in 4 of 12
+        if k < 6:
+            mask[14:16, 2:12] = 3  # 20 pixels: too few to count for a keyframe
+        if k < 8:
+            mask[30:, 30:] = 4  # cut by the border, in 8 of 12
+        mask[30:, :10] = 5  # cut by the border, in every keyframe
+    caplog.set_level("INFO", logger="gom_graph.masks.geometric")
+    assert geometric.keyframes_seen(masks, config.keyframe_pixels) == {
+        1: (12, 12), 2: (4, 4), 3: (0, 0), 4: (8, 0), 5: (12, 0)}
+    assert geometric.rarely_seen(masks, config) == [2, 3, 4]
+    assert "instance 2 is seen (>= 50 pixels) in 4 of 12 keyframes" in caplog.text
+    assert "min_keyframes_cropped (never seen whole) = 10" in caplog.text
+    # a shorter run needs every keyframe, at most; 1 and 1 keep everything
+    assert geometric.rarely_seen(masks[:4], config) == [3]
+    keep = dataclasses.replace(config, min_keyframes=1, min_keyframes_cropped=1)
+    assert geometric.rarely_seen(masks, keep) == []
+    with pytest.raises(InputError, match="min_keyframes"):
+        GeometricMaskConfig(min_keyframes=0)
+    with pytest.raises(InputError, match="min_keyframes_cropped"):
+        GeometricMaskConfig(min_keyframes_cropped=0)
+
+
 def test_remnants_next_to_the_floor_are_room_structure():
     config = GeometricMaskConfig()
     v = config.voxel_size

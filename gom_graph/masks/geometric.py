@@ -11,6 +11,8 @@
    every keyframe.
 4. Each keyframe's mask: a pixel takes the instance of the voxel its own depth point falls in,
    so a cluster only claims the pixels where it is the visible surface (depth-tested).
+5. Instances that are in fewer than ``min_keyframes`` keyframes' masks are dropped (fewer than
+   ``min_keyframes_cropped`` when the image border cuts them in every one).
 """
 
 from __future__ import annotations
@@ -133,6 +135,18 @@ class GeometricMaskConfig:
     wall direction."""
     structure_reach: float = 0.3
     """"Next to": the median distance (metres) from a cluster's voxels to the plane's own."""
+    min_keyframes: int = 5
+    """Instances whose masks have ``keyframe_pixels`` pixels in fewer keyframes than this (or
+    than all of them, in a shorter sequence) are dropped: too little evidence for a
+    class-agnostic object (a passer-by's feet, a far piece at the edge of two views, a
+    fragment of a larger object). 1 (with ``min_keyframes_cropped`` 1): every instance is
+    kept."""
+    min_keyframes_cropped: int = 10
+    """The same for an instance cut by the image border in every keyframe it is in (never seen
+    whole: a piece of room structure or of a far object at the edge of the views)."""
+    keyframe_pixels: int = 50
+    """Pixels an instance needs in a keyframe for that keyframe to count towards
+    ``min_keyframes`` (the input filter's ``input.min_mask_pixels`` by default)."""
 
     def __post_init__(self) -> None:
         for name in ("rejoin_overlap", "split_footprint"):
@@ -144,6 +158,9 @@ class GeometricMaskConfig:
                              f"{self.split_seen_floor}")
         if self.split_angles < 1:
             raise InputError(f"masks.geometric.split_angles must be >= 1, got {self.split_angles}")
+        for name in ("min_keyframes", "min_keyframes_cropped", "keyframe_pixels"):
+            if getattr(self, name) < 1:
+                raise InputError(f"masks.geometric.{name} must be >= 1, got {getattr(self, name)}")
 
 @dataclass
 class VoxelMap:
@@ -767,6 +784,45 @@ def geometric_masks(frames: list[RGBDFrame], config: Any) -> list[RGBDFrame]:
     if not frames:
         return frames
     instances = segment(frames, config.geometric)
-    labels = {int(i): UNLABELLED for i in np.unique(instances.ids)}
+    masks = [project(f, instances, config.geometric) for f in frames]
+    rare = rarely_seen(masks, config.geometric)
+    if rare:
+        masks = [np.where(np.isin(m, rare), 0, m).astype(m.dtype) for m in masks]
+    labels = {int(i): UNLABELLED for i in np.unique(instances.ids) if int(i) not in rare}
     log.info("geometric masks: %d instance(s) from %d keyframes", len(labels), len(frames))
-    return [with_masks(f, project(f, instances, config.geometric), labels) for f in frames]
+    return [with_masks(f, m, labels) for f, m in zip(frames, masks)]
+
+
+def keyframes_seen(masks: list[np.ndarray], min_pixels: int) -> dict[int, tuple[int, int]]:
+    """Instance id -> (masks with at least ``min_pixels`` of its pixels, those of them where it
+    does not touch the image border); (0, 0) for an instance never seen with that many."""
+    seen: dict[int, tuple[int, int]] = {}
+    for mask in masks:
+        counts = np.bincount(mask.ravel())
+        border = set(np.concatenate([mask[0], mask[-1], mask[:, 0], mask[:, -1]]).tolist())
+        for instance in np.flatnonzero(counts).tolist():
+            if instance:
+                n, whole = seen.get(instance, (0, 0))
+                counted = bool(counts[instance] >= min_pixels)
+                seen[instance] = (n + counted, whole + (counted and instance not in border))
+    return seen
+
+
+def rarely_seen(masks: list[np.ndarray], config: GeometricMaskConfig) -> list[int]:
+    """The instances of ``masks`` seen in fewer than ``min_keyframes`` keyframes, or, when
+    never seen whole, in fewer than ``min_keyframes_cropped`` (each at most all of them); each
+    is logged."""
+    need = min(config.min_keyframes, len(masks))
+    need_cropped = min(config.min_keyframes_cropped, len(masks))
+    if max(need, need_cropped) <= 1:
+        return []
+    rare = []
+    for instance, (n, whole) in sorted(keyframes_seen(masks, config.keyframe_pixels).items()):
+        name, least = (("min_keyframes", need) if whole else
+                       ("min_keyframes_cropped (never seen whole)", need_cropped))
+        if n < least:
+            rare.append(instance)
+            log.info("geometric masks: instance %d is seen (>= %d pixels) in %d of %d keyframes "
+                     "(< masks.geometric.%s = %d); dropped", instance, config.keyframe_pixels, n,
+                     len(masks), name, least)
+    return rare
