@@ -165,7 +165,8 @@ KEYFRAME_BINS = ((1, 4), (5, 9), (10, 21), (22, 10_000))
 
 def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tuple[str, bool, int]]]:
     """Visible objects, objects segmented and false instances of one scene's keyframes, and
-    each instance's (kind, seen whole in some keyframe, keyframes with >= 50 of its pixels);
+    each instance's (kind, seen whole in some keyframe, keyframes with ``keyframe_pixels`` of
+    its pixels);
     kind: ``true`` (the best instance of a visible object), ``structure`` (mostly background
     pixels) or ``piece`` (any other: a piece or a merge)."""
     import dataclasses
@@ -195,7 +196,7 @@ def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tupl
     segmented = sum(n >= 0.5 * truth[gt] for gt, (_, n) in best.items())
     false = len(owner) - len(best)
     true_ids = {instance for instance, _ in best.values()}
-    seen = keyframes_seen([m.instance_mask for m in masked], 50)
+    seen = keyframes_seen([m.instance_mask for m in masked], config.keyframe_pixels)
     kinds = [("true" if instance in true_ids else "structure" if gt == 0 else "piece",
               seen.get(instance, (0, 0))[1] > 0, seen.get(instance, (0, 0))[0])
              for instance, (gt, _) in owner.items()]
@@ -204,6 +205,8 @@ def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tupl
 
 def segments(args: argparse.Namespace) -> None:
     import yaml
+
+    from gom_graph.masks.geometric import GeometricMaskConfig
 
     geometric = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     rows = [(f"{data.name}/{path.name}" if len(args.data) > 1 else path.name,
@@ -218,7 +221,8 @@ def segments(args: argparse.Namespace) -> None:
           f"{', '.join(str(r[3]) for r in rows)}")
     kinds = Counter((kind, whole, next(i for i, (lo, hi) in enumerate(KEYFRAME_BINS) if lo <= n <= hi))
                     for *_, scene_kinds in rows for kind, whole, n in scene_kinds if n > 0)
-    print(f"\nInstances by the keyframes with >= 50 of their pixels ({sum(kinds.values())}; "
+    print(f"\nInstances by the keyframes with >= {GeometricMaskConfig(**geometric).keyframe_pixels} "
+          f"of their pixels ({sum(kinds.values())}; "
           "'whole': not cut by the image border in some keyframe)\n")
     print("| instances | " + " | ".join(f"{lo}-{hi}" if hi < 10_000 else f">= {lo}"
                                        for lo, hi in KEYFRAME_BINS) + " |")
