@@ -12,9 +12,7 @@ import dataclasses
 import logging
 from dataclasses import dataclass, field
 
-import numpy as np
-
-from gom_graph.masks.base import UNLABELLED
+from gom_graph.masks.base import UNLABELLED, without_instances
 from gom_graph.masks.categorise import CategoriseConfig, choose_category, spread
 from gom_graph.masks.config import MaskConfig
 from gom_graph.registry import MASK_SOURCES
@@ -109,7 +107,7 @@ def drop_unlabelled(frames: list[RGBDFrame]) -> list[RGBDFrame]:
         if not gone:
             out.append(frame)
             continue
-        mask = np.where(np.isin(frame.instance_mask, gone), 0, frame.instance_mask).astype(np.int32)
+        mask = without_instances(frame.instance_mask, gone)
         out.append(dataclasses.replace(frame, instance_mask=mask, instance_labels={
             i: c for i, c in frame.instance_labels.items() if c != UNLABELLED}))
     return out

@@ -26,6 +26,11 @@ def with_masks(frame: RGBDFrame, mask: np.ndarray, labels: dict[int, str]) -> RG
                                instance_labels={k: v for k, v in labels.items() if k in present})
 
 
+def without_instances(mask: np.ndarray, ids) -> np.ndarray:
+    """An int32 copy of ``mask`` with the instances ``ids`` set to background (0)."""
+    return np.where(np.isin(mask, list(ids)), 0, mask).astype(np.int32)
+
+
 def has_masks(frames: list[RGBDFrame]) -> bool:
     """Whether any frame carries at least one instance."""
     return any(f.instance_mask is not None and f.instance_labels for f in frames)

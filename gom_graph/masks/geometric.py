@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from gom_graph.errors import InputError
 from gom_graph.geometry import backproject, transform_points
-from gom_graph.masks.base import UNLABELLED, with_masks
+from gom_graph.masks.base import UNLABELLED, with_masks, without_instances
 from gom_graph.registry import MASK_SOURCES
 from gom_graph.types import RGBDFrame
 
@@ -787,7 +787,7 @@ def geometric_masks(frames: list[RGBDFrame], config: Any) -> list[RGBDFrame]:
     masks = [project(f, instances, config.geometric) for f in frames]
     rare = rarely_seen(masks, config.geometric)
     if rare:
-        masks = [np.where(np.isin(m, rare), 0, m).astype(m.dtype) for m in masks]
+        masks = [without_instances(m, rare) for m in masks]
     labels = {int(i): UNLABELLED for i in np.unique(instances.ids) if int(i) not in rare}
     log.info("geometric masks: %d instance(s) from %d keyframes", len(labels), len(frames))
     return [with_masks(f, m, labels) for f, m in zip(frames, masks)]
