@@ -73,13 +73,14 @@ class RenderFactorConfig:
     max_pixels: int = 112
     """Pixels sampled per view, ``model.mask_fraction`` of them in the mask, the rest in the
     free-space band."""
-    observation_weight: float = 0.1
+    observation_weight: float = 0.05
     """Weight of an object's observations against the odometry: its factors' error is this
     times its number of sampled pixels times the mapper's objective. The pixels of one view are
     not independent measurements (the shape's misfit is shared by all of them), so one per pixel
     (1.0) made the objects pull precise odometry off: host drift of 0.7 cm became 1.0 cm on the
-    graph benchmark's synthetic scenes; 0.1 gives 0.6 cm there and the lowest ATE for kiss-icp and
-    open3d odometry too, 0.03 a larger IoU gap (benchmarks/RESULTS.md). The back-end scales the
+    graph benchmark's synthetic scenes. 0.1 left one of those scenes 1.09-1.13x worse than its
+    odometry; 0.05 leaves none worse and keeps kiss-icp and open3d odometry repaired (ATE ratios
+    0.06 and 0.07); 0.03 gave a larger IoU gap (benchmarks/RESULTS.md). The back-end scales the
     objects' weak priors with it (``graph.objects.object_prior_factors``)."""
     render: RenderConfig = RenderConfig(n_samples=32)
     """Volume-rendering settings used inside the factor (the back-end passes the mapper's)."""
