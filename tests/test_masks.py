@@ -282,6 +282,31 @@ def test_weak_links_split_two_objects_but_not_one():
     assert len(geometric.split_weak_links(table, weak_spots, config)) == 1
 
 
+def test_objects_joined_beyond_the_largest_object_are_split_not_dropped():
+    # two beds end to end, 15 cm apart, linked by mixed depth: the cluster is longer than any
+    # object (max_extent), but each of its weak-link parts is an object by itself
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    first = box_surface([0, 0, 0], [1.9, 1.6, 0.6], v)
+    second = box_surface([2.05, 0, 0], [3.95, 1.6, 0.6], v)
+    xs = np.arange(1.9 + v, 2.05 - v / 2, v)
+    bridge = np.stack([xs, np.full(len(xs), 0.8), np.full(len(xs), 0.3)], 1)
+    points, counts = weakly_joined(first, second, bridge)
+    assert geometric.rejection(points, config) == "too large"
+    order = np.argsort(geometric.encode(points, v))
+    vmap = geometric.VoxelMap(geometric.encode(points, v)[order], points[order], v, counts[order])
+    clusters = geometric.object_clusters(vmap, np.arange(len(points)), [], config)
+    assert len(clusters) == 2
+    centres = sorted(float(vmap.centres[c, 0].mean()) for c in clusters)
+    assert centres[0] < 1.9 < 2.05 < centres[1]
+    # one surface larger than any object, with no weak link, stays dropped
+    wall = box_surface([0, 0, 0], [3.95, 1.6, 0.6], v)
+    order = np.argsort(geometric.encode(wall, v))
+    vmap = geometric.VoxelMap(geometric.encode(wall, v)[order], wall[order], v,
+                              np.full(len(wall), 10))
+    assert geometric.object_clusters(vmap, np.arange(len(wall)), [], config) == []
+
+
 def test_a_sparsely_seen_object_cut_by_weak_voxels_is_joined_again():
     # a sofa behind a bed: few points per voxel everywhere, and a band of voxels with fewer
     # still cuts it into two parts that would each pass as an object
@@ -389,10 +414,32 @@ def test_instances_seen_in_too_few_keyframes_are_dropped(caplog):
     assert geometric.rarely_seen(masks[:4], config) == [3]
     keep = dataclasses.replace(config, min_keyframes=1, min_keyframes_cropped=1)
     assert geometric.rarely_seen(masks, keep) == []
+    # never seen whole and never nearer than cropped_max_depth (4 m): dropped too
+    depths = {1: 6.0, 2: 1.0, 4: 5.0, 5: 4.5}
+    assert geometric.rarely_seen(masks, config, depths) == [2, 3, 4, 5]
+    assert "instance 5 is never seen whole nor nearer than 4.5 m" in caplog.text
+    # (3 never has enough pixels in a keyframe for a depth: not seen near either)
+    assert geometric.rarely_seen(masks, keep, depths) == [3, 4, 5]
+    assert geometric.rarely_seen(masks, keep, {**depths, 5: 3.9}) == [3, 4]
+    assert geometric.rarely_seen(masks, dataclasses.replace(keep, cropped_max_depth=None),
+                                 depths) == []
     with pytest.raises(InputError, match="min_keyframes"):
         GeometricMaskConfig(min_keyframes=0)
     with pytest.raises(InputError, match="min_keyframes_cropped"):
         GeometricMaskConfig(min_keyframes_cropped=0)
+    with pytest.raises(InputError, match="cropped_max_depth"):
+        GeometricMaskConfig(cropped_max_depth=0.0)
+
+
+def test_nearest_depths_are_the_least_median_depth_over_keyframes():
+    config = GeometricMaskConfig(keyframe_pixels=50)
+    frames = [make_frame(i, {1: "object", 2: "object"}, depth_value=d)
+              for i, d in enumerate([5.0, 3.0, 4.0])]
+    masks = [f.instance_mask.copy() for f in frames]
+    frames[1].depth[masks[1] == 2] = np.nan  # no depth: instance 2 is not measured there
+    masks[2][masks[2] == 1] = 0
+    masks[2][4:8, 2:12] = 1  # 40 pixels: too few to count
+    assert geometric.nearest_depths(frames, masks, config) == {1: 3.0, 2: 4.0}
 
 
 def test_remnants_next_to_the_floor_are_room_structure():

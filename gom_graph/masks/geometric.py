@@ -121,7 +121,8 @@ class GeometricMaskConfig:
     """Clusters thinner than this along their least principal axis or in height (metres) are
     flat (posters, rugs, wall or floor remnants) and dropped."""
     max_extent: float = 3.0
-    """Clusters larger than this along any axis (metres) are room structure and dropped."""
+    """Clusters larger than this along any axis (metres) are room structure and dropped, but
+    for their weak-link parts that are objects by themselves (objects linked by mixed depth)."""
     wall_ratio: float = 0.2
     """A vertical cluster longer than ``support_min_length`` whose thickness is below this
     fraction of its width is a piece of wall and dropped."""
@@ -147,6 +148,11 @@ class GeometricMaskConfig:
     keyframe_pixels: int = 50
     """Pixels an instance needs in a keyframe for that keyframe to count towards
     ``min_keyframes`` (the input filter's ``input.min_mask_pixels`` by default)."""
+    cropped_max_depth: float | None = 4.0
+    """An instance never seen whole is dropped too when no keyframe (with ``keyframe_pixels``
+    of its pixels) sees it nearer than this, metres (the median depth of its pixels): a piece
+    of a far wall at the edge of the views, whose depth is too noisy at that range for the
+    plane fit to take it as the wall. None: kept."""
 
     def __post_init__(self) -> None:
         for name in ("rejoin_overlap", "split_footprint"):
@@ -161,6 +167,9 @@ class GeometricMaskConfig:
         for name in ("min_keyframes", "min_keyframes_cropped", "keyframe_pixels"):
             if getattr(self, name) < 1:
                 raise InputError(f"masks.geometric.{name} must be >= 1, got {getattr(self, name)}")
+        if self.cropped_max_depth is not None and not self.cropped_max_depth > 0:
+            raise InputError(f"masks.geometric.cropped_max_depth must be > 0 or null, got "
+                             f"{self.cropped_max_depth}")
 
 @dataclass
 class VoxelMap:
@@ -642,23 +651,43 @@ def object_clusters(vmap: VoxelMap, free: np.ndarray, structure: list[tuple[Plan
     """The clusters of the voxels ``free`` that may be objects (voxel indices), each split at
     its weak links (``split_weak_links``), then where its footprint is two boxes with seen
     floor between them (``split_footprints``; ``floor``: the seen floor, ``floor_cells``;
-    None: not cut)."""
+    None: not cut). A cluster larger than any object (``max_extent``) is split the same way
+    and its parts that may be objects by themselves are kept (objects linked by mixed depth)."""
     labels = connected_clusters(vmap.centres[free], config.voxel_size)
     labels = merge_stacked(vmap.centres[free], labels, config) if len(labels) else labels
     out = []
     for cluster in np.unique(labels):
         members = free[labels == cluster]
-        why = rejection(vmap.centres[members], config)
-        if why is None and hugs_structure(vmap.centres[members], structure, config):
-            why = "remnant of room structure"
+        why = object_reason(vmap.centres[members], config, structure)
+        if why == "too large":  # objects linked by mixed depth: its parts may be objects
+            parts = [part for part in weak_link_parts(vmap, members, config, floor)
+                     if object_reason(vmap.centres[part], config, structure) is None]
+            out += parts
+            why = None if parts else why
+        elif why is None:
+            out += weak_link_parts(vmap, members, config, floor)
         if why is not None:
             log.debug("geometric masks: dropped a cluster of %d voxels (%s)", len(members), why)
-            continue
-        counts = vmap.counts[members] if vmap.counts is not None else np.full(len(members), 1 << 30)
-        for part in split_weak_links(vmap.centres[members], counts, config):
-            out += [members[part][cut] for cut in split_footprints(vmap.centres[members[part]],
-                                                                   floor, config)]
     return out
+
+
+def weak_link_parts(vmap: VoxelMap, members: np.ndarray, config: GeometricMaskConfig,
+                    floor: np.ndarray | None) -> list[np.ndarray]:
+    """A cluster's voxels (``members``) split at its weak links, then at its footprints."""
+    counts = vmap.counts[members] if vmap.counts is not None else np.full(len(members), 1 << 30)
+    return [members[part][cut]
+            for part in split_weak_links(vmap.centres[members], counts, config)
+            for cut in split_footprints(vmap.centres[members[part]], floor, config)]
+
+
+def object_reason(points: np.ndarray, config: GeometricMaskConfig,
+                  structure: list[tuple[Plane, cKDTree]]) -> str | None:
+    """Why a cluster is not an object: ``rejection``, or a remnant of room structure
+    (``hugs_structure``); None when it may be one."""
+    why = rejection(points, config)
+    if why is None and hugs_structure(points, structure, config):
+        why = "remnant of room structure"
+    return why
 
 
 def floor_cells(centres: np.ndarray, support: np.ndarray, structure: list[Plane],
@@ -785,7 +814,7 @@ def geometric_masks(frames: list[RGBDFrame], config: Any) -> list[RGBDFrame]:
         return frames
     instances = segment(frames, config.geometric)
     masks = [project(f, instances, config.geometric) for f in frames]
-    rare = rarely_seen(masks, config.geometric)
+    rare = rarely_seen(masks, config.geometric, nearest_depths(frames, masks, config.geometric))
     if rare:
         masks = [without_instances(m, rare) for m in masks]
     labels = {int(i): UNLABELLED for i in np.unique(instances.ids) if int(i) not in rare}
@@ -808,14 +837,33 @@ def keyframes_seen(masks: list[np.ndarray], min_pixels: int) -> dict[int, tuple[
     return seen
 
 
-def rarely_seen(masks: list[np.ndarray], config: GeometricMaskConfig) -> list[int]:
+def nearest_depths(frames: list[RGBDFrame], masks: list[np.ndarray], config: GeometricMaskConfig
+                   ) -> dict[int, float]:
+    """Instance id -> the least median depth of its pixels over the keyframes with at least
+    ``keyframe_pixels`` of them (how near the views came to it), metres."""
+    nearest: dict[int, float] = {}
+    for frame, mask in zip(frames, masks):
+        ok = (mask > 0) & frame.valid_depth
+        ids, inverse, counts = np.unique(mask[ok], return_inverse=True, return_counts=True)
+        depth = frame.depth[ok]
+        for k in np.flatnonzero(counts >= config.keyframe_pixels):
+            median = float(np.median(depth[inverse == k]))
+            nearest[int(ids[k])] = min(nearest.get(int(ids[k]), np.inf), median)
+    return nearest
+
+
+def rarely_seen(masks: list[np.ndarray], config: GeometricMaskConfig,
+                nearest: dict[int, float] | None = None) -> list[int]:
     """The instances of ``masks`` seen in fewer than ``min_keyframes`` keyframes, or, when
-    never seen whole, in fewer than ``min_keyframes_cropped`` (each at most all of them); each
-    is logged."""
+    never seen whole, in fewer than ``min_keyframes_cropped`` (each at most all of them) or
+    never nearer than ``cropped_max_depth`` (``nearest``: ``nearest_depths``; None: not
+    tested); each is logged."""
     need = min(config.min_keyframes, len(masks))
     need_cropped = min(config.min_keyframes_cropped, len(masks))
-    if max(need, need_cropped) <= 1:
-        return []
+    far = np.inf if config.cropped_max_depth is None or nearest is None else config.cropped_max_depth
+    nearest = nearest or {}
+    if max(need, need_cropped) <= 1:  # 1 and 1: every instance counts as seen often enough
+        need = need_cropped = 0
     rare = []
     for instance, (n, whole) in sorted(keyframes_seen(masks, config.keyframe_pixels).items()):
         name, least = (("min_keyframes", need) if whole else
@@ -825,4 +873,9 @@ def rarely_seen(masks: list[np.ndarray], config: GeometricMaskConfig) -> list[in
             log.info("geometric masks: instance %d is seen (>= %d pixels) in %d of %d keyframes "
                      "(< masks.geometric.%s = %d); dropped", instance, config.keyframe_pixels, n,
                      len(masks), name, least)
+        elif not whole and far < np.inf and nearest.get(instance, np.inf) >= far:
+            rare.append(instance)
+            log.info("geometric masks: instance %d is never seen whole nor nearer than %.1f m "
+                     "(masks.geometric.cropped_max_depth = %.1f m); dropped", instance,
+                     nearest.get(instance, np.inf), far)
     return rare
