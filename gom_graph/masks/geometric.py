@@ -659,15 +659,16 @@ def object_clusters(vmap: VoxelMap, free: np.ndarray, structure: list[tuple[Plan
     for cluster in np.unique(labels):
         members = free[labels == cluster]
         why = object_reason(vmap.centres[members], config, structure)
+        if why is None:
+            out += weak_link_parts(vmap, members, config, floor)
+            continue
         if why == "too large":  # objects linked by mixed depth: its parts may be objects
             parts = [part for part in weak_link_parts(vmap, members, config, floor)
                      if object_reason(vmap.centres[part], config, structure) is None]
-            out += parts
-            why = None if parts else why
-        elif why is None:
-            out += weak_link_parts(vmap, members, config, floor)
-        if why is not None:
-            log.debug("geometric masks: dropped a cluster of %d voxels (%s)", len(members), why)
+            if parts:
+                out += parts
+                continue
+        log.debug("geometric masks: dropped a cluster of %d voxels (%s)", len(members), why)
     return out
 
 
@@ -860,8 +861,7 @@ def rarely_seen(masks: list[np.ndarray], config: GeometricMaskConfig,
     tested); each is logged."""
     need = min(config.min_keyframes, len(masks))
     need_cropped = min(config.min_keyframes_cropped, len(masks))
-    far = np.inf if config.cropped_max_depth is None or nearest is None else config.cropped_max_depth
-    nearest = nearest or {}
+    far = None if nearest is None else config.cropped_max_depth
     if max(need, need_cropped) <= 1:  # 1 and 1: every instance counts as seen often enough
         need = need_cropped = 0
     rare = []
@@ -873,7 +873,7 @@ def rarely_seen(masks: list[np.ndarray], config: GeometricMaskConfig,
             log.info("geometric masks: instance %d is seen (>= %d pixels) in %d of %d keyframes "
                      "(< masks.geometric.%s = %d); dropped", instance, config.keyframe_pixels, n,
                      len(masks), name, least)
-        elif not whole and far < np.inf and nearest.get(instance, np.inf) >= far:
+        elif not whole and far is not None and nearest.get(instance, np.inf) >= far:
             rare.append(instance)
             log.info("geometric masks: instance %d is never seen whole nor nearer than %.1f m "
                      "(masks.geometric.cropped_max_depth = %.1f m); dropped", instance,
