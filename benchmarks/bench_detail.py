@@ -4,13 +4,18 @@
         --setting off:detail.enabled=false --setting start0:detail.start_fraction=0.0 \
         --setting start0.5:detail.start_fraction=0.5
     python benchmarks/bench_detail.py scratch-curve --objects 3 --views 3 --iterations 200 400 800
+    python benchmarks/bench_detail.py surface --objects 12 --views 3 --modes joint no-prior
 
 ``settings``: the first ``--objects`` objects of the data mapped in one mode from each number of
 views, once per ``--setting NAME:KEY=VALUE,...`` (fields of the benchmark's ``MapperConfig``,
 dotted keys for nested ones, as ``bench_prior_sweep.py``); estimated poses, or the ground-truth
 pose kept (``--pose ground-truth``). Prints mean CD, box IoU, F@2cm, held-out colour error
 and seconds per object. ``scratch-curve``: the scratch mode at several total iteration counts
-(its loss history in windows, and the CD), to see when it has converged.
+(its loss history in windows, and the CD), to see when it has converged. ``surface``: where
+the CD of each object comes from, per mode at one number of views: accuracy (mapped surface to
+truth), completeness (truth to mapped surface) on the true surface the views saw (within
+``SEEN_RADIUS`` of an observed depth point) and on the rest, and the CD of the same refinement's
+mesh at each ``--mesh-resolutions`` with the seconds its extraction took.
 """
 
 from __future__ import annotations
@@ -26,6 +31,9 @@ from bench_prior_sweep import parse_setting
 from gom_graph_bench.mapping import (benchmark_mapper_config, held_out_colour_error,
                                      held_out_views, score, spread_views, visible_frames)
 from gom_graph.config import with_overrides
+from scipy.spatial import cKDTree
+
+from gom_graph import metrics
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.mapping.modes import SCRATCH_ITERATION_SCALE
 from gom_graph.mapping.object_mapper import ObjectMapper
@@ -34,6 +42,9 @@ from gom_graph.prior.bundled import BundledPrior
 
 SAMPLES = 3000
 """Surface samples of the Chamfer distance and F-score."""
+SEEN_RADIUS = 0.03
+"""``surface``: a true surface sample within this distance (m) of an observed depth point of
+the fitted views counts as seen."""
 
 
 def objects(data: Path, n: int) -> list:
@@ -93,9 +104,49 @@ def run_scratch_curve(args: argparse.Namespace, prior: BundledPrior) -> None:
               f"mean loss {windows}", flush=True)
 
 
+def run_surface(args: argparse.Namespace, prior: BundledPrior) -> None:
+    mapper = ObjectMapper(prior, benchmark_mapper_config(200))
+    views = args.views[0]
+    totals: dict[str, list] = {}
+    for sequence, gt in objects(args.data, args.objects):
+        frames = spread_views(visible_frames(sequence, gt.object_id, 150), views)
+        if not frames:
+            continue
+        observations = [ObjectObservation.from_instance(sequence[i], gt.object_id) for i in frames]
+        batch = mapper.prepare(observations)
+        observed = cKDTree(np.asarray(batch.points_world))
+        line = [f"{sequence.root.name} {gt.object_id} {gt.category}"]
+        for mode in args.modes:
+            mapped = mapper.map_object(batch, f"a {gt.category}", mode=mode)
+            parts = metrics.chamfer_parts(mapped.mesh_world, gt.mesh_world, SAMPLES)
+            seen = observed.query(parts.ref_points)[0] < SEEN_RADIUS
+            row = [parts.chamfer, parts.pred_to_ref.mean(), parts.ref_to_pred.mean(),
+                   parts.ref_to_pred[seen].mean() if seen.any() else np.nan,
+                   parts.ref_to_pred[~seen].mean() if (~seen).any() else np.nan, seen.mean()]
+            for resolution in args.mesh_resolutions:
+                start = time.perf_counter()
+                mesh = mapper.world_mesh_of(mapped, resolution)
+                seconds = time.perf_counter() - start
+                row += [metrics.chamfer_distance(mesh, gt.mesh_world, SAMPLES), seconds]
+            totals.setdefault(mode, []).append(row)
+            line.append(f"{mode}: CD {100 * row[0]:.2f} (acc {100 * row[1]:.2f}, comp seen "
+                        f"{100 * row[3]:.2f} / unseen {100 * row[4]:.2f}) cm, seen {row[5]:.0%}")
+        print(" | ".join(line), flush=True)
+    resolutions = " | ".join(f"CD {r}^3 (cm) | s {r}^3" for r in args.mesh_resolutions)
+    print(f"\n| mode | objects | CD (cm) | accuracy (cm) | completeness (cm) | completeness, seen "
+          f"(cm) | completeness, unseen (cm) | true surface seen | {resolutions} |")
+    print("|---" * (8 + 2 * len(args.mesh_resolutions)) + "|")
+    for mode, rows in totals.items():
+        m = np.nanmean(np.array(rows), 0)
+        cells = [f"{100 * v:.2f}" for v in m[:5]] + [f"{m[5]:.0%}"]
+        cells += [f"{100 * m[6 + 2 * i]:.2f} | {m[7 + 2 * i]:.2f}"
+                  for i in range(len(args.mesh_resolutions))]
+        print(f"| {mode} | {len(rows)} | " + " | ".join(cells) + " |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("settings", "scratch-curve"))
+    parser.add_argument("what", choices=("settings", "scratch-curve", "surface"))
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping_full"))
     parser.add_argument("--objects", type=int, default=6)
     parser.add_argument("--views", type=int, nargs="+", default=[3, 10])
@@ -104,14 +155,16 @@ def main() -> None:
     parser.add_argument("--setting", action="append", default=[], metavar="NAME:K=V,...")
     parser.add_argument("--iterations", type=int, nargs="+", default=[200, 400, 800],
                         help="scratch-curve: total scratch iterations of each run")
+    parser.add_argument("--modes", nargs="+", default=["joint", "no-prior"],
+                        help="surface: the modes compared")
+    parser.add_argument("--mesh-resolutions", type=int, nargs="+", default=[64, 96, 128],
+                        help="surface: marching-cubes resolutions of the same refinement")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     prior = BundledPrior.load()
-    if args.what == "settings":
-        run_settings(args, prior)
-    else:
-        run_scratch_curve(args, prior)
+    runs = {"settings": run_settings, "scratch-curve": run_scratch_curve, "surface": run_surface}
+    runs[args.what](args, prior)
 
 
 if __name__ == "__main__":

@@ -3,6 +3,8 @@
     python benchmarks/figure_modes.py --data outputs/bench_data/mapping_full --views 3 \
         --out docs/figures/modes_3v.png
 
+``--set KEY=VALUE ...`` overrides mapper settings, to see what a setting does to the meshes.
+
 One row per object (the first object of each of ``--objects`` different categories in the
 sequences): one input view, then the world-frame meshes of ``--modes`` and the ground-truth
 mesh, all rendered from the same virtual camera (``gom_graph.viz.report``'s helpers). The
@@ -19,6 +21,7 @@ import torch
 from matplotlib.figure import Figure
 
 from gom_graph_bench.mapping import (benchmark_mapper_config, paper_name, score, select_views)
+from gom_graph.config import with_overrides
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.io.atomic import atomic_write_bytes
 from gom_graph.mapping.object_mapper import ObjectMapper
@@ -61,9 +64,12 @@ def main() -> None:
     parser.add_argument("--modes", nargs="+", default=["scratch", "no-prior", "joint"])
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", type=Path, default=Path("docs/figures/modes_3v.png"))
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                        help="override mapper settings (e.g. detail.enabled=false)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    mapper = ObjectMapper(BundledPrior.load(), benchmark_mapper_config(args.iterations))
+    mapper = ObjectMapper(BundledPrior.load(),
+                          with_overrides(benchmark_mapper_config(args.iterations), args.set))
     rows = pick_objects(args.data, args.objects, args.views)
     columns = 2 + len(args.modes)
     figure = Figure(figsize=(2.6 * columns, 2.6 * len(rows)), dpi=100)

@@ -66,11 +66,36 @@ def _directed_distances(points_from: np.ndarray, points_to: np.ndarray) -> np.nd
     return distances
 
 
-def chamfer_distance(pred, ref, num_samples: int = DEFAULT_NUM_SAMPLES, seed: int = 0) -> float:
-    """Mean of the two directed mean nearest-neighbour distances (m, not squared)."""
+@dataclass(frozen=True)
+class ChamferParts:
+    """The samples behind a Chamfer distance and their nearest-neighbour distances (m)."""
+
+    pred_points: np.ndarray
+    """(N, 3) samples of the predicted surface."""
+    pred_to_ref: np.ndarray
+    """(N,) distance of each predicted sample to the reference samples (accuracy)."""
+    ref_points: np.ndarray
+    """(M, 3) samples of the reference surface."""
+    ref_to_pred: np.ndarray
+    """(M,) distance of each reference sample to the predicted samples (completeness)."""
+
+    @property
+    def chamfer(self) -> float:
+        return float(0.5 * (self.pred_to_ref.mean() + self.ref_to_pred.mean()))
+
+
+def chamfer_parts(pred, ref, num_samples: int = DEFAULT_NUM_SAMPLES,
+                  seed: int = 0) -> ChamferParts:
+    """Both directions of ``chamfer_distance``, sample by sample (the same samples and seeds),
+    to see where on either surface the distance comes from."""
     p = sample_surface(pred, num_samples, seed)
     q = sample_surface(ref, num_samples, seed + 1)
-    return float(0.5 * (_directed_distances(p, q).mean() + _directed_distances(q, p).mean()))
+    return ChamferParts(p, _directed_distances(p, q), q, _directed_distances(q, p))
+
+
+def chamfer_distance(pred, ref, num_samples: int = DEFAULT_NUM_SAMPLES, seed: int = 0) -> float:
+    """Mean of the two directed mean nearest-neighbour distances (m, not squared)."""
+    return chamfer_parts(pred, ref, num_samples, seed).chamfer
 
 
 @dataclass(frozen=True)

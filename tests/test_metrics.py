@@ -41,6 +41,19 @@ def test_chamfer_identical_is_sampling_floor_and_seeded():
     assert cd == metrics.chamfer_distance(sphere, sphere)
 
 
+def test_chamfer_parts_split_accuracy_from_completeness():
+    # a hemisphere against the whole sphere: every predicted sample lies on the reference
+    # (accuracy at the sampling floor), but the reference's missing half is far from it
+    sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    keep = sphere.triangles_center[:, 2] > 0
+    half = trimesh.Trimesh(sphere.vertices, sphere.faces[keep])
+    parts = metrics.chamfer_parts(half, sphere, num_samples=5000)
+    assert parts.pred_to_ref.mean() < 0.04  # the sampling floor at 5000 samples
+    lower = parts.ref_points[:, 2] < -0.3
+    assert parts.ref_to_pred[lower].mean() > 0.3 > parts.ref_to_pred[~lower].mean()
+    assert parts.chamfer == metrics.chamfer_distance(half, sphere, num_samples=5000)
+
+
 def test_fscore_thresholds():
     sphere = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
     bigger = trimesh.creation.icosphere(subdivisions=4, radius=1.1)

@@ -96,6 +96,12 @@ def test_mesh_is_in_world_coordinates() -> None:
     lo, hi = mapped.mesh_world.bounds
     box = TRUE_POSE.box_corners()
     assert np.all(lo > box.min(0) - 0.1) and np.all(hi < box.max(0) + 0.1)
+    # the same field meshed again: identical at the mapper's resolution, finer at a higher one
+    again = mapper.world_mesh_of(mapped)
+    assert np.array_equal(again.vertices, mapped.mesh_world.vertices)
+    finer = mapper.world_mesh_of(mapped, 2 * FAST["mesh_resolution"])
+    assert len(finer.vertices) > 2 * len(mapped.mesh_world.vertices)
+    assert np.all(finer.bounds[0] > box.min(0) - 0.1) and np.all(finer.bounds[1] < box.max(0) + 0.1)
 
 
 def test_refine_without_pose_keeps_the_pose_and_moves_the_shape() -> None:
@@ -118,6 +124,34 @@ def test_prior_steps_pull_toward_the_prompt_mean() -> None:
                            optimise_pose=False)
     chair = prior.mean_latent("chair")
     # 10 prior steps then observation steps: the latent ends much closer to the chair mean
+    assert (new.z - chair).norm() < 0.7 * (state.z - chair).norm()
+
+
+def test_prior_gradient_mode_moves_the_latent_through_adam() -> None:
+    prior = tiny_prior()
+    silent = dict(depth_weight=0.0, colour_weight=0.0, silhouette_weight=0.0, miss_weight=0.0,
+                  points_weight=0.0)  # no observation gradient: only the prior moves z
+    state = ObjectState.from_pose(TRUE_POSE, prior.mean_latent("table"))
+    chair = prior.mean_latent("chair")
+    moved = {}
+    for weight in (0.0, 1.0):
+        config = MapperConfig(**{**FAST, **silent}, prior_lr=0.0, prior_gradient_weight=weight)
+        moved[weight], _ = ObjectMapper(prior, config).refine(
+            state, list(scene()), "a chair", iterations=20, optimise_pose=False, mode="joint")
+    # a plain step of size 0 leaves z alone; the same Delta fed to Adam pulls z to the chair
+    assert torch.equal(moved[0.0].z, state.z)
+    assert (moved[1.0].z - chair).norm() < 0.9 * (state.z - chair).norm()
+
+
+def test_prior_gradient_mode_keeps_plain_steps_where_no_observation_step_follows() -> None:
+    prior = tiny_prior()
+    config = MapperConfig(**FAST, prior_lr=0.2, prior_gradient_weight=1.0)
+    state = ObjectState.from_pose(TRUE_POSE, prior.mean_latent("table"))
+    new, _ = ObjectMapper(prior, config).refine(state, list(scene()), "a chair", iterations=20,
+                                                mode="optimize-then-diffuse",
+                                                optimise_pose=False)
+    chair = prior.mean_latent("chair")
+    # the 10 prior steps after the observation steps still act, as plain steps
     assert (new.z - chair).norm() < 0.7 * (state.z - chair).norm()
 
 

@@ -41,7 +41,9 @@ def test_coverage_damps_observed_cells_only():
 
 
 @pytest.mark.parametrize("field,value", [("prior_t_anneal", 1.0), ("prior_t_anneal", -0.1),
-                                         ("prior_observed_weight", 1.5)])
+                                         ("prior_observed_weight", 1.5),
+                                         ("prior_gradient_weight", -1.0),
+                                         ("prior_gradient_weight", float("nan"))])
 def test_mapper_config_rejects_bad_prior_weighting(field, value):
     with pytest.raises(InputError, match=field):
         MapperConfig(**{field: value})

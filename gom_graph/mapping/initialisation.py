@@ -101,9 +101,22 @@ class PoseInitConfig:
     ``room_yaw + k * 90 deg`` (most furniture stands square to the walls; ICP refines each and
     the usual cost picks). None: only the hypotheses from the points' principal axis. The
     pipeline's floor stage sets it (``floor.walls``)."""
+    thin_extent_ratio: float | None = 0.35
+    """With metric typical half-extents (the prior's hook, ``category_half_extents`` or
+    ``prior_sizes``): a horizontal axis counts as unseen, and is completed like one, when its
+    observed half-extent is below this share of the typical one scaled by the box's height
+    (``thin_axes``); the face that would have shown its extent was occluded (a sofa seen from
+    behind gives a 10 cm slab of its back panel). None: off; without metric typical sizes the
+    rule never acts."""
     floor_contact: float | None = None
     """Only boxes whose observed bottom is at most this far (metres) above ``floor_z`` are
     extended down to it: an object on a table keeps its own bottom. None: every box."""
+
+
+    def __post_init__(self) -> None:
+        if self.thin_extent_ratio is not None and not 0.0 < self.thin_extent_ratio <= 1.0:
+            raise InputError(f"thin_extent_ratio must be in (0, 1] or None, got "
+                             f"{self.thin_extent_ratio}")
 
 
 @dataclass
@@ -234,10 +247,22 @@ def hidden_axes(pose: ObjectPose, camera_centres: np.ndarray,
     return [not seen[0], not seen[1], False]
 
 
+def thin_axes(half: np.ndarray, height_half: float, typical: np.ndarray,
+              ratio: float) -> list[bool]:
+    """Which horizontal box axes are implausibly thin for the category: an observed
+    half-extent below ``ratio`` times the typical one, scaled by how the box's height compares
+    with the typical height (so a small object of the category is not called thin)."""
+    k = height_half / max(float(typical[2]), 1e-9)
+    return [bool(half[i] < ratio * k * float(typical[i])) for i in range(2)]
+
+
 def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
-                    aspect: np.ndarray, config: PoseInitConfig) -> ObjectPose:
+                    aspect: np.ndarray, config: PoseInitConfig,
+                    typical: np.ndarray | None = None) -> ObjectPose:
     """Upright box (pose with yaw ``yaw``) around the points, completed along the horizontal
-    axes whose extent the cameras could not see (see ``seen_axes``)."""
+    axes whose extent the cameras could not see (see ``seen_axes``) and, given the metric
+    ``typical`` half-extents and ``config.thin_extent_ratio``, along axes whose observed extent
+    is implausibly thin (``thin_axes``: the face that would show it was occluded)."""
     R = rot_z(yaw)
     q = points @ R
     lo = np.percentile(q, config.extent_percentile, axis=0)
@@ -246,6 +271,12 @@ def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
     cams = camera_centres @ R - (hi + lo) / 2.0
     cosines = cams / np.linalg.norm(cams, axis=1, keepdims=True).clip(1e-9)
     seen = seen_axes(cosines, config.two_sided_ratio, config.face_visible_cos)
+    on_floor = config.floor_z is not None and lo[2] > config.floor_z and (
+        config.floor_contact is None or lo[2] - config.floor_z <= config.floor_contact)
+    if typical is not None and config.thin_extent_ratio is not None:
+        height_half = (hi[2] - config.floor_z) / 2.0 if on_floor else half[2]
+        thin = thin_axes(half, height_half, typical, config.thin_extent_ratio)
+        seen = [s and not t for s, t in zip(seen, thin)]
     reference = [i for i in range(2) if seen[i]] or [0, 1]
     k = max(half[i] / aspect[i] for i in reference)
     centre = (hi + lo) / 2.0
@@ -256,8 +287,7 @@ def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
         toward_cameras = np.mean(cams[:, i]) > 0
         centre[i] = hi[i] - completed if toward_cameras else lo[i] + completed
         half[i] = completed
-    if config.floor_z is not None and lo[2] > config.floor_z and (
-            config.floor_contact is None or lo[2] - config.floor_z <= config.floor_contact):
+    if on_floor:
         half[2] = (hi[2] - config.floor_z) / 2.0
         centre[2] = (hi[2] + config.floor_z) / 2.0
     return ObjectPose(R, R @ centre, half)
@@ -369,7 +399,7 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         yaws += [config.room_yaw + 0.5 * np.pi * k for k in range(4)]
     hypotheses = []
     for yaw in yaws:
-        box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
+        box = box_from_points(points, yaw, batch.camera_centres, aspect, config, typical)
         pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config,
                                                    eval_threshold)
         shift = float(np.linalg.norm(pose.t_world_obj - box.t_world_obj))

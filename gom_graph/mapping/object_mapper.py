@@ -78,6 +78,12 @@ class MapperConfig:
     """In [0, 1): 0 draws t from the whole ``prior_t_range`` at every step; otherwise from a
     window ``(1 - prior_t_anneal)`` of the range wide that slides from its top to its bottom
     over a refinement (``prior_weighting.annealed_t_range``)."""
+    prior_gradient_weight: float = 0.0
+    """0: the prior step is its own plain step ``z <- z - prior_lr * Delta``. Above 0: the
+    prior's Delta, times this weight, is added to the latent's gradient in the observation
+    steps instead (the latest Delta until the next prior iteration), so Adam moves the latent
+    by the sum: per latent value, whichever of the observations and the prior has the larger
+    say sets the direction, and values the observations do not reach follow the prior."""
     prior_observed_weight: float = 1.0
     """Prior step weight on latent cells that the observed surface points cover well (cells
     nothing observed keep weight 1; ``prior_weighting.coverage_weights``). 1 = uniform."""
@@ -171,6 +177,9 @@ class MapperConfig:
                              f"'{self.size_prior_axes}'")
         if not 0.0 <= self.prior_t_anneal < 1.0:
             raise InputError(f"prior_t_anneal must be in [0, 1), got {self.prior_t_anneal}")
+        if not (self.prior_gradient_weight >= 0.0 and math.isfinite(self.prior_gradient_weight)):
+            raise InputError("prior_gradient_weight must be finite and >= 0, "
+                             f"got {self.prior_gradient_weight}")
         if not 0.0 <= self.prior_observed_weight <= 1.0:
             raise InputError("prior_observed_weight must be in [0, 1], "
                              f"got {self.prior_observed_weight}")
@@ -287,15 +296,19 @@ class ObjectMapper:
         size = self.size_term(mode_spec, prompt, state, batch) if optimise_pose else None
         history: list[float] = []
         plan = mode_spec.schedule.plan(iterations, self.config.prior_every)
+        prior_grad = None
         for i, step in enumerate(plan):
             iteration = start_iteration + i
             if step.observe and optimiser is not None:
                 self._gate_detail(state, mode_spec, (i + 0.5) / len(plan))
                 history.append(self._observation_step(state, batch, points, optimiser,
-                                                      generator, object_id, iteration, size))
+                                                      generator, object_id, iteration, size,
+                                                      prior_grad))
             if step.prior and mode_spec.prior_step is not None:
-                self._prior_step(state, mode_spec, cond, generator, object_id, iteration,
-                                 points, (i + 0.5) / len(plan))
+                prior_grad = self._prior_step(state, mode_spec, cond, generator, object_id,
+                                              iteration, points, (i + 0.5) / len(plan),
+                                              apply=not (step.observe and
+                                                         self._prior_in_optimiser(state, optimiser)))
         return state.detached(), history
 
     def map_object(self, observations: Observations, prompt: str, mode: str = "joint",
@@ -485,7 +498,8 @@ class ObjectMapper:
     def _observation_step(self, state: ObjectState, batch: ObservationBatch,
                           points_world: torch.Tensor, optimiser: torch.optim.Optimizer,
                           generator: torch.Generator, object_id: int, iteration: int,
-                          size: tuple[SizeDistribution, torch.Tensor] | None = None) -> float:
+                          size: tuple[SizeDistribution, torch.Tensor] | None = None,
+                          prior_grad: torch.Tensor | None = None) -> float:
         terms = self.observation_losses(state, batch, points_world, generator)
         total = self.total_loss(terms)
         if state.detail_sdf is not None and state.detail_sdf.requires_grad:
@@ -501,6 +515,8 @@ class ObjectMapper:
             total = total + terms["size"]
         optimiser.zero_grad(set_to_none=True)
         total.backward()
+        if prior_grad is not None and state.z.grad is not None:
+            state.z.grad += prior_grad.to(state.z.dtype)
         if self.config.upright and state.rotvec.grad is not None:
             state.rotvec.grad[:2] = 0.0
         optimiser.step()
@@ -512,7 +528,10 @@ class ObjectMapper:
 
     def _prior_step(self, state: ObjectState, mode: Mode, cond: Condition,
                     generator: torch.Generator, object_id: int, iteration: int,
-                    points_world: torch.Tensor, progress: float) -> None:
+                    points_world: torch.Tensor, progress: float,
+                    apply: bool = True) -> torch.Tensor | None:
+        """A prior step; with ``apply`` False the weighted Delta is returned for the
+        observation steps' gradient instead (``MapperConfig.prior_gradient_weight``)."""
         cfg = self.config
         t_range = annealed_t_range(cfg.prior_t_range, cfg.prior_t_anneal, progress)
         delta = mode.prior_step.delta(self.prior, state.z.detach(), cond, cfg.prior_k,
@@ -523,10 +542,27 @@ class ObjectMapper:
                               ) / torch.exp(state.log_scale)
             delta = delta * coverage_weights(points_obj, self.shape.latent_spec,
                                              cfg.prior_observed_weight)
-        with torch.no_grad():
-            state.z -= cfg.prior_lr * delta.to(state.z.dtype)
         self.sink.log_scalar(f"objects/{object_id}/prior/delta_norm", float(delta.norm()),
                              iteration)
+        if not apply:
+            return cfg.prior_gradient_weight * delta
+        with torch.no_grad():
+            state.z -= cfg.prior_lr * delta.to(state.z.dtype)
+        return None
+
+    def _prior_in_optimiser(self, state: ObjectState,
+                            optimiser: torch.optim.Optimizer | None) -> bool:
+        """The prior's Delta goes into the observation steps' gradient (rather than a plain
+        step): the weight asks for it and an optimiser moves the latent."""
+        return (self.config.prior_gradient_weight > 0.0 and optimiser is not None
+                and any(p is state.z for g in optimiser.param_groups for p in g["params"]))
+
+    def world_mesh_of(self, mapped: MappedObject, resolution: int | None = None):
+        """The world-frame mesh of a mapped object's field (latent + detail grids) at a
+        marching-cubes ``resolution`` (default ``config.mesh_resolution``); None without a
+        surface."""
+        return self._world_mesh(mapped.latent, mapped.pose, mapped.detail, mapped.base,
+                                resolution)
 
     # ------------------------------------------------------------------ helpers
     def _initial_latent(self, prompt: str, how: str) -> torch.Tensor:
@@ -540,16 +576,17 @@ class ObjectMapper:
         return z
 
     def _world_mesh(self, latent: torch.Tensor, pose: ObjectPose,
-                    detail: torch.Tensor | None = None, base: str = "decoder"):
+                    detail: torch.Tensor | None = None, base: str = "decoder",
+                    resolution: int | None = None):
+        resolution = self.config.mesh_resolution if resolution is None else int(resolution)
         try:
             from gom_graph.shape.mesh import extract_mesh, mesh_to_world
         except ImportError:
             log.warning("gom_graph.shape.mesh is unavailable; the object gets no mesh")
             return None
         if detail is None and base == "decoder":
-            mesh = self.shape.extract_mesh(latent, self.config.mesh_resolution)
+            mesh = self.shape.extract_mesh(latent, resolution)
         else:
             detail = zero_detail(self.config.detail.spec) if detail is None else detail
-            mesh = extract_mesh(self.code_field, object_code(latent, detail, base),
-                                self.config.mesh_resolution)
+            mesh = extract_mesh(self.code_field, object_code(latent, detail, base), resolution)
         return None if mesh is None else mesh_to_world(mesh, pose)
