@@ -285,6 +285,40 @@ def test_one_sided_view_is_completed_away_from_the_camera() -> None:
     assert pose.scale[2] == pytest.approx(0.4, abs=0.02)
 
 
+def test_a_slab_thinner_than_its_category_is_completed_away_from_the_cameras() -> None:
+    # a sofa seen from behind at an angle that "sees" its side: the points are the back panel,
+    # 10 cm thick, so the depth axis passes as seen; the typical depth says it is not
+    rng = np.random.default_rng(0)
+    back = np.stack([rng.uniform(0.4, 0.5, 800), rng.uniform(-1.0, 1.0, 800),
+                     rng.uniform(0.0, 0.8, 800)], 1)
+    cams = np.array([[2.5, 2.0, 1.2], [3.0, 1.6, 1.2]])
+    typical = np.array([0.45, 1.0, 0.4])  # metric half-extents: depth, width, height
+    off = PoseInitConfig(extent_percentile=0.0, thin_extent_ratio=None)
+    on = PoseInitConfig(extent_percentile=0.0, thin_extent_ratio=0.35)
+    thin = box_from_points(back, 0.0, cams, typical, off, typical)
+    assert thin.scale[0] == pytest.approx(0.05, abs=0.01)
+    box = box_from_points(back, 0.0, cams, typical, on, typical)
+    assert box.scale[0] == pytest.approx(0.45, abs=0.03)         # completed to the category
+    assert box.t_world_obj[0] + box.scale[0] == pytest.approx(0.5, abs=0.01)  # seen face kept
+    assert box.scale[1] == pytest.approx(1.0, abs=0.01)
+    # without metric typical sizes the rule cannot judge, and an object of a category that is
+    # thin anyway (10 cm deep against a typical 24 cm) is kept as seen
+    assert np.allclose(box_from_points(back, 0.0, cams, typical, on).scale, thin.scale)
+    shelf = np.array([0.12, 1.0, 0.4])
+    assert box_from_points(back, 0.0, cams, shelf, on, shelf).scale[0] == pytest.approx(0.05, abs=0.01)
+
+
+def test_thin_axes_scale_the_typical_extent_by_the_box_height() -> None:
+    from gom_graph.mapping.initialisation import thin_axes
+
+    typical = np.array([0.45, 1.0, 0.4])
+    assert thin_axes(np.array([0.1, 0.9]), 0.4, typical, 0.35) == [True, False]
+    # a half-height sofa (a child's) 10 cm deep is in proportion
+    assert thin_axes(np.array([0.1, 0.9]), 0.2, typical, 0.35) == [False, False]
+    with pytest.raises(InputError, match="thin_extent_ratio"):
+        PoseInitConfig(thin_extent_ratio=0.0)
+
+
 def test_template_points_lie_on_the_decoded_surface() -> None:
     prior = tiny_prior()
     latent = prior.shape_model.denormalise(prior.mean_latent("chair"))

@@ -399,21 +399,38 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         yaws += [config.room_yaw + 0.5 * np.pi * k for k in range(4)]
     hypotheses = []
     for yaw in yaws:
-        box = box_from_points(points, yaw, batch.camera_centres, aspect, config, typical)
-        pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config,
-                                                   eval_threshold)
-        shift = float(np.linalg.norm(pose.t_world_obj - box.t_world_obj))
-        if shift > config.max_icp_shift * box.scale.max():
-            log.debug("ICP slid %.2f m from the box at yaw %.2f; keeping the box pose",
-                      shift, yaw)
-            pose = box
-            fitness, rmse = evaluate_alignment(points, box, points_obj, normals_obj, threshold)
+        box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
+        pose, fitness, rmse, threshold = _aligned_box(points, box, points_obj, normals_obj,
+                                                      config, eval_threshold)
         template_world, _ = _posed_template(pose, points_obj, normals_obj)
         violation = free_space_violation(template_world, batch, config.free_space_margin)
-        hypotheses.append(PoseHypothesis(yaw, pose, fitness, rmse, violation)
-                          .score(config, threshold, typical))
+        hypothesis = PoseHypothesis(yaw, pose, fitness, rmse, violation).score(config, threshold,
+                                                                                typical)
+        # a box completed along a thin axis is the hypothesis's pose, but the yaw is chosen by
+        # the boxes of what was observed: completing a wrong yaw's thin axis would otherwise
+        # bring its box nearer the typical size and let it win
+        completed = box_from_points(points, yaw, batch.camera_centres, aspect, config, typical)
+        if not np.allclose(completed.scale, box.scale):
+            hypothesis.pose = _aligned_box(points, completed, points_obj, normals_obj, config,
+                                           eval_threshold)[0]
+        hypotheses.append(hypothesis)
     hypotheses.sort(key=lambda h: h.cost)
     return hypotheses[0].pose, hypotheses
+
+
+def _aligned_box(points: np.ndarray, box: ObjectPose, points_obj: np.ndarray,
+                 normals_obj: np.ndarray, config: PoseInitConfig,
+                 eval_threshold: float) -> tuple[ObjectPose, float, float, float]:
+    """``icp_align`` from ``box``, or the box itself (evaluated there) when ICP slides further
+    than ``max_icp_shift`` allows."""
+    pose, fitness, rmse, threshold = icp_align(points, box, points_obj, normals_obj, config,
+                                               eval_threshold)
+    shift = float(np.linalg.norm(pose.t_world_obj - box.t_world_obj))
+    if shift > config.max_icp_shift * box.scale.max():
+        log.debug("ICP slid %.2f m from the box; keeping the box pose", shift)
+        pose = box
+        fitness, rmse = evaluate_alignment(points, box, points_obj, normals_obj, threshold)
+    return pose, fitness, rmse, threshold
 
 
 # ----------------------------------------------------------------------------- latents
