@@ -13,7 +13,9 @@ Pose (see docs/mapping.md for the reasoning):
    extent along an axis the cameras only look along (``seen_axes``); such an axis is completed
    from the category's typical half-extents (the prior's optional ``typical_half_extents``
    hook, else ``category_half_extents``, else ``default_aspect``) scaled to the seen axes, and
-   the box grows *away* from the cameras (the visible points are its near face).
+   the box grows *away* from the cameras (the visible points are its near face). With metric
+   typical sizes, an axis observed far thinner than the category's (``thin_axes``) is
+   completed the same way; the yaw is still chosen on the observed boxes (step 5).
 4. Point-to-plane ICP (open3d) from the observed points to the posed template, coarse to fine,
    each stage projected back to a yaw-only rotation about the object centre.
 5. Each hypothesis is scored by ``(1 - fitness) + rmse_weight * rmse / d + free_space_weight *
