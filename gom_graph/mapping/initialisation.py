@@ -411,7 +411,8 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         # a box completed along a thin axis is the hypothesis's pose, but the yaw is chosen by
         # the boxes of what was observed: completing a wrong yaw's thin axis would otherwise
         # bring its box nearer the typical size and let it win
-        completed = box_from_points(points, yaw, batch.camera_centres, aspect, config, typical)
+        completed = (box_from_points(points, yaw, batch.camera_centres, aspect, config, typical)
+                     if typical is not None and config.thin_extent_ratio is not None else box)
         if not np.allclose(completed.scale, box.scale):
             hypothesis.pose = _aligned_box(points, completed, points_obj, normals_obj, config,
                                            eval_threshold)[0]
