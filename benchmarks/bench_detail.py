@@ -47,8 +47,8 @@ SEEN_RADIUS = 0.03
 the fitted views counts as seen."""
 
 
-def objects(data: Path, n: int) -> list:
-    """(sequence, ground-truth object) of the first ``n`` objects."""
+def objects(data: Path, n: int | None) -> list:
+    """(sequence, ground-truth object) of the first ``n`` objects (None: all)."""
     out = [(s, gt) for p in sorted(q for q in data.iterdir() if q.is_dir())
            for s in [SyntheticSequence(p)] for gt in s.ground_truth()]
     return out[:n]

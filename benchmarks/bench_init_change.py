@@ -22,10 +22,10 @@ import torch
 
 from gom_graph import metrics
 from gom_graph.config import with_overrides
-from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.mapping.object_mapper import ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.prior.bundled import BundledPrior
+from bench_detail import objects
 from gom_graph_bench.mapping import benchmark_mapper_config, score, select_views
 
 
@@ -51,14 +51,12 @@ def main() -> None:
     base = benchmark_mapper_config(200)
     mappers = {"before": ObjectMapper(prior, with_overrides(base, args.before)),
                "after": ObjectMapper(prior, with_overrides(base, args.after))}
-    objects = [(s, gt) for p in sorted(q for q in args.data.iterdir() if q.is_dir())
-               for s in [SyntheticSequence(p)] for gt in s.ground_truth()][:args.max_objects]
     seen = {v: 0 for v in args.views}
     sums = {(v, m): np.zeros(2) for v in args.views for m in args.modes}
     print("| object | views | initial box IoU | " + " | ".join(
         f"{m}: box IoU | {m}: CD (cm)" for m in args.modes) + " |")
     print("|---" * (3 + 2 * len(args.modes)) + "|")
-    for sequence, gt in objects:
+    for sequence, gt in objects(args.data, args.max_objects):
         prompt = f"a {gt.category}"
         for views in args.views:
             frames = select_views(sequence, gt.object_id, views, 150)
