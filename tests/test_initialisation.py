@@ -438,3 +438,15 @@ def test_seen_axes_tell_hidden_depth_from_visible_width() -> None:
     assert seen_axes(around, 0.25, 0.5) == [True, True]      # x seen from both sides, y faces
     oblique = np.array([[0.7, 0.7, 0.0]])
     assert seen_axes(oblique, 0.25, 0.5) == [True, True]     # two faces visible at 45 deg
+
+
+def test_thin_axes_against_any_heading_use_the_smaller_typical_extent() -> None:
+    from gom_graph.mapping.initialisation import thin_axes
+
+    # a cabinet (typical half-extents 0.25 deep, 0.6 wide) whose box is a quarter turn off: its
+    # 0.2 m half-depth lies along the axis meant for the width
+    typical = np.array([0.6, 0.25, 0.5])
+    assert thin_axes(np.array([0.2, 0.6]), 0.5, typical, 0.35) == [True, False]
+    assert thin_axes(np.array([0.2, 0.6]), 0.5, typical, 0.35, any_heading=True) == [False, False]
+    # a 5 cm slab is thin whatever the heading
+    assert thin_axes(np.array([0.05, 0.6]), 0.5, typical, 0.35, any_heading=True) == [True, False]

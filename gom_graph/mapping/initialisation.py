@@ -110,6 +110,11 @@ class PoseInitConfig:
     (``thin_axes``); the face that would have shown its extent was occluded (a sofa seen from
     behind gives a 10 cm slab of its back panel). None: off; without metric typical sizes the
     rule never acts."""
+    thin_any_heading: bool = False
+    """Judge thinness (``thin_extent_ratio``) against the category's smaller typical horizontal
+    half-extent on both axes, not against the typical extent of the same axis: the box's heading
+    may be a quarter turn off, so a cabinet's depth seen along the axis meant for its width is
+    not called thin. False: each axis against its own typical extent."""
     floor_contact: float | None = None
     """Only boxes whose observed bottom is at most this far (metres) above ``floor_z`` are
     extended down to it: an object on a table keeps its own bottom. None: every box."""
@@ -250,12 +255,15 @@ def hidden_axes(pose: ObjectPose, camera_centres: np.ndarray,
 
 
 def thin_axes(half: np.ndarray, height_half: float, typical: np.ndarray,
-              ratio: float) -> list[bool]:
+              ratio: float, any_heading: bool = False) -> list[bool]:
     """Which horizontal box axes are implausibly thin for the category: an observed
     half-extent below ``ratio`` times the typical one, scaled by how the box's height compares
-    with the typical height (so a small object of the category is not called thin)."""
+    with the typical height (so a small object of the category is not called thin). With
+    ``any_heading`` each axis is compared with the smaller typical horizontal half-extent."""
     k = height_half / max(float(typical[2]), 1e-9)
-    return [bool(half[i] < ratio * k * float(typical[i])) for i in range(2)]
+    ref = [min(float(typical[0]), float(typical[1]))] * 2 if any_heading else \
+        [float(typical[0]), float(typical[1])]
+    return [bool(half[i] < ratio * k * ref[i]) for i in range(2)]
 
 
 def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
@@ -277,7 +285,8 @@ def box_from_points(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
         config.floor_contact is None or lo[2] - config.floor_z <= config.floor_contact)
     if typical is not None and config.thin_extent_ratio is not None:
         height_half = (hi[2] - config.floor_z) / 2.0 if on_floor else half[2]
-        thin = thin_axes(half, height_half, typical, config.thin_extent_ratio)
+        thin = thin_axes(half, height_half, typical, config.thin_extent_ratio,
+                         config.thin_any_heading)
         seen = [s and not t for s, t in zip(seen, thin)]
     reference = [i for i in range(2) if seen[i]] or [0, 1]
     k = max(half[i] / aspect[i] for i in reference)
