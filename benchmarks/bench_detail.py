@@ -5,6 +5,7 @@
         --setting start0.5:detail.start_fraction=0.5
     python benchmarks/bench_detail.py scratch-curve --objects 3 --views 3 --iterations 200 400 800
     python benchmarks/bench_detail.py surface --objects 12 --views 3 --modes joint no-prior
+    python benchmarks/bench_detail.py coverage --objects 104 --views 1 3 10
 
 ``settings``: the first ``--objects`` objects of the data mapped in one mode from each number of
 views, once per ``--setting NAME:KEY=VALUE,...`` (fields of the benchmark's ``MapperConfig``,
@@ -15,7 +16,10 @@ and seconds per object. ``scratch-curve``: the scratch mode at several total ite
 the CD of each object comes from, per mode at one number of views: accuracy (mapped surface to
 truth), completeness (truth to mapped surface) on the true surface the views saw (within
 ``SEEN_RADIUS`` of an observed depth point) and on the rest, and the CD of the same refinement's
-mesh at each ``--mesh-resolutions`` with the seconds its extraction took.
+mesh at each ``--mesh-resolutions`` with the seconds its extraction took. ``coverage``: no
+refinement; for the objects seen in at least the largest of ``--views`` frames, the share of the
+true surface the views see (within ``SEEN_RADIUS`` of any observed depth point) at each number of views, overall and per
+category: how much more of an object more views of the same walk can show.
 """
 
 from __future__ import annotations
@@ -144,9 +148,37 @@ def run_surface(args: argparse.Namespace, prior: BundledPrior) -> None:
         print(f"| {mode} | {len(rows)} | " + " | ".join(cells) + " |")
 
 
+def run_coverage(args: argparse.Namespace, prior: BundledPrior) -> None:
+    # every observed point (the mapper keeps at most ``observations.max_points`` over all views)
+    mapper = ObjectMapper(prior, with_overrides(benchmark_mapper_config(200),
+                                                ["observations.max_points=10000000"]))
+    shares: dict[str, list[list[float]]] = {}
+    for sequence, gt in objects(args.data, None):
+        visible = visible_frames(sequence, gt.object_id, 150)
+        if not spread_views(visible, max(args.views)):
+            continue
+        truth = metrics.sample_surface(gt.mesh_world, SAMPLES, 1)
+        row = []
+        for views in args.views:
+            observations = [ObjectObservation.from_instance(sequence[i], gt.object_id)
+                            for i in spread_views(visible, views)]
+            observed = cKDTree(np.asarray(mapper.prepare(observations).points_world))
+            row.append(float((observed.query(truth)[0] < SEEN_RADIUS).mean()))
+        shares.setdefault(gt.category, []).append(row)
+        if sum(map(len, shares.values())) == args.objects:
+            break
+    cols = " | ".join(f"seen, {v} views" for v in args.views)
+    print(f"| category | objects | {cols} |")
+    print("|---" * (2 + len(args.views)) + "|")
+    everything = [r for rows in shares.values() for r in rows]
+    for name, rows in sorted(shares.items()) + [("all", everything)]:
+        m = np.mean(np.array(rows), 0)
+        print(f"| {name} | {len(rows)} | " + " | ".join(f"{v:.0%}" for v in m) + " |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("settings", "scratch-curve", "surface"))
+    parser.add_argument("what", choices=("settings", "scratch-curve", "surface", "coverage"))
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping_full"))
     parser.add_argument("--objects", type=int, default=6)
     parser.add_argument("--views", type=int, nargs="+", default=[3, 10])
@@ -163,7 +195,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     prior = BundledPrior.load()
-    runs = {"settings": run_settings, "scratch-curve": run_scratch_curve, "surface": run_surface}
+    runs = {"settings": run_settings, "scratch-curve": run_scratch_curve, "surface": run_surface,
+            "coverage": run_coverage}
     runs[args.what](args, prior)
 
 

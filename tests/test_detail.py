@@ -92,6 +92,25 @@ def test_regulariser_is_zero_at_zero_and_prefers_smooth_grids() -> None:
     assert float(detail_regulariser(rough, SPEC, weights)) > float(detail_regulariser(smooth, SPEC, weights))
 
 
+
+def test_colour_decay_about_mean_leaves_a_uniform_tint_free() -> None:
+    # a uniform colour shift (the observed tint) costs decay towards zero but nothing about the
+    # mean; a shift in one channel's half of the grid costs in both
+    tint = zero_detail(SPEC)
+    tint[SPEC.sdf_size:] = 0.2
+    about_zero = DetailRegulariser()
+    about_mean = DetailRegulariser(colour_decay_about_mean=True)
+    assert float(detail_regulariser(tint, SPEC, about_zero)) > 0.0
+    assert float(detail_regulariser(tint, SPEC, about_mean)) == pytest.approx(0.0, abs=1e-12)
+    patch = zero_detail(SPEC)
+    patch[SPEC.sdf_size:SPEC.sdf_size + SPEC.colour_size // 6] = 0.2
+    assert float(detail_regulariser(patch, SPEC, about_mean)) > 0.0
+    # the gradient pulls unseen (zero) cells towards the patch's tint
+    patch.requires_grad_(True)
+    detail_regulariser(patch, SPEC, about_mean).backward()
+    rest = patch.grad[SPEC.sdf_size + SPEC.colour_size // 6:SPEC.sdf_size + SPEC.colour_size // 3]
+    assert bool((rest < 0).all())
+
 def test_bad_sizes_and_bases_raise_input_errors() -> None:
     field = DetailField(decoder(), LATENT.shape, SPEC)
     with pytest.raises(InputError):

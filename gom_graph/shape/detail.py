@@ -188,12 +188,19 @@ class DetailRegulariser:
     """Weight of the mean squared colour residual."""
     colour_smoothness: float = 1.0
     """Weight of the mean squared difference of neighbouring colour residual vertices."""
+    colour_decay_about_mean: bool = False
+    """Decay the colour residual towards its own mean (per channel, over the grid) instead of
+    towards zero: the mean is free, so where nothing is seen the colour takes the observed
+    shift from the base colour (a surface seen pink keeps a pink tint on its far side) instead
+    of the base colour alone."""
 
 
 def detail_regulariser(detail: torch.Tensor, spec: DetailSpec,
                        weights: DetailRegulariser) -> torch.Tensor:
     """Decay + smoothness penalty of one detail vector (a scalar)."""
     sdf, colour = split_detail(detail, spec)
+    if weights.colour_decay_about_mean:
+        colour = colour - colour.mean(dim=(-3, -2, -1), keepdim=True)
     return (weights.sdf_decay * sdf.pow(2).mean() + weights.sdf_smoothness * grid_smoothness(sdf)
             + weights.colour_decay * colour.pow(2).mean()
             + weights.colour_smoothness * grid_smoothness(colour))
