@@ -18,8 +18,9 @@ truth), completeness (truth to mapped surface) on the true surface the views saw
 ``SEEN_RADIUS`` of an observed depth point) and on the rest, and the CD of the same refinement's
 mesh at each ``--mesh-resolutions`` with the seconds its extraction took. ``coverage``: no
 refinement; for the objects seen in at least the largest of ``--views`` frames, the share of the
-true surface the views see (within ``SEEN_RADIUS`` of any observed depth point) at each number of views, overall and per
-category: how much more of an object more views of the same walk can show.
+true surface the views see (within ``SEEN_RADIUS`` of any observed depth point) at each number
+of views, overall and per category: how much more of an object more views of the same walk
+can show.
 """
 
 from __future__ import annotations

@@ -10,7 +10,8 @@ benchmarks/RESULTS.md has the same share for every mode) and, for each heading e
 distance between the true mesh and the same mesh turned about its centre by that error. A flip
 whose turned truth lies within a few centimetres of the truth is one the views can hardly tell
 apart (depth noise is 1-2 cm); ``floor`` is the Chamfer distance of the mesh to itself (two
-surface samples), the sampling's own limit.
+surface samples), the sampling's own limit. ``--show-hypotheses`` also prints every ICP
+hypothesis of each miss that is not a flip.
 """
 
 from __future__ import annotations
@@ -58,6 +59,9 @@ def main() -> None:
     parser.add_argument("--max-objects", type=int, default=104)
     parser.add_argument("--min-pixels", type=int, default=150)
     parser.add_argument("--within", type=float, default=15.0)
+    parser.add_argument("--show-hypotheses", action="store_true",
+                        help="for each miss that is not a flip, print every ICP hypothesis "
+                             "(heading error, cost, fitness, rmse, free-space violation, box)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     prior = BundledPrior.load()
@@ -70,7 +74,8 @@ def main() -> None:
         observations = [ObjectObservation.from_instance(sequence[i], gt.object_id)
                         for i in frames]
         prompt = f"a {gt.category}"
-        best = mapper.pose_hypotheses(observations, prompt, prior.mean_latent(prompt))[0]
+        hypotheses = mapper.pose_hypotheses(observations, prompt, prior.mean_latent(prompt))
+        best = hypotheses[0]
         error = metrics.signed_yaw_error_deg(best.pose.R_world_obj, gt.pose.R_world_obj)
         row = dict(scene=path.name, object=gt.object_id, category=gt.category,
                    error=abs(error), flip_cd=metrics.chamfer_distance(
@@ -82,6 +87,13 @@ def main() -> None:
             print(f"{path.name} object {gt.object_id} ({gt.category}): heading error "
                   f"{abs(error):.1f} deg, turned truth {100 * row['turned_cd']:.2f} cm from "
                   f"the truth (floor {100 * row['floor']:.2f} cm)", flush=True)
+            if args.show_hypotheses and abs(error) < 165:
+                print(f"    true half-extents {np.round(gt.pose.scale, 2)}")
+                for h in hypotheses:
+                    e = metrics.signed_yaw_error_deg(h.pose.R_world_obj, gt.pose.R_world_obj)
+                    print(f"    heading error {e:7.1f} deg, cost {h.cost:.3f}, fitness "
+                          f"{h.fitness:.2f}, rmse {h.rmse:.3f} m, violation {h.violation:.2f}, "
+                          f"half-extents {np.round(h.pose.scale, 2)}", flush=True)
         rows.append(row)
     misses = [r for r in rows if r["error"] > args.within]
     print(f"\nCommand: `python benchmarks/bench_yaw.py --data {args.data} --views {args.views} "
