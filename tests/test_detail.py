@@ -92,7 +92,6 @@ def test_regulariser_is_zero_at_zero_and_prefers_smooth_grids() -> None:
     assert float(detail_regulariser(rough, SPEC, weights)) > float(detail_regulariser(smooth, SPEC, weights))
 
 
-
 def test_colour_decay_about_mean_leaves_a_uniform_tint_free() -> None:
     # a uniform colour shift (the observed tint) costs decay towards zero but nothing about the
     # mean; a shift in one channel's half of the grid costs in both
@@ -110,6 +109,7 @@ def test_colour_decay_about_mean_leaves_a_uniform_tint_free() -> None:
     detail_regulariser(patch, SPEC, about_mean).backward()
     rest = patch.grad[SPEC.sdf_size + SPEC.colour_size // 6:SPEC.sdf_size + SPEC.colour_size // 3]
     assert bool((rest < 0).all())
+
 
 def test_bad_sizes_and_bases_raise_input_errors() -> None:
     field = DetailField(decoder(), LATENT.shape, SPEC)
