@@ -441,14 +441,16 @@ def load_train_prior_config(path: Path | None = None, overrides: list[str] | tup
     ``decoder`` section typed as ``gom_graph.shape.training.TrainConfig`` (so that
     ``--set decoder.iterations=300`` is checked like any other key)."""
     from gom_graph.prior.training import BundledTrainConfig, PriorTrainConfig
+    from gom_graph.shape.training import RefitConfig
     from gom_graph.shape.training import TrainConfig as DecoderTrainConfig
 
     # Built with real (not string) annotations, as the classes are local to this function.
     TrainPriorSections = dataclasses.make_dataclass("TrainPriorSections", [
         ("decoder", DecoderTrainConfig, field(default_factory=DecoderTrainConfig)),
         ("prior", PriorTrainConfig, field(default_factory=PriorTrainConfig)),
+        ("refit", RefitConfig | None, field(default=BundledTrainConfig.refit)),
         ("output_dir", Path | None, field(default=BundledTrainConfig.output_dir)),
     ])
     sections = load_section(TrainPriorSections, path, overrides)
     return BundledTrainConfig(decoder=sections.decoder, prior=sections.prior,
-                              output_dir=sections.output_dir)
+                              refit=sections.refit, output_dir=sections.output_dir)

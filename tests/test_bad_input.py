@@ -412,6 +412,7 @@ def test_train_prior_config_sections_are_typed():
                                             "output_dir=/tmp/gom-weights"])
     assert type(config.decoder).__name__ == "TrainConfig" and config.decoder.iterations == 5
     assert config.prior.steps == 7 and str(config.output_dir) == "/tmp/gom-weights"
+    assert load_train_prior_config(None, ["refit.shapes_per_category=240"]).refit.block == 120
 
 
 def test_frames_without_any_mask_give_an_empty_map_only_when_allowed(tmp_path, use_frames):

@@ -11,8 +11,9 @@ from gom_graph.errors import InputError
 from gom_graph.shape.field import (DEFAULT_WEIGHTS, LatentSpec, ShapeDecoder, load_decoder,
                                    save_decoder, trilinear)
 from gom_graph.shape.sdf_samples import SampleConfig, dense_observation, sample_shape
-from gom_graph.shape.training import (DEFAULT_LATENTS, FitConfig, LossConfig, TrainConfig, TrainData, fit_latent,
-                                      fit_latents, reconstruction_loss, save_latents, train_on_data)
+from gom_graph.shape.training import (DEFAULT_LATENTS, FitConfig, LossConfig, RefitConfig, TrainConfig,
+                                      TrainData, fit_latent, fit_latents, reconstruction_loss,
+                                      refit_latents, save_latents, train_on_data)
 
 
 def assert_close(a: torch.Tensor, b: torch.Tensor, atol: float = 1e-6) -> None:
@@ -174,3 +175,21 @@ def test_save_latents_is_atomic_and_readable(tmp_path) -> None:
     blob = torch.load(path, weights_only=True)
     assert blob["latents"].shape == (2, *SMALL.shape) and blob["categories"] == ["chair", "bed"]
     assert not (tmp_path / "sub" / "lat.pt.tmp").exists()
+
+
+def test_refit_latents_by_block_are_the_same_as_all_at_once() -> None:
+    decoder = ShapeDecoder(SMALL, hidden=8)
+    config = RefitConfig(shapes_per_category=5, block=3, batch=2,
+                         fit=FitConfig(iterations=3, points_per_iter=64),
+                         samples=SampleConfig(n_near_fine=40, n_near_coarse=40, n_uniform=20))
+    z, cats, seeds = refit_latents(decoder, config, categories=("chair", "table"))
+    assert z.shape == (10, *SMALL.shape) and torch.isfinite(z).all()
+    # block by block, then category, then seed: the decoder's own training shapes come first
+    assert cats == ["chair"] * 3 + ["table"] * 3 + ["chair"] * 2 + ["table"] * 2
+    assert seeds == [0, 1, 2, 0, 1, 2, 3, 4, 3, 4]
+    z1, cats1, seeds1 = refit_latents(decoder, config, categories=("chair", "table"), blocks=[1])
+    assert cats1 == cats[6:] and seeds1 == seeds[6:]
+    assert_close(z1, z[6:], atol=0.0)
+    assert float((z[0] - z[3]).abs().max()) > 0  # a chair and a table fit apart
+    with pytest.raises(InputError):
+        refit_latents(decoder, RefitConfig(shapes_per_category=0))

@@ -12,6 +12,7 @@ from gom_graph.prior.bundled import (DECODER_FILE, PRIOR_FILE, BundledPrior, Den
 from gom_graph.prior.schedule import CosineSchedule
 from gom_graph.prior.text import category_prompt
 from gom_graph.prior.training import (BundledTrainConfig, PriorTrainConfig, category_centre,
+                                      retrain_denoiser,
                                       train_bundled, train_prior)
 from gom_graph.registry import PRIORS
 from gom_graph.shape.field import LatentSpec, ShapeDecoder
@@ -265,6 +266,71 @@ def test_train_bundled_writes_both_files(tmp_path, monkeypatch):
     loaded = BundledPrior.load(tmp_path / "weights", encoder=fake_encoder)
     assert loaded.categories == prior.categories == CATS
     torch.testing.assert_close(loaded.shape_model.decoder.sdf_head.weight, decoder.sdf_head.weight)
+
+
+def test_train_bundled_with_refit_trains_the_denoiser_on_the_refitted_latents(tmp_path, monkeypatch):
+    from gom_graph.shape import training as shape_training
+
+    lat, cats = two_category_latents(8)
+    decoder = ShapeDecoder(SPEC, hidden=16)
+    monkeypatch.setattr(shape_training, "train_decoder",
+                        lambda config: (decoder, lat, cats, list(range(len(cats)))))
+    calls = []
+
+    def fake_refit(dec, config):
+        calls.append((dec, config))
+        return torch.cat([lat, lat]), cats + cats, list(range(2 * len(cats)))
+
+    monkeypatch.setattr(shape_training, "refit_latents", fake_refit)
+    monkeypatch.setattr("gom_graph.prior.text.packaged_encoder", lambda: fake_encoder)
+    refit = shape_training.RefitConfig(shapes_per_category=16)
+    cfg = BundledTrainConfig(prior=PriorTrainConfig(
+        network=DenoiserConfig(width=32, n_blocks=1, time_dim=16), steps=5, batch_size=8, threads=1),
+        refit=refit, output_dir=tmp_path / "weights")
+    prior = train_bundled(cfg)
+    assert calls == [(decoder, refit)]
+    assert prior.metadata["n_latents"] == 32 and prior.metadata["refit"]["shapes_per_category"] == 16
+    # the normalisation is the decoder's training latents' (lat), not the refitted ones'
+    torch.testing.assert_close(prior.normaliser.mean, lat.reshape(len(lat), -1).mean(0))
+
+
+def test_retrained_denoiser_keeps_everything_but_the_network(trained):
+    lat, cats = two_category_latents(24)
+    g = torch.Generator().manual_seed(3)
+    more = lat + 0.05 * torch.randn(lat.shape, generator=g)  # other latents of the same decoder
+    config = PriorTrainConfig(network=trained.denoiser.config, steps=40, batch_size=16,
+                              warmup_steps=5, threads=1, guidance_scale=1.0)
+    new = retrain_denoiser(trained, more, cats, config, refit={"shapes_per_category": 24})
+    assert new.shape_model is trained.shape_model and new.normaliser is trained.normaliser
+    for c in CATS:
+        assert torch.equal(new.mean_latent(f"a {c}"), trained.mean_latent(f"a {c}"))
+    assert new.category_sizes == trained.category_sizes
+    assert new.metadata["n_latents"] == 48 and new.metadata["refit"] == {"shapes_per_category": 24}
+    assert not torch.equal(new.denoiser.proj_in.weight, trained.denoiser.proj_in.weight)
+    again = retrain_denoiser(trained, more, cats, config)
+    for (k, va), vb in zip(new.denoiser.state_dict().items(), again.denoiser.state_dict().values()):
+        assert torch.equal(va, vb), k
+    with pytest.raises(InputError, match="categories the prior does not know"):
+        retrain_denoiser(trained, more, ["sofa"] * len(cats), config)
+    with pytest.raises(InputError, match="do not match"):
+        retrain_denoiser(trained, torch.zeros(4, 1, 2, 2, 2), cats[:4], config)
+
+
+def test_train_prior_on_other_latents_keeps_the_statistics_of_the_first():
+    lat, cats = two_category_latents(16)
+    cfg = PriorTrainConfig(network=DenoiserConfig(width=32, n_blocks=1, time_dim=16), steps=5,
+                           batch_size=8, threads=1)
+    extra = torch.cat([lat, lat + 0.1])
+    a = train_prior(lat, cats, cfg, decoder=ShapeDecoder(SPEC, hidden=16), encoder=fake_encoder)
+    b = train_prior(lat, cats, cfg, decoder=ShapeDecoder(SPEC, hidden=16), encoder=fake_encoder,
+                    denoiser_data=(extra, cats + cats))
+    torch.testing.assert_close(b.normaliser.mean, a.normaliser.mean)
+    torch.testing.assert_close(b.mean_latent("a chair"), a.mean_latent("a chair"))
+    assert b.metadata["n_latents"] == 64 and a.metadata["n_latents"] == 32
+    assert not torch.equal(a.denoiser.proj_in.weight, b.denoiser.proj_in.weight)
+    with pytest.raises(InputError, match="without training latents"):
+        train_prior(lat, cats, cfg, decoder=ShapeDecoder(SPEC, hidden=16), encoder=fake_encoder,
+                    denoiser_data=(lat, ["sofa"] * len(cats)))
 
 
 def test_shipped_weights_if_present():

@@ -68,7 +68,7 @@ class MapperConfig:
     """Optimise yaw only (z-up world, upright objects): roll and pitch stay as initialised."""
     prior_every: int = 2
     """A prior step after every ``prior_every``-th observation step."""
-    prior_lr: float = 0.03
+    prior_lr: float = 0.12
     """Prior step size lambda in ``z <- z - lambda * Delta``."""
     prior_t_range: tuple[int, int] = (200, 800)
     """Diffusion steps t of the prior gradient are drawn from U[lo, hi)."""

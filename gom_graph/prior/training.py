@@ -101,6 +101,11 @@ class BundledTrainConfig:
     """``gom_graph.shape.training.TrainConfig``; None = its defaults."""
     prior: PriorTrainConfig = field(default_factory=PriorTrainConfig)
     """Prior training."""
+    refit: object | None = None
+    """``gom_graph.shape.training.RefitConfig``: the denoiser is trained on latents of that many
+    train-split shapes fitted with the new decoder frozen (the normalisation and category means
+    still come from the decoder's own training latents). None: on the decoder's training
+    latents."""
     output_dir: Path | None = None
     """Folder that receives decoder.pt and prior.pt; None = the package's weight folders
     (``gom_graph/shape/weights`` and ``gom_graph/prior/weights``)."""
@@ -182,15 +187,21 @@ def _fit_denoiser(z: torch.Tensor, cond: torch.Tensor, config: PriorTrainConfig)
 def train_prior(latents: torch.Tensor, categories: Sequence[str],
                 config: PriorTrainConfig = PriorTrainConfig(), decoder: ShapeDecoder | None = None,
                 encoder: TextEncoderFn | None = None,
-                category_sizes: dict[str, SizeDistribution] | None = None) -> BundledPrior:
+                category_sizes: dict[str, SizeDistribution] | None = None,
+                denoiser_data: tuple[torch.Tensor, Sequence[str]] | None = None) -> BundledPrior:
     """Train the bundled prior on raw latents (N, C, R, R, R) with their categories.
 
     ``decoder`` is the decoder the latents belong to (a fresh, untrained one when None: fine for
     tests, useless for decoding). ``encoder`` embeds the category prompts (default: the packaged
     sentence encoder). ``category_sizes``: the training shapes' size distributions (None: the
-    procedural train split's, see ``gom_graph.prior.sizes``).
+    procedural train split's, see ``gom_graph.prior.sizes``). ``denoiser_data``: other latents
+    of the same decoder, with their categories, that the denoiser is trained on instead (for
+    example ``gom_graph.shape.training.refit_latents``); the normalisation and the category
+    means still come from ``latents``.
     """
     _check_inputs(latents, categories)
+    if denoiser_data is not None:
+        _check_inputs(*denoiser_data)
     spec = decoder.spec if decoder is not None else LatentSpec(
         channels=latents.shape[1], resolution=latents.shape[2])
     if tuple(latents.shape[1:]) != spec.shape:
@@ -205,22 +216,69 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
     normaliser = LatentNormaliser.fit(flat, config.std_floor_ratio)
     z = (flat - normaliser.mean) / normaliser.std
     index = torch.tensor([names.index(c) for c in categories])
+    z_train, index_train = z, index
+    if denoiser_data is not None:
+        extra, extra_categories = denoiser_data
+        if tuple(extra.shape[1:]) != spec.shape:
+            raise InputError(f"denoiser latents {tuple(extra.shape[1:])} do not match the "
+                             f"decoder's {spec.shape}")
+        unknown = sorted(set(extra_categories) - set(names))
+        if unknown:
+            raise InputError(f"denoiser latents of categories without training latents: "
+                             f"{', '.join(unknown)}")
+        z_train = (extra.reshape(extra.shape[0], -1).to(torch.float32) - normaliser.mean) / normaliser.std
+        index_train = torch.tensor([names.index(c) for c in extra_categories])
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
-        log.info("training the prior on %d latents of %d values, %d categories", *z.shape, len(names))
-        denoiser, stats = _fit_denoiser(z, cat_emb[index], config)
+        log.info("training the prior on %d latents of %d values, %d categories", *z_train.shape,
+                 len(names))
+        denoiser, stats = _fit_denoiser(z_train, cat_emb[index_train], config)
     finally:
         torch.set_num_threads(threads)
     centre = "medoid" if getattr(decoder, "canonical_frame", "per-axis") == "proportional" else "mean"
     means = {c: category_centre(z[index == i], centre) for i, c in enumerate(names)}
-    metadata = {"train_config": _plain(asdict(config)), "n_latents": int(z.shape[0]),
+    metadata = {"train_config": _plain(asdict(config)), "n_latents": int(z_train.shape[0]),
                 "category_centre": centre,
-                "category_counts": {c: int((index == i).sum()) for i, c in enumerate(names)},
+                "category_counts": {c: int((index_train == i).sum()) for i, c in enumerate(names)},
                 "category_prompts": {c: category_prompt(c) for c in names}, **stats}
     return BundledPrior(denoiser, ShapeModel(decoder, spec, normaliser), prompts, means,
                         guidance_scale=config.guidance_scale, metadata=metadata,
                         category_sizes=category_sizes)
+
+
+def retrain_denoiser(base: BundledPrior, latents: torch.Tensor, categories: Sequence[str],
+                     config: PriorTrainConfig = PriorTrainConfig(),
+                     refit: dict | None = None) -> BundledPrior:
+    """A new denoiser for ``base``'s decoder, trained on raw ``latents`` (N, C, R, R, R) of that
+    decoder (for example ``gom_graph.shape.training.refit_latents``: more shapes than the decoder
+    was trained on). Everything else is ``base``'s: the latent normalisation, the category means
+    the mapper starts from, the size distributions, the prompts and the guidance scale, so a mode
+    without the prior maps exactly as with ``base``. ``refit``: how the latents were made, kept in
+    the metadata."""
+    _check_inputs(latents, categories)
+    spec = base.latent_spec
+    if tuple(latents.shape[1:]) != spec.shape:
+        raise InputError(f"latents {tuple(latents.shape[1:])} do not match the decoder's {spec.shape}")
+    names = base.categories
+    unknown = sorted(set(categories) - set(names))
+    if unknown:
+        raise InputError(f"latents of categories the prior does not know: {', '.join(unknown)}")
+    z = base.shape_model.normalise(latents.to(torch.float32))
+    index = torch.tensor([names.index(c) for c in categories])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.threads)
+    try:
+        log.info("training a denoiser on %d latents of %d values for the base prior", *z.shape)
+        denoiser, stats = _fit_denoiser(z, base.prompt_encoder.category_embeddings[index], config)
+    finally:
+        torch.set_num_threads(threads)
+    metadata = {**base.metadata, "train_config": _plain(asdict(config)), "n_latents": int(z.shape[0]),
+                "category_counts": {c: int((index == i).sum()) for i, c in enumerate(names)},
+                "refit": _plain(refit or {}), **stats}
+    return BundledPrior(denoiser, base.shape_model, base.prompt_encoder, base.category_means,
+                        guidance_scale=base.guidance_scale, metadata=metadata,
+                        category_sizes=base.category_sizes)
 
 
 def _plain(value):
@@ -253,21 +311,42 @@ def train_bundled(config: BundledTrainConfig = BundledTrainConfig()) -> BundledP
 
     decoder_config = config.decoder if config.decoder is not None else shape_training.TrainConfig()
     decoder, latents, categories, seeds = shape_training.train_decoder(decoder_config)
+    denoiser_data = None
+    if config.refit is not None:
+        torch.set_num_threads(decoder_config.threads)
+        refit_z, refit_categories, _ = shape_training.refit_latents(decoder, config.refit)
+        denoiser_data = (refit_z, refit_categories)
     prior = train_prior(latents, categories, config.prior, decoder=decoder,
-                        category_sizes=shape_sizes(categories, seeds))
+                        category_sizes=shape_sizes(categories, seeds), denoiser_data=denoiser_data)
     prior.metadata["decoder_train_seeds"] = len(seeds)
+    if config.refit is not None:
+        prior.metadata["refit"] = _plain(asdict(config.refit))
     dec_path, prior_path = save_bundled(prior, config.output_dir)
     log.info("wrote %s and %s", dec_path, prior_path)
     return prior
 
 
 def _parse_args() -> argparse.Namespace:
-    parser = argparse.ArgumentParser(description="Train the bundled prior on saved latents.")
-    parser.add_argument("--latents", type=Path, default=DEFAULT_LATENTS)
+    parser = argparse.ArgumentParser(
+        description="Train the bundled prior on saved latents, or (--base-prior) a new denoiser "
+                    "for an existing prior on latents refitted with its decoder frozen.")
+    parser.add_argument("--latents", type=Path, default=None,
+                        help=f"saved latents (default {DEFAULT_LATENTS}; with --base-prior: "
+                             "refit them instead)")
     parser.add_argument("--decoder", type=Path, default=DEFAULT_DECODER,
                         help="decoder the latents belong to")
+    parser.add_argument("--base-prior", type=Path, default=None, metavar="PRIOR_PT",
+                        help="keep this prior's decoder, normalisation, category means, sizes and "
+                             "prompts; train only its denoiser")
+    parser.add_argument("--shapes-per-category", type=int, default=None,
+                        help="with --base-prior and no --latents: refit this many train-split "
+                             f"shapes per category (default {RefitConfig.shapes_per_category})")
+    parser.add_argument("--save-latents", type=Path, default=None,
+                        help="write the refitted latents here (atomic)")
     parser.add_argument("--output", type=Path, default=WEIGHTS_DIR / "prior.pt")
     parser.add_argument("--steps", type=int, default=PriorTrainConfig.steps)
+    parser.add_argument("--stop-step", type=int, default=PriorTrainConfig.stop_step,
+                        help="stop after this many steps of the schedule (0: run all)")
     parser.add_argument("--batch-size", type=int, default=PriorTrainConfig.batch_size)
     parser.add_argument("--lr", type=float, default=PriorTrainConfig.lr)
     parser.add_argument("--width", type=int, default=DenoiserConfig.width)
@@ -279,16 +358,36 @@ def _parse_args() -> argparse.Namespace:
 
 
 def main() -> None:
+    from gom_graph.shape.training import RefitConfig, refit_latents, save_latents
+
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     args = _parse_args()
-    latents, categories, _ = load_latents(args.latents)
-    decoder = load_decoder(args.decoder)
     config = PriorTrainConfig(
         network=DenoiserConfig(width=args.width, n_blocks=args.blocks), steps=args.steps,
-        batch_size=args.batch_size, lr=args.lr, threads=args.threads, seed=args.seed,
-        time_limit_s=args.time_limit)
-    prior = train_prior(latents, categories, config, decoder=decoder)
-    prior.save(args.output)
+        stop_step=args.stop_step or None, batch_size=args.batch_size, lr=args.lr,
+        threads=args.threads, seed=args.seed, time_limit_s=args.time_limit)
+    if args.base_prior is None:
+        latents, categories, _ = load_latents(args.latents or DEFAULT_LATENTS)
+        prior = train_prior(latents, categories, config, decoder=load_decoder(args.decoder))
+        prior.save(args.output)
+    else:
+        base = BundledPrior.load(args.base_prior)
+        refit = None
+        if args.latents is not None:
+            latents, categories, _ = load_latents(args.latents)
+        else:
+            refit = RefitConfig(shapes_per_category=args.shapes_per_category
+                                or RefitConfig.shapes_per_category)
+            torch.set_num_threads(args.threads)
+            latents, categories, seeds = refit_latents(base.shape_model.decoder, refit)
+            if args.save_latents is not None:
+                save_latents(args.save_latents, latents, categories, seeds)
+        prior = retrain_denoiser(base, latents, categories, config,
+                                 refit=None if refit is None else asdict(refit))
+        if args.output.parent.resolve() == WEIGHTS_DIR.resolve():
+            prior.save(args.output)
+        else:  # a prior.pt outside the package is read with the decoder.pt beside it
+            save_bundled(prior, args.output.parent)
     log.info("wrote %s (%.1f MB)", args.output, args.output.stat().st_size / 1e6)
 
 

@@ -277,6 +277,71 @@ def fit_latent(decoder: ShapeDecoder, points: torch.Tensor, sdf: torch.Tensor,
                        None if init is None else init[None], config)[0]
 
 
+@dataclass(frozen=True)
+class RefitConfig:
+    """Latents of more shapes than the decoder was trained on, fitted with the decoder frozen:
+    training data for the prior (``gom_graph.prior.training``)."""
+
+    shapes_per_category: int = 480
+    """Shapes per category (seeds ``split_seeds(split, n)``; of the train split the decoder's own
+    training shapes come first)."""
+    split: str = "train"
+    """Procedural split the shapes come from (``test`` for held-out evaluation)."""
+    block: int = 120
+    """Seeds per block. Each block draws its samples from its own generator (``seed`` + the
+    block's first index), so blocks can be fitted apart and the result does not depend on it."""
+    batch: int = 48
+    """Shapes fitted at once (one category per batch)."""
+    fit: FitConfig = FitConfig(iterations=300, points_per_iter=512)
+    """The fit of each batch (300 steps of 512 samples per shape)."""
+    samples: SampleConfig = SampleConfig()
+    """Samples drawn per shape."""
+    canonical_frame: str = "per-axis"
+    """Frame the shapes are built in; the decoder's own frame."""
+    seed: int = 1234
+
+
+def refit_latents(decoder: ShapeDecoder, config: RefitConfig = RefitConfig(),
+                  categories: tuple[str, ...] = (), blocks: list[int] | None = None
+                  ) -> tuple[torch.Tensor, list[str], list[int]]:
+    """Latents (N, C, R, R, R) of procedural shapes of ``config.split`` fitted with ``decoder`` frozen,
+    with their categories and seeds, ordered by block, then category, then seed.
+    ``categories`` empty = all procedural categories; ``blocks`` = block indices to fit
+    (None = all)."""
+    from gom_graph.data import procedural
+
+    if config.shapes_per_category < 1 or config.block < 1 or config.batch < 1:
+        raise InputError("refit needs shapes_per_category, block and batch of at least 1")
+    categories = categories or tuple(procedural.CATEGORIES)
+    seeds = procedural.split_seeds(config.split, config.shapes_per_category)
+    starts = list(range(0, len(seeds), config.block))
+    chosen = range(len(starts)) if blocks is None else blocks
+    out: list[torch.Tensor] = []
+    cats: list[str] = []
+    kept: list[int] = []
+    t0 = time.perf_counter()
+    for b in chosen:
+        start = starts[b]
+        rng = np.random.default_rng(config.seed + start)
+        block = seeds[start:start + config.block]
+        for category in categories:
+            for i in range(0, len(block), config.batch):
+                chunk = block[i:i + config.batch]
+                parts = [sample_shape(procedural.make_shape(category, int(s), config.canonical_frame),
+                                      rng, config.samples) for s in chunk]
+                out.append(fit_latents(
+                    decoder, torch.from_numpy(np.stack([p.points for p in parts])),
+                    torch.from_numpy(np.stack([p.sdf for p in parts])),
+                    torch.from_numpy(np.stack([p.colour for p in parts])), config=config.fit))
+                cats += [category] * len(chunk)
+                kept += [int(s) for s in chunk]
+            log.info("refit block %d (%s): %d latents (%.0f s)", b, category, len(kept),
+                     time.perf_counter() - t0)
+    if not out:
+        raise InputError("refit selected no shapes")
+    return torch.cat(out), cats, kept
+
+
 def _parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--per-category", type=int, default=TrainConfig.shapes_per_category)
