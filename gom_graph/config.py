@@ -359,6 +359,7 @@ LIMITS: dict[str, tuple[float, float]] = {
     "mapper.rotation_lr": (0.0, 100.0),
     "mapper.scale_lr": (0.0, 100.0),
     "mapper.prior_lr": (0.0, 100.0),
+    "mapper.prior_lr_unconditional": (0.0, 100.0),
     "mapper.prior_every": (1, 100_000),
     "mapper.prior_k": (1, 1_000),
     "mapper.mask_fraction": (0.0, 1.0),

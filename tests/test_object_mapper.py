@@ -127,6 +127,27 @@ def test_prior_steps_pull_toward_the_prompt_mean() -> None:
     assert (new.z - chair).norm() < 0.7 * (state.z - chair).norm()
 
 
+def test_a_prompt_without_condition_takes_the_unconditional_step_size() -> None:
+    from gom_graph.mapping.object_mapper import prior_step_size
+    from gom_graph.prior.base import Condition
+
+    config = MapperConfig(prior_lr=0.12, prior_lr_unconditional=0.03)
+    assert prior_step_size(config, Condition("a chair", torch.ones(3), "chair")) == 0.12
+    assert prior_step_size(config, Condition("a chair", None, "chair")) == 0.12
+    assert prior_step_size(config, Condition("a red mug", torch.ones(3), None)) == 0.12  # Shap-E
+    assert prior_step_size(config, Condition("an object", None, None)) == 0.03
+    prior = tiny_prior()
+    state = ObjectState.from_pose(TRUE_POSE, prior.mean_latent("table"))
+    moved = {}
+    for lr in (0.0, 0.2):
+        cfg = MapperConfig(**FAST, prior_lr=0.0, prior_lr_unconditional=lr)
+        moved[lr], _ = ObjectMapper(prior, cfg).refine(
+            state, list(scene()), "an object", iterations=8, mode="diffuse-then-optimize",
+            optimise_pose=False)
+    # only the unconditional step size moves the latent of an unconditioned prompt's prior steps
+    assert not torch.equal(moved[0.0].z, moved[0.2].z)
+
+
 def test_prior_gradient_mode_moves_the_latent_through_adam() -> None:
     prior = tiny_prior()
     silent = dict(depth_weight=0.0, colour_weight=0.0, silhouette_weight=0.0, miss_weight=0.0,

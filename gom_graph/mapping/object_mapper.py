@@ -69,7 +69,13 @@ class MapperConfig:
     prior_every: int = 2
     """A prior step after every ``prior_every``-th observation step."""
     prior_lr: float = 0.12
-    """Prior step size lambda in ``z <- z - lambda * Delta``."""
+    """Prior step size lambda in ``z <- z - lambda * Delta`` for a prompt the prior knows (a
+    category, or any prompt of a prior without categories)."""
+    prior_lr_unconditional: float = 0.03
+    """The step size when the prompt gives the prior nothing to condition on (no embedding and no
+    category: "an object", or a noun the bundled prior matches to none of its categories). The
+    unconditional prior is a mixture of the training categories, so its pull on an object of none
+    of them is a bias toward furniture, not knowledge of the object."""
     prior_t_range: tuple[int, int] = (200, 800)
     """Diffusion steps t of the prior gradient are drawn from U[lo, hi)."""
     prior_k: int = 4
@@ -187,6 +193,14 @@ class MapperConfig:
             raise InputError(f"aspect_weight must be finite and >= 0, got {self.aspect_weight}")
         if self.rays_per_iteration < 1 or self.iterations < 0:
             raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
+
+
+def prior_step_size(config: MapperConfig, cond: Condition) -> float:
+    """``config.prior_lr``, or ``config.prior_lr_unconditional`` for a prompt that conditions
+    the prior on nothing (no embedding and no category)."""
+    if cond.embedding is None and cond.category is None:
+        return config.prior_lr_unconditional
+    return config.prior_lr
 
 
 class ObjectMapper:
@@ -547,7 +561,7 @@ class ObjectMapper:
         if not apply:
             return cfg.prior_gradient_weight * delta
         with torch.no_grad():
-            state.z -= cfg.prior_lr * delta.to(state.z.dtype)
+            state.z -= prior_step_size(cfg, cond) * delta.to(state.z.dtype)
         return None
 
     def _prior_in_optimiser(self, state: ObjectState,
