@@ -68,14 +68,15 @@ class MapperConfig:
     """Optimise yaw only (z-up world, upright objects): roll and pitch stay as initialised."""
     prior_every: int = 2
     """A prior step after every ``prior_every``-th observation step."""
-    prior_lr: float = 0.12
+    prior_lr: float = 0.03
     """Prior step size lambda in ``z <- z - lambda * Delta`` for a prompt the prior knows (a
     category, or any prompt of a prior without categories)."""
     prior_lr_unconditional: float = 0.03
     """The step size when the prompt gives the prior nothing to condition on (no embedding and no
     category: "an object", or a noun the bundled prior matches to none of its categories). The
     unconditional prior is a mixture of the training categories, so its pull on an object of none
-    of them is a bias toward furniture, not knowledge of the object."""
+    of them is a bias toward furniture, not knowledge of the object: keep it weak when
+    ``prior_lr`` is raised."""
     prior_t_range: tuple[int, int] = (200, 800)
     """Diffusion steps t of the prior gradient are drawn from U[lo, hi)."""
     prior_k: int = 4
