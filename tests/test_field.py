@@ -193,3 +193,5 @@ def test_refit_latents_by_block_are_the_same_as_all_at_once() -> None:
     assert float((z[0] - z[3]).abs().max()) > 0  # a chair and a table fit apart
     with pytest.raises(InputError):
         refit_latents(decoder, RefitConfig(shapes_per_category=0))
+    with pytest.raises(InputError, match="out of range"):
+        refit_latents(decoder, config, blocks=[2])

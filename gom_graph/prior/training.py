@@ -22,7 +22,7 @@ import copy
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -314,7 +314,8 @@ def train_bundled(config: BundledTrainConfig = BundledTrainConfig()) -> BundledP
     denoiser_data = None
     if config.refit is not None:
         torch.set_num_threads(decoder_config.threads)
-        refit_z, refit_categories, _ = shape_training.refit_latents(decoder, config.refit)
+        refit_z, refit_categories, _ = shape_training.refit_latents(
+            decoder, replace(config.refit, canonical_frame=decoder.canonical_frame))
         denoiser_data = (refit_z, refit_categories)
     prior = train_prior(latents, categories, config.prior, decoder=decoder,
                         category_sizes=shape_sizes(categories, seeds), denoiser_data=denoiser_data)
@@ -377,7 +378,8 @@ def main() -> None:
             latents, categories, _ = load_latents(args.latents)
         else:
             refit = RefitConfig(shapes_per_category=args.shapes_per_category
-                                or RefitConfig.shapes_per_category)
+                                or RefitConfig.shapes_per_category,
+                                canonical_frame=base.shape_model.decoder.canonical_frame)
             torch.set_num_threads(args.threads)
             latents, categories, seeds = refit_latents(base.shape_model.decoder, refit)
             if args.save_latents is not None:

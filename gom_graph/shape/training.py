@@ -297,7 +297,8 @@ class RefitConfig:
     samples: SampleConfig = SampleConfig()
     """Samples drawn per shape."""
     canonical_frame: str = "per-axis"
-    """Frame the shapes are built in; the decoder's own frame."""
+    """Frame the shapes are built in; it must be the decoder's own frame (``train_bundled`` and
+    the ``--base-prior`` command set it from the decoder)."""
     seed: int = 1234
 
 
@@ -316,6 +317,10 @@ def refit_latents(decoder: ShapeDecoder, config: RefitConfig = RefitConfig(),
     seeds = procedural.split_seeds(config.split, config.shapes_per_category)
     starts = list(range(0, len(seeds), config.block))
     chosen = range(len(starts)) if blocks is None else blocks
+    bad = [b for b in chosen if not 0 <= b < len(starts)]
+    if bad:
+        raise InputError(f"refit blocks {bad} out of range: {len(starts)} blocks of {config.block} "
+                         f"seeds for {config.shapes_per_category} shapes per category")
     out: list[torch.Tensor] = []
     cats: list[str] = []
     kept: list[int] = []
