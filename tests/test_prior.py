@@ -328,7 +328,7 @@ def test_train_prior_on_other_latents_keeps_the_statistics_of_the_first():
     torch.testing.assert_close(b.mean_latent("a chair"), a.mean_latent("a chair"))
     assert b.metadata["n_latents"] == 64 and a.metadata["n_latents"] == 32
     assert not torch.equal(a.denoiser.proj_in.weight, b.denoiser.proj_in.weight)
-    with pytest.raises(InputError, match="without training latents"):
+    with pytest.raises(InputError, match="categories the prior does not know"):
         train_prior(lat, cats, cfg, decoder=ShapeDecoder(SPEC, hidden=16), encoder=fake_encoder,
                     denoiser_data=(lat, ["sofa"] * len(cats)))
 

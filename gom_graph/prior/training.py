@@ -218,16 +218,9 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
     index = torch.tensor([names.index(c) for c in categories])
     z_train, index_train = z, index
     if denoiser_data is not None:
-        extra, extra_categories = denoiser_data
-        if tuple(extra.shape[1:]) != spec.shape:
-            raise InputError(f"denoiser latents {tuple(extra.shape[1:])} do not match the "
-                             f"decoder's {spec.shape}")
-        unknown = sorted(set(extra_categories) - set(names))
-        if unknown:
-            raise InputError(f"denoiser latents of categories without training latents: "
-                             f"{', '.join(unknown)}")
-        z_train = (extra.reshape(extra.shape[0], -1).to(torch.float32) - normaliser.mean) / normaliser.std
-        index_train = torch.tensor([names.index(c) for c in extra_categories])
+        z_train, index_train = _denoiser_inputs(
+            *denoiser_data, spec, names,
+            lambda lat: (lat.reshape(lat.shape[0], -1) - normaliser.mean) / normaliser.std)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
@@ -247,6 +240,19 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
                         category_sizes=category_sizes)
 
 
+def _denoiser_inputs(latents: torch.Tensor, categories: Sequence[str], spec: LatentSpec,
+                     names: Sequence[str], normalise) -> tuple[torch.Tensor, torch.Tensor]:
+    """Normalised flat latents (N, D) and category indices of the latents a denoiser trains on,
+    checked against the decoder's latent layout and the prior's categories ``names``."""
+    if tuple(latents.shape[1:]) != spec.shape:
+        raise InputError(f"latents {tuple(latents.shape[1:])} do not match the decoder's {spec.shape}")
+    unknown = sorted(set(categories) - set(names))
+    if unknown:
+        raise InputError(f"latents of categories the prior does not know: {', '.join(unknown)}")
+    return (normalise(latents.to(torch.float32)),
+            torch.tensor([list(names).index(c) for c in categories]))
+
+
 def retrain_denoiser(base: BundledPrior, latents: torch.Tensor, categories: Sequence[str],
                      config: PriorTrainConfig = PriorTrainConfig(),
                      refit: dict | None = None) -> BundledPrior:
@@ -257,15 +263,9 @@ def retrain_denoiser(base: BundledPrior, latents: torch.Tensor, categories: Sequ
     without the prior maps exactly as with ``base``. ``refit``: how the latents were made, kept in
     the metadata."""
     _check_inputs(latents, categories)
-    spec = base.latent_spec
-    if tuple(latents.shape[1:]) != spec.shape:
-        raise InputError(f"latents {tuple(latents.shape[1:])} do not match the decoder's {spec.shape}")
     names = base.categories
-    unknown = sorted(set(categories) - set(names))
-    if unknown:
-        raise InputError(f"latents of categories the prior does not know: {', '.join(unknown)}")
-    z = base.shape_model.normalise(latents.to(torch.float32))
-    index = torch.tensor([names.index(c) for c in categories])
+    z, index = _denoiser_inputs(latents, categories, base.latent_spec, names,
+                                base.shape_model.normalise)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.threads)
     try:
