@@ -32,14 +32,14 @@ def denoising_error(prior: BundledPrior, latents: torch.Tensor, categories: list
     """Mean over categories of the per-value squared error of the guided x0 estimate at step t."""
     z = prior.shape_model.normalise(latents.to(torch.float32))
     gen = torch.Generator().manual_seed(seed + t)
+    step = torch.tensor([t])
     errors = []
     for category in sorted(set(categories)):
         x0 = z[torch.tensor([i for i, c in enumerate(categories) if c == category])]
         eps = torch.randn(x0.shape, generator=gen)
-        alpha, sigma = prior.schedule.alpha_sigma(torch.tensor([t]))
         with torch.no_grad():
-            estimate = prior.predict_clean(alpha * x0 + sigma * eps,
-                                           prior.encode_prompt(f"a {category}"), torch.tensor([t]))
+            estimate = prior.predict_clean(prior.add_noise(x0, eps, step),
+                                           prior.encode_prompt(f"a {category}"), step)
         errors.append(float(((estimate - x0) ** 2).mean()))
     return sum(errors) / len(errors)
 
