@@ -312,8 +312,7 @@ def train_bundled(config: BundledTrainConfig = BundledTrainConfig()) -> BundledP
     decoder_config = config.decoder if config.decoder is not None else shape_training.TrainConfig()
     decoder, latents, categories, seeds = shape_training.train_decoder(decoder_config)
     denoiser_data = None
-    if config.refit is not None:
-        torch.set_num_threads(decoder_config.threads)
+    if config.refit is not None:  # train_decoder has set the decoder config's thread count
         refit_z, refit_categories, _ = shape_training.refit_latents(
             decoder, replace(config.refit, canonical_frame=decoder.canonical_frame))
         denoiser_data = (refit_z, refit_categories)
