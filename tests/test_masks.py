@@ -379,6 +379,26 @@ def test_two_objects_touching_at_a_corner_are_cut_where_the_floor_between_is_see
         GeometricMaskConfig(split_angles=0)
 
 
+def test_a_part_joined_to_its_body_along_a_face_is_not_cut_off():
+    """A sofa seen from behind: its backrest and an arm along the whole of the backrest's end
+    make an L in plan with seen floor in its corner, but they meet along a face, not a line."""
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    back = box_surface([0, 0, 0], [1.5, 0.21, 0.81], v)
+    arm = box_surface([-0.12, 0.0, 0], [-0.03, 0.6, 0.81], v)  # flush with the back's end face
+    points = np.concatenate([back, arm])
+    assert len(np.unique(geometric.connected_clusters(points, v))) == 1
+    floor = seen_floor_around(points, v)
+    cut = geometric.best_footprint_cut(points[:, :2], config.min_cluster_voxels, config.split_angles)
+    assert cut is not None and cut[0] <= config.split_footprint  # an L by its footprint alone
+    assert geometric.broad_seam(points, cut[1], config)
+    assert len(geometric.split_footprints(points, floor, config)) == 1
+    seamless = dataclasses.replace(config, split_max_seam=None)
+    assert len(geometric.split_footprints(points, floor, seamless)) == 2
+    with pytest.raises(InputError, match="split_max_seam"):
+        GeometricMaskConfig(split_max_seam=0.0)
+
+
 def test_room_structure_is_not_stacked_with_the_objects_in_its_footprint():
     config = GeometricMaskConfig()
     v = config.voxel_size

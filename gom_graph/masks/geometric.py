@@ -105,6 +105,11 @@ class GeometricMaskConfig:
     at most this fraction of the smallest floor box of the whole (two objects touching at a
     corner, an L; one object fills its box, seen from above) and the floor is seen in at
     least ``split_seen_floor`` of what the cut leaves out of the box. None: never cut."""
+    split_max_seam: float | None = 0.1
+    """A footprint cut is not made when its two sides meet along a seam of at least this
+    fraction of the smaller side's voxels (``broad_seam``): an arm or a headboard meets its own
+    body along a face, two objects touching at a corner meet along a line. None: cuts are made
+    whatever their seam."""
     split_seen_floor: float = 0.5
     """See ``split_footprint``: what the cut leaves out must be seen empty, down to the floor
     (the hidden inside of a box seen at a corner, two faces in an L, is not)."""
@@ -155,7 +160,7 @@ class GeometricMaskConfig:
     plane fit to take it as the wall. None: kept."""
 
     def __post_init__(self) -> None:
-        for name in ("rejoin_overlap", "split_footprint"):
+        for name in ("rejoin_overlap", "split_footprint", "split_max_seam"):
             value = getattr(self, name)
             if value is not None and not 0 < value <= 1:
                 raise InputError(f"masks.geometric.{name} must be in (0, 1] or null, got {value}")
@@ -759,12 +764,25 @@ def seen_floor_between(xy: np.ndarray, side: np.ndarray, angle: float, floor: np
     return float(np.mean(lookup(floor, cell_codes(left, size))[1]))
 
 
+def broad_seam(points: np.ndarray, side: np.ndarray, config: GeometricMaskConfig) -> bool:
+    """Whether the two sides of a cut (``side``: the mask of one) meet along a broad seam: at
+    least ``split_max_seam`` of the smaller side's voxels, counting the voxels of both sides
+    next to the other (as ``rejoin_seams`` does)."""
+    if config.split_max_seam is None:
+        return False
+    reach = 1.75 * config.voxel_size
+    a, b = points[side], points[~side]
+    seam = int((cKDTree(b).query(a, k=1, distance_upper_bound=reach)[0] <= reach).sum()
+               + (cKDTree(a).query(b, k=1, distance_upper_bound=reach)[0] <= reach).sum())
+    return seam >= config.split_max_seam * min(len(a), len(b))
+
+
 def split_footprints(points: np.ndarray, floor: np.ndarray | None, config: GeometricMaskConfig,
                      depth: int = 2) -> list[np.ndarray]:
     """Index arrays into ``points``: the cluster cut (``split_footprint``) where its footprint
-    is two boxes with seen floor between them and each side is an object by itself
-    (``rejection``), each side cut again while ``depth`` allows (2: up to 4 parts); the whole
-    cluster otherwise."""
+    is two boxes with seen floor between them, each side is an object by itself
+    (``rejection``) and the sides do not meet along a broad seam (``broad_seam``), each side
+    cut again while ``depth`` allows (2: up to 4 parts); the whole cluster otherwise."""
     whole = [np.arange(len(points))]
     if config.split_footprint is None or floor is None or depth <= 0:
         return whole
@@ -775,7 +793,7 @@ def split_footprints(points: np.ndarray, floor: np.ndarray | None, config: Geome
     parts = [np.flatnonzero(side), np.flatnonzero(~side)]
     if any(rejection(points[p], config) is not None for p in parts) or \
             seen_floor_between(points[:, :2], side, angle, floor, config.voxel_size) \
-            < config.split_seen_floor:
+            < config.split_seen_floor or broad_seam(points, side, config):
         return whole
     return [p[q] for p in parts for q in split_footprints(points[p], floor, config, depth - 1)]
 
