@@ -73,7 +73,8 @@ def test_duplicate_tracks_are_merged_later(scene):
     """Two tracks of the same object (created while the views did not overlap enough) merge
     once later views connect them."""
     frames, _ = scene
-    associator = Associator(AssociationConfig(min_frames=1, min_overlap=0.99, merge_overlap=0.3))
+    associator = Associator(AssociationConfig(min_frames=1, min_overlap=0.99, merge_overlap=0.3,
+                                              by_instance_id=False))
     for f in frames:
         associator.update(f)
     tracks = associator.finalise()
@@ -98,10 +99,27 @@ def test_poses_are_used_for_backprojection(scene):
     wrong = [f.T_world_cam.copy() for f in frames]
     for T in wrong[1:]:
         T[:3, 3] += np.array([3.0, 0.0, 0.0])  # every later frame 3 m off: no overlap
-    tracks = associate(frames, wrong, AssociationConfig(min_frames=1))
+    tracks = associate(frames, wrong, AssociationConfig(min_frames=1, by_instance_id=False))
     assert len(tracks) > 2
     with pytest.raises(InputError):
         associate(frames, wrong[:2])
+
+
+def test_an_instance_id_stays_one_object_when_its_views_do_not_overlap(scene):
+    """The mask stage's ids are the same object in every frame: views of one id that share no
+    voxel (other parts of it, or drifted cameras) stay one track, unless ids are per frame."""
+    frames, _ = scene
+    apart = [f.T_world_cam.copy() for f in frames]
+    for T in apart[1:]:
+        T[:3, 3] += np.array([3.0, 0.0, 0.0])
+    tracks = associate(frames, apart, AssociationConfig(min_frames=1))
+    assert sorted((t.label, t.frames) for t in tracks) == [("box", [0, 1, 2, 3]),
+                                                           ("chair", [0, 1, 2, 3])]
+    assert len(associate(frames, apart, AssociationConfig(min_frames=1, by_instance_id=False))) > 2
+    # the same id under another label is another object
+    relabelled = [frames[0], _relabel(frames[1], {}, {1: "table", 2: "box"})]
+    assert sorted(t.label for t in associate(relabelled, config=AssociationConfig(min_frames=1))) \
+        == ["box", "chair", "table"]
 
 
 def test_overlap_measure():

@@ -4,7 +4,9 @@ Each mask's depth points are back-projected to the world with the frame's curren
 ``T_world_cam`` and voxelised. A detection matches a track by 3D overlap
 ``|A & B| / min(|A|, |B|)`` of their voxel sets (robust to a track that has grown beyond what one
 view sees) and by label; one Hungarian assignment per frame, a new track for each unmatched
-detection, then tracks that overlap strongly and share a label are merged. ``finalise`` drops
+detection, then tracks that overlap strongly and share a label are merged. An instance id seen
+before joins its track again whatever the overlap (``by_instance_id``: the mask stage's ids are
+the same object in every frame). ``finalise`` drops
 tracks seen in fewer than ``min_frames`` frames (logged).
 """
 
@@ -43,6 +45,11 @@ class AssociationConfig:
     """Depths beyond this are ignored, metres."""
     max_track_voxels: int = 50_000
     """Cap on the size of a track's voxel set (larger sets are truncated)."""
+    by_instance_id: bool = True
+    """An instance id (with its label) joins the track it joined before, whatever the overlap:
+    the mask stage's ids are the same object in every frame (docs/formats.md), and views of
+    different parts of one object (a bookshelf's top, later its foot) need not overlap. False:
+    ids are per frame (a detector without tracking), and only the overlap associates."""
 
 
 @dataclass
@@ -98,6 +105,8 @@ class Associator:
         self._next_id = 1
         self.merged_into: dict[int, int] = {}
         """Id of a merged-away track -> the track that absorbed it."""
+        self._track_of_id: dict[tuple[str, int], int] = {}
+        """(label, instance id) -> the track it joined (``by_instance_id``)."""
 
     def resolve(self, track_id: int) -> int:
         """Current id of a track, following merges."""
@@ -111,10 +120,14 @@ class Associator:
         if T is None:
             raise InputError(f"frame {frame.index}: association needs a camera pose")
         detections = self._detections(frame, T)
-        assignment = self._assign(detections)
+        assignment = self._known_ids(detections)
+        assignment.update(self._assign([d for d in detections if d.instance_id not in assignment],
+                                       exclude=set(assignment.values())))
         for det in detections:
             if det.instance_id not in assignment:
                 assignment[det.instance_id] = self._new_track(det.label).track_id
+            if self.config.by_instance_id:
+                self._track_of_id[(det.label, det.instance_id)] = assignment[det.instance_id]
             track = self.tracks[assignment[det.instance_id]]
             track.observations.append((frame.index, det.instance_id))
             track.voxels = np.union1d(track.voxels, det.voxels)[-self.config.max_track_voxels:]
@@ -151,8 +164,21 @@ class Associator:
             out.append(_Detection(int(inst), label, voxel_codes(points_world, self.config.voxel_size)))
         return out
 
-    def _assign(self, detections: list[_Detection]) -> dict[int, int]:
-        track_ids = list(self.tracks)
+    def _known_ids(self, detections: list[_Detection]) -> dict[int, int]:
+        """Instance id -> the (current) track its id joined before (``by_instance_id``)."""
+        if not self.config.by_instance_id:
+            return {}
+        known = {}
+        for det in detections:
+            track = self._track_of_id.get((det.label, det.instance_id))
+            if track is not None and self.resolve(track) not in known.values():
+                known[det.instance_id] = self.resolve(track)
+        return known
+
+    def _assign(self, detections: list[_Detection], exclude: set[int] = frozenset()
+                ) -> dict[int, int]:
+        """Instance id -> track by voxel overlap (Hungarian), tracks ``exclude`` left out."""
+        track_ids = [t for t in self.tracks if t not in exclude]
         if not detections or not track_ids:
             return {}
         score = np.zeros((len(detections), len(track_ids)))
