@@ -165,7 +165,9 @@ class Associator:
         return out
 
     def _known_ids(self, detections: list[_Detection]) -> dict[int, int]:
-        """Instance id -> the (current) track its id joined before (``by_instance_id``)."""
+        """Instance id -> the (current) track its id joined before (``by_instance_id``). One id
+        per track and frame: a second id of a track (two tracks merged before) goes through the
+        overlap assignment, and merges again with ``merge_overlap``."""
         if not self.config.by_instance_id:
             return {}
         known = {}
