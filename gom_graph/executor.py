@@ -27,11 +27,12 @@ import traceback
 from abc import ABC, abstractmethod
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterator, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
 from gom_graph.errors import InputError
+from gom_graph.threads import torch_threads as _torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -104,21 +105,6 @@ def describe_error(err: BaseException) -> str:
 
 
 # ----------------------------------------------------------------------------- worker side
-@contextlib.contextmanager
-def _torch_threads(n: int | None) -> Iterator[None]:
-    import torch
-
-    if n is None:
-        yield
-        return
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def run_object_task(spec: WorkerSpec, state: Any, task: ObjectTask) -> Any:
     """Run one task the same way on every executor: seed torch, fix the threads, call fn."""
     import torch

@@ -37,6 +37,7 @@ from gom_graph.prior.text import PromptEncoder, TextEncoderFn, category_prompt
 from gom_graph.shape.field import DEFAULT_WEIGHTS as DEFAULT_DECODER
 from gom_graph.shape.field import LatentSpec, ShapeDecoder, load_decoder
 from gom_graph.shape.model import LatentNormaliser, ShapeModel
+from gom_graph.threads import torch_threads
 
 log = logging.getLogger(__name__)
 
@@ -213,29 +214,23 @@ def train_prior(latents: torch.Tensor, categories: Sequence[str],
     prompts = PromptEncoder(names, encoder=encoder)
     cat_emb = prompts.category_embeddings
     flat = latents.reshape(latents.shape[0], -1).to(torch.float32)
-    normaliser = LatentNormaliser.fit(flat, config.std_floor_ratio)
-    z = (flat - normaliser.mean) / normaliser.std
+    shape_model = ShapeModel(decoder, spec, LatentNormaliser.fit(flat, config.std_floor_ratio))
+    z = shape_model.normalise(latents.to(torch.float32))
     index = torch.tensor([names.index(c) for c in categories])
     z_train, index_train = z, index
     if denoiser_data is not None:
-        z_train, index_train = _denoiser_inputs(
-            *denoiser_data, spec, names,
-            lambda lat: (lat.reshape(lat.shape[0], -1) - normaliser.mean) / normaliser.std)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
+        z_train, index_train = _denoiser_inputs(*denoiser_data, spec, names, shape_model.normalise)
+    with torch_threads(config.threads):
         log.info("training the prior on %d latents of %d values, %d categories", *z_train.shape,
                  len(names))
         denoiser, stats = _fit_denoiser(z_train, cat_emb[index_train], config)
-    finally:
-        torch.set_num_threads(threads)
     centre = "medoid" if getattr(decoder, "canonical_frame", "per-axis") == "proportional" else "mean"
     means = {c: category_centre(z[index == i], centre) for i, c in enumerate(names)}
     metadata = {"train_config": _plain(asdict(config)), "n_latents": int(z_train.shape[0]),
                 "category_centre": centre,
                 "category_counts": {c: int((index_train == i).sum()) for i, c in enumerate(names)},
                 "category_prompts": {c: category_prompt(c) for c in names}, **stats}
-    return BundledPrior(denoiser, ShapeModel(decoder, spec, normaliser), prompts, means,
+    return BundledPrior(denoiser, shape_model, prompts, means,
                         guidance_scale=config.guidance_scale, metadata=metadata,
                         category_sizes=category_sizes)
 
@@ -266,13 +261,9 @@ def retrain_denoiser(base: BundledPrior, latents: torch.Tensor, categories: Sequ
     names = base.categories
     z, index = _denoiser_inputs(latents, categories, base.latent_spec, names,
                                 base.shape_model.normalise)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(config.threads)
-    try:
+    with torch_threads(config.threads):
         log.info("training a denoiser on %d latents of %d values for the base prior", *z.shape)
         denoiser, stats = _fit_denoiser(z, base.prompt_encoder.category_embeddings[index], config)
-    finally:
-        torch.set_num_threads(threads)
     metadata = {**base.metadata, "train_config": _plain(asdict(config)), "n_latents": int(z.shape[0]),
                 "category_counts": {c: int((index == i).sum()) for i, c in enumerate(names)},
                 "refit": _plain(refit or {}), **stats}
