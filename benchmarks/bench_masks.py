@@ -4,6 +4,7 @@ Usage:
   python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4] [--sources dataset geometric]
                                             [--settings demo|default] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py segments --data DIR [DIR ...] [--scenes 4] [--set KEY=VALUE ...]
+  python benchmarks/bench_masks.py splits --data DIR [DIR ...] [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
                                             [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
                                             [--set KEY=VALUE ...] [--floor]
@@ -19,6 +20,8 @@ segments: the geometric source alone on the keyframes of each scene of DIR, agai
 dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
 half of its pixels (within ``max_depth``); every other instance is false; and every instance by
 the keyframes it is seen in. Seconds, not minutes.
+splits: every weak-link split of the clusters of each scene's keyframes, its cluster's share of
+weak voxels and the ground-truth object of each part (by the dataset's masks).
 categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
 3 views each): confusion matrix and accuracy.
 timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
@@ -233,6 +236,61 @@ def segments(args: argparse.Namespace) -> None:
                   + " | ".join(str(kinds[(kind, whole, b)]) for b in range(len(KEYFRAME_BINS))) + " |")
 
 
+def voxel_objects(frames: list, codes: np.ndarray, size: float, max_depth: float) -> np.ndarray:
+    """The ground-truth object most of each voxel's points (``codes``, sorted) belong to, by the
+    frames' own instance masks (-1: no point)."""
+    from gom_graph.masks.geometric import encode, frame_points
+
+    pairs = []
+    for f in frames:
+        points, pixels = frame_points(f, max_depth)
+        pairs.append(np.stack([encode(points, size), f.instance_mask.ravel()[pixels]], 1))
+    pair, n = np.unique(np.concatenate(pairs), axis=0, return_counts=True)
+    pair = pair[np.lexsort((-n, pair[:, 0]))]
+    first = np.r_[True, pair[1:, 0] != pair[:-1, 0]]
+    voxel, owner = pair[first, 0], pair[first, 1]
+    at = np.clip(np.searchsorted(voxel, codes), 0, len(voxel) - 1)
+    return np.where(voxel[at] == codes, owner[at], -1)
+
+
+def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int]]]:
+    """Every weak-link split (``split_weak_links``) of the clusters of one scene's keyframes:
+    the cluster's share of weak voxels and the ground-truth object of each part."""
+    import dataclasses
+
+    from gom_graph.masks import geometric as G
+
+    frames = keyframes(SyntheticSequence(path))
+    config = G.GeometricMaskConfig(**geometric)
+    bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+    vmap = G.build_voxel_map(bare, config)
+    owner = voxel_objects(frames, vmap.codes, config.voxel_size, config.max_depth)
+    free = np.flatnonzero(~G.support_and_structure(vmap.centres, config)[0])
+    labels = G.merge_stacked(vmap.centres[free], G.connected_clusters(vmap.centres[free],
+                                                                      config.voxel_size), config)
+    out = []
+    for cluster in np.unique(labels):
+        members = free[labels == cluster]
+        parts = G.split_weak_links(vmap.centres[members], vmap.counts[members], config)
+        if len(parts) > 1:
+            out.append((float(np.mean(vmap.counts[members] < config.link_min_points)),
+                        [Counter(owner[members[p]].tolist()).most_common(1)[0][0] for p in parts]))
+    return out
+
+
+def splits(args: argparse.Namespace) -> None:
+    import yaml
+
+    geometric = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    print(f"\nCommand: `{command_line()}`\n")
+    print("| scene | weak share | objects of the parts | one object |\n|---|---|---|---|")
+    rows = [(f"{data.name}/{path.name}", share, ids)
+            for data in args.data for path in scenes_of(data, args.scenes)
+            for share, ids in scene_splits(path, geometric)]
+    for name, share, ids in sorted(rows, key=lambda r: r[1]):
+        print(f"| {name} | {share:.2f} | {', '.join(map(str, ids))} | {len(set(ids)) < len(ids)} |")
+
+
 def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tuple[list, list]:
     """The prior's categories, and (true category, every candidate's score) per object."""
     from gom_graph.mapping.object_mapper import ObjectMapper
@@ -406,6 +464,12 @@ def main() -> None:
     p.add_argument("--scenes", type=int, default=4)
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="GeometricMaskConfig overrides")
+    p = sub.add_parser("splits", help="every weak-link split, traced to the objects of its parts")
+    p.add_argument("--data", type=Path, nargs="+", required=True)
+    p.add_argument("--scenes", type=int, default=4)
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="GeometricMaskConfig overrides (link_max_weak_share=null: the splits "
+                        "the share rule leaves whole too)")
     p = sub.add_parser("categorise")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--max-objects", type=int, default=35)
@@ -433,7 +497,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    {"synthetic": synthetic, "segments": segments, "categorise": categorise, "timing": timing, "tum": tum}[args.suite](args)
+    {"synthetic": synthetic, "segments": segments, "splits": splits, "categorise": categorise, "timing": timing, "tum": tum}[args.suite](args)
 
 
 if __name__ == "__main__":

@@ -323,6 +323,28 @@ def test_a_sparsely_seen_object_cut_by_weak_voxels_is_joined_again():
     assert len(geometric.split_weak_links(sofa, counts, unjoined)) == 2
 
 
+def test_a_cluster_seen_sparsely_all_over_is_not_split_at_its_weak_links():
+    # a far bathtub seen over its near wall: its walls meet in one thin end wall and most of
+    # its voxels hold one or two points, so the strong voxels are two bands, one per long wall,
+    # whose parts meet along a line and share no floor box
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    front = box_surface([0.0, 0.0, 0.0], [1.59, 0.09, 0.48], v)
+    far = box_surface([0.0, 0.81, 0.0], [1.59, 0.9, 0.48], v)
+    end = box_surface([0.0, 0.12, 0.30], [0.09, 0.78, 0.48], v)
+    points = np.unique(np.round(np.concatenate([front, far, end]) / v) * v, axis=0)
+    counts = np.ones(len(points), int)
+    counts[(points[:, 0] > 0.6) & (points[:, 0] < 1.2)] = 4
+    assert np.mean(counts < config.link_min_points) > config.link_max_weak_share
+    assert len(np.unique(geometric.connected_clusters(points, v))) == 1
+    assert len(np.unique(geometric.connected_clusters(points[counts >= config.link_min_points], v))) == 2
+    assert len(geometric.split_weak_links(points, counts, config)) == 1
+    any_share = dataclasses.replace(config, link_max_weak_share=None)
+    assert len(geometric.split_weak_links(points, counts, any_share)) == 2
+    with pytest.raises(InputError, match="link_max_weak_share"):
+        GeometricMaskConfig(link_max_weak_share=1.5)
+
+
 def test_the_pieces_of_a_concave_object_are_joined_again_within_one_footprint():
     # a bathtub seen over its rim: the rim and what is seen of its inside meet only along a
     # line of mixed-depth voxels, yet most of the inside lies within the rim's floor box (70%:

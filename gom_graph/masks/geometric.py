@@ -55,6 +55,13 @@ class GeometricMaskConfig:
     """Voxels with fewer points (over all keyframes) do not link clusters: they join the
     cluster of a neighbouring voxel afterwards. Mixed depth at the edge of a surface in front
     of another (a bookshelf beside a table) leaves chains of such voxels between them."""
+    link_max_weak_share: float | None = 0.55
+    """A cluster with more than this share of its voxels under ``link_min_points`` is not split
+    at its weak links: it is seen sparsely all over (far, low, behind another), so its weak
+    voxels mark where the views thin out, not links (a far bathtub fell apart into its three
+    walls). Over the 100 scenes of 25 generated seeds, the weak-link splits between two objects
+    had weak shares of 0.19-0.51, those through one object 0.33-0.69 (benchmarks/RESULTS.md).
+    None: split whatever the share."""
     plane_distance: float = 0.025
     """RANSAC inlier distance of a plane, metres."""
     plane_iterations: int = 300
@@ -160,7 +167,7 @@ class GeometricMaskConfig:
     plane fit to take it as the wall. None: kept."""
 
     def __post_init__(self) -> None:
-        for name in ("rejoin_overlap", "split_footprint", "split_max_seam"):
+        for name in ("rejoin_overlap", "split_footprint", "split_max_seam", "link_max_weak_share"):
             value = getattr(self, name)
             if value is not None and not 0 < value <= 1:
                 raise InputError(f"masks.geometric.{name} must be in (0, 1] or null, got {value}")
@@ -514,10 +521,14 @@ def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMa
     """An accepted cluster split where only voxels with fewer than ``link_min_points`` points
     join its parts: when its other voxels fall into two or more parts that are objects by
     themselves (``rejection``), each voxel goes to the part of its nearest such voxel.
+    A cluster seen sparsely all over (``link_max_weak_share``) is not split.
     Returns index arrays into ``points``, one per instance (the whole cluster when unsplit)."""
     strong = np.flatnonzero(counts >= config.link_min_points)
     whole = [np.arange(len(points))]
     if len(strong) == len(points) or len(strong) < 2 * config.min_cluster_voxels:
+        return whole
+    if config.link_max_weak_share is not None and \
+            1.0 - len(strong) / len(points) > config.link_max_weak_share:
         return whole
     labels = connected_clusters(points[strong], config.voxel_size)
     labels = merge_stacked(points[strong], labels, config)
