@@ -266,14 +266,13 @@ def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int]]]:
     vmap = G.build_voxel_map(bare, config)
     owner = voxel_objects(frames, vmap.codes, config.voxel_size, config.max_depth)
     free = np.flatnonzero(~G.support_and_structure(vmap.centres, config)[0])
-    labels = G.merge_stacked(vmap.centres[free], G.connected_clusters(vmap.centres[free],
-                                                                      config.voxel_size), config)
+    labels = G.stacked_clusters(vmap.centres[free], config)
     out = []
     for cluster in np.unique(labels):
         members = free[labels == cluster]
         parts = G.split_weak_links(vmap.centres[members], vmap.counts[members], config)
         if len(parts) > 1:
-            out.append((float(np.mean(vmap.counts[members] < config.link_min_points)),
+            out.append((G.weak_share(vmap.counts[members], config),
                         [Counter(owner[members[p]].tolist()).most_common(1)[0][0] for p in parts]))
     return out
 

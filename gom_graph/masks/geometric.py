@@ -516,6 +516,18 @@ def connected_clusters(centres: np.ndarray, size: float) -> np.ndarray:
     return connected_components(graph, directed=False)[1]
 
 
+def stacked_clusters(centres: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
+    """Cluster label of each voxel: 26-connected components, stacked ones joined
+    (``merge_stacked``)."""
+    labels = connected_clusters(centres, config.voxel_size)
+    return merge_stacked(centres, labels, config) if len(labels) else labels
+
+
+def weak_share(counts: np.ndarray, config: GeometricMaskConfig) -> float:
+    """Share of a cluster's voxels with fewer than ``link_min_points`` points (weak voxels)."""
+    return float(np.mean(counts < config.link_min_points)) if len(counts) else 0.0
+
+
 def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMaskConfig
                      ) -> list[np.ndarray]:
     """An accepted cluster split where only voxels with fewer than ``link_min_points`` points
@@ -527,11 +539,10 @@ def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMa
     whole = [np.arange(len(points))]
     if len(strong) == len(points) or len(strong) < 2 * config.min_cluster_voxels:
         return whole
-    if config.link_max_weak_share is not None and \
-            1.0 - len(strong) / len(points) > config.link_max_weak_share:
+    share = config.link_max_weak_share
+    if share is not None and weak_share(counts, config) > share:
         return whole
-    labels = connected_clusters(points[strong], config.voxel_size)
-    labels = merge_stacked(points[strong], labels, config)
+    labels = stacked_clusters(points[strong], config)
     parts = [strong[labels == k] for k in np.unique(labels)]
     parts = [part for part in parts if rejection(points[part], config) is None]
     if len(parts) < 2:
@@ -669,8 +680,7 @@ def object_clusters(vmap: VoxelMap, free: np.ndarray, structure: list[tuple[Plan
     floor between them (``split_footprints``; ``floor``: the seen floor, ``floor_cells``;
     None: not cut). A cluster larger than any object (``max_extent``) is split the same way
     and its parts that may be objects by themselves are kept (objects linked by mixed depth)."""
-    labels = connected_clusters(vmap.centres[free], config.voxel_size)
-    labels = merge_stacked(vmap.centres[free], labels, config) if len(labels) else labels
+    labels = stacked_clusters(vmap.centres[free], config)
     out = []
     for cluster in np.unique(labels):
         members = free[labels == cluster]
