@@ -1,13 +1,15 @@
 """The mask stage against its targets; prints Markdown tables.
 
 Usage:
-  python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4] [--sources dataset geometric]
+  python benchmarks/bench_masks.py synthetic --data DIR [--scenes 4] [--sources dataset geometric
+                                            geometric-true-labels]
                                             [--settings demo|default] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py segments --data DIR [DIR ...] [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py splits --data DIR [DIR ...] [--scenes 4] [--set KEY=VALUE ...]
   python benchmarks/bench_masks.py categorise --data DIR [--max-objects 35] [--iterations 30]
                                             [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
                                             [--set KEY=VALUE ...] [--floor]
+                                            [--masks dataset|geometric]
   python benchmarks/bench_masks.py timing [--frames 10]
   python benchmarks/bench_masks.py tum --run OUT [--side-run OUT10]
 
@@ -16,6 +18,8 @@ the dataset masks and with the masks withheld (``masks.source=geometric``, ``--p
 objects found (the pipeline's matching, any category, box IoU >= 0.5), false objects per
 scene, and the CD of the objects both runs found. Ground-truth poses; the demo's short schedule,
 or with ``--settings default`` the main job's.
+``--sources geometric-true-labels`` (a diagnostic): the geometric masks with each instance's
+true category (of the object holding most of its pixels) in place of ``--prompt auto``'s.
 segments: the geometric source alone on the keyframes of each scene of DIR, against the
 dataset's masks: an object is segmented when one instance, mostly its pixels, holds at least
 half of its pixels (within ``max_depth``); every other instance is false; and every instance by
@@ -23,7 +27,8 @@ the keyframes it is seen in. Seconds, not minutes.
 splits: every weak-link split of the clusters of each scene's keyframes, its cluster's share of
 weak voxels and the ground-truth object of each part (by the dataset's masks).
 categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
-3 views each): confusion matrix and accuracy.
+3 views each; with ``--masks geometric`` the geometric source's instances that are mostly one
+object's pixels, as a run fits them): confusion matrix and accuracy.
 timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
 tum: the output folders of the README's TUM command (all frames, and ``dataset.max_frames=10``
 for the 10 frames of one side) against the fused-points reference of all 58 frames.
@@ -32,6 +37,7 @@ for the 10 frames of one side) against the fused-points reference of all 58 fram
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import sys
@@ -50,19 +56,43 @@ from gom_graph.config import DEFAULT_CONFIG, DEMO_CONFIG, load_config
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.masks.categorise import CategoriseConfig
 from gom_graph.masks.config import MaskConfig
+from gom_graph.registry import MASK_SOURCES
 from gom_graph.stages.batch import sequence_folders
 
 TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
 FOUND_IOU = 0.5
 VISIBLE_PIXELS = 200
+TRUE_LABELS = "geometric-true-labels"
 SOURCES = {"dataset": ["masks.source=dataset"],
-           "geometric": ["masks.source=geometric", "masks.prompt=auto"]}
-"""The synthetic suite's runs: name -> config overrides."""
+           "geometric": ["masks.source=geometric", "masks.prompt=auto"],
+           TRUE_LABELS: [f"masks.source={TRUE_LABELS}"]}
+"""The synthetic suite's runs: name -> config overrides (the last one a diagnostic, not in the
+default ``--sources``)."""
 """A ground-truth object counts when at least 2 frames show this many of its pixels."""
 
 
 def command_line() -> str:
     return f"python benchmarks/bench_masks.py {shlex.join(sys.argv[1:])}"
+
+
+@MASK_SOURCES.register(TRUE_LABELS)
+def geometric_true_labels(frames: list, config) -> list:
+    """The geometric source's instances, each labelled with the category of the dataset's object
+    that holds most of its pixels (the categoriser's share of what the geometric runs miss);
+    those mostly background stay unlabelled, so the prior still names them."""
+    from gom_graph.masks.geometric import geometric_masks
+
+    masked = geometric_masks(frames, config)
+    pairs, categories = Counter(), {}
+    for f, m in zip(frames, masked):
+        categories.update(f.instance_labels)
+        ids, n = np.unique(np.stack([m.instance_mask.ravel(), f.instance_mask.ravel()], 1),
+                           axis=0, return_counts=True)
+        pairs.update({(int(a), int(b)): int(c) for (a, b), c in zip(ids, n) if a})
+    labels = {i: categories[gt] for i, (gt, _, _) in instance_owners(pairs).items()
+              if gt in categories}
+    return [dataclasses.replace(m, instance_labels={i: labels.get(i, c) for i, c in
+                                                    m.instance_labels.items()}) for m in masked]
 
 
 def scenes_of(data: Path, n: int) -> list[Path]:
@@ -131,7 +161,7 @@ def synthetic(args: argparse.Namespace) -> None:
                       flush=True)
                 print(f"[{time.strftime('%H:%M:%S')}] {path.name} {name}: {len(hits)}/{len(visible)} "
                       f"found, {false} false", flush=True)
-            if set(SOURCES) - set(runs):
+            if {"dataset", "geometric"} - set(runs):
                 continue
             both = set(runs["dataset"]) & set(runs["geometric"])
             cd_pairs += [(runs["dataset"][k]["chamfer"], runs["geometric"][k]["chamfer"]) for k in both
@@ -166,15 +196,11 @@ KEYFRAME_BINS = ((1, 4), (5, 9), (10, 21), (22, 10_000))
 """Keyframe-count bins of the segments suite's instance table."""
 
 
-def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tuple[str, bool, int]]]:
-    """Visible objects, objects segmented and false instances of one scene's keyframes, and
-    each instance's (kind, seen whole in some keyframe, keyframes with ``keyframe_pixels`` of
-    its pixels);
-    kind: ``true`` (the best instance of a visible object), ``structure`` (mostly background
-    pixels) or ``piece`` (any other: a piece or a merge)."""
-    import dataclasses
-
-    from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks, keyframes_seen
+def traced_instances(path: Path, geometric: dict) -> tuple[list, list, object, Counter, Counter]:
+    """The geometric source on one scene's keyframes, traced by the dataset's masks: (keyframes,
+    their geometric masks, the source's config, pixel counts by (instance, ground-truth id) and
+    by ground-truth id, within ``max_depth``)."""
+    from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
 
     frames = keyframes(SyntheticSequence(path))
     config = GeometricMaskConfig(**geometric)
@@ -187,13 +213,32 @@ def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tupl
         ids, n = np.unique(np.stack([m.instance_mask[near], f.instance_mask[near]], 1), axis=0,
                            return_counts=True)
         pairs.update({(int(a), int(b)): int(c) for (a, b), c in zip(ids, n) if a})
-    owner = {}
+    return frames, masked, config, pairs, truth
+
+
+def instance_owners(pairs: Counter) -> dict[int, tuple[int, int, bool]]:
+    """Instance -> (the ground-truth id with most of its pixels (0: background), those pixels,
+    whether they are at least half of the instance's)."""
+    owner, total = {}, Counter()
     for (instance, gt), n in pairs.items():
+        total[instance] += n
         if n > owner.get(instance, (0, 0))[1]:
             owner[instance] = (gt, n)
+    return {i: (gt, n, n >= 0.5 * total[i]) for i, (gt, n) in owner.items()}
+
+
+def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tuple[str, bool, int]]]:
+    """Visible objects, objects segmented and false instances of one scene's keyframes, and
+    each instance's (kind, seen whole in some keyframe, keyframes with ``keyframe_pixels`` of
+    its pixels);
+    kind: ``true`` (the best instance of a visible object), ``structure`` (mostly background
+    pixels) or ``piece`` (any other: a piece or a merge)."""
+    from gom_graph.masks.geometric import keyframes_seen
+
+    _, masked, config, pairs, truth = traced_instances(path, geometric)
+    owner = instance_owners(pairs)
     visible, best = visible_objects(path), {}
-    for instance, (gt, n) in owner.items():
-        pure = n >= 0.5 * sum(c for (a, _), c in pairs.items() if a == instance)
+    for instance, (gt, n, pure) in owner.items():
         if gt in visible and pure and n > best.get(gt, (0, 0))[1]:
             best[gt] = (instance, n)
     segmented = sum(n >= 0.5 * truth[gt] for gt, (_, n) in best.items())
@@ -202,7 +247,7 @@ def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tupl
     seen = keyframes_seen([m.instance_mask for m in masked], config.keyframe_pixels)
     kinds = [("true" if instance in true_ids else "structure" if gt == 0 else "piece",
               seen.get(instance, (0, 0))[1] > 0, seen.get(instance, (0, 0))[0])
-             for instance, (gt, _) in owner.items()]
+             for instance, (gt, _, _) in owner.items()]
     return len(visible), segmented, false, kinds
 
 
@@ -256,7 +301,6 @@ def voxel_objects(frames: list, codes: np.ndarray, size: float, max_depth: float
 def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int]]]:
     """Every weak-link split (``split_weak_links``) of the clusters of one scene's keyframes:
     the cluster's share of weak voxels and the ground-truth object of each part."""
-    import dataclasses
 
     from gom_graph.masks import geometric as G
 
@@ -290,10 +334,28 @@ def splits(args: argparse.Namespace) -> None:
         print(f"| {name} | {share:.2f} | {', '.join(map(str, ids))} | {len(set(ids)) < len(ids)} |")
 
 
+def object_views(sequence: SyntheticSequence, path: Path, source: str, max_views: int
+                 ) -> list[tuple[str, str, list]]:
+    """(name, true category, observations) of the objects of one scene: each ground-truth
+    object with the dataset's masks, or with ``source`` geometric each instance of the
+    geometric source that is mostly one object's pixels, with that object's category and the
+    views a run's category fit uses (``gom_graph.masks.object_observations``)."""
+    from gom_graph.mapping.observations import ObjectObservation
+    from gom_graph.masks import object_observations
+
+    truth = {gt.object_id: gt.category for gt in sequence.ground_truth(load_meshes=False)}
+    if source == "dataset":
+        views = {i: select_views(sequence, i, max_views, VISIBLE_PIXELS) for i in truth}
+        return [(f"object {i}", truth[i], [ObjectObservation.from_instance(sequence[v], i)
+                                           for v in views[i]]) for i in truth if views[i]]
+    _, masked, _, pairs, _ = traced_instances(path, {})
+    return [(f"instance {i} (object {gt})", truth[gt], object_observations(masked, i, max_views))
+            for i, (gt, _, pure) in sorted(instance_owners(pairs).items()) if pure and gt in truth]
+
+
 def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tuple[list, list]:
     """The prior's categories, and (true category, every candidate's score) per object."""
     from gom_graph.mapping.object_mapper import ObjectMapper
-    from gom_graph.mapping.observations import ObjectObservation
     from gom_graph.masks.categorise import choose_category
     from gom_graph.prior.bundled import BundledPrior
     from gom_graph.stages.floor import apply_floor
@@ -308,17 +370,16 @@ def category_fits(args: argparse.Namespace, cat_config: CategoriseConfig) -> tup
         # a run's category fits come before its floor stage; --floor gives them the floor
         scene_config = apply_floor(keyframes(sequence), config) if args.floor else config
         mapper = ObjectMapper(prior, scene_config.mapper)
-        for gt in sequence.ground_truth(load_meshes=False):
+        for name, category, observations in object_views(sequence, path, args.masks,
+                                                         cat_config.max_views):
             if len(fits) >= args.max_objects:
                 break
-            views = select_views(sequence, gt.object_id, cat_config.max_views, VISIBLE_PIXELS)
-            if not views:
+            if not observations:
                 continue
-            observations = [ObjectObservation.from_instance(sequence[i], gt.object_id) for i in views]
             chosen, scores = choose_category(mapper, observations, cat_config)
-            fits.append((gt.category, scores))
-            print(f"[{time.strftime('%H:%M:%S')}] {path.name} object {gt.object_id}: "
-                  f"{gt.category} -> {chosen}", flush=True)
+            fits.append((category, scores))
+            print(f"[{time.strftime('%H:%M:%S')}] {path.name} {name}: {category} -> {chosen}",
+                  flush=True)
     return list(prior.categories), fits
 
 
@@ -451,8 +512,10 @@ def main() -> None:
     p = sub.add_parser("synthetic")
     p.add_argument("--data", type=Path, required=True)
     p.add_argument("--scenes", type=int, default=4)
-    p.add_argument("--sources", nargs="+", choices=list(SOURCES), default=list(SOURCES),
-                   help="which runs (the CD ratio needs both)")
+    p.add_argument("--sources", nargs="+", choices=list(SOURCES),
+                   default=["dataset", "geometric"],
+                   help=f"which runs (the CD ratio needs dataset and geometric; {TRUE_LABELS}: "
+                        "the geometric masks with each instance's true category)")
     p.add_argument("--settings", choices=list(SETTINGS), default="demo",
                    help="demo: the demo's short schedule; default: the main job's defaults")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
@@ -484,6 +547,9 @@ def main() -> None:
                    help="also score the same fits with these energy weights")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="config overrides of the mapper's fits")
+    p.add_argument("--masks", choices=["dataset", "geometric"], default="dataset",
+                   help="fit the dataset's objects, or the geometric source's instances that are "
+                        "mostly one object (its category the truth)")
     p.add_argument("--floor", action="store_true",
                    help="fit from boxes that reach the scene's floor (as the mapping after the "
                         "floor stage does; a run's category fits come before it)")
