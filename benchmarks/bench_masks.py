@@ -86,13 +86,18 @@ def geometric_true_labels(frames: list, config) -> list:
     pairs, categories = Counter(), {}
     for f, m in zip(frames, masked):
         categories.update(f.instance_labels)
-        ids, n = np.unique(np.stack([m.instance_mask.ravel(), f.instance_mask.ravel()], 1),
-                           axis=0, return_counts=True)
-        pairs.update({(int(a), int(b)): int(c) for (a, b), c in zip(ids, n) if a})
+        count_pairs(pairs, m.instance_mask.ravel(), f.instance_mask.ravel())
     labels = {i: categories[gt] for i, (gt, _, _) in instance_owners(pairs).items()
               if gt in categories}
     return [dataclasses.replace(m, instance_labels={i: labels.get(i, c) for i, c in
                                                     m.instance_labels.items()}) for m in masked]
+
+
+def count_pairs(pairs: Counter, instances: np.ndarray, objects: np.ndarray) -> None:
+    """Add to ``pairs`` the pixels of each (instance, ground-truth object) pair of two aligned
+    pixel arrays (instance 0, no instance, left out)."""
+    ids, n = np.unique(np.stack([instances, objects], 1), axis=0, return_counts=True)
+    pairs.update({(int(a), int(b)): int(c) for (a, b), c in zip(ids, n) if a})
 
 
 def scenes_of(data: Path, n: int) -> list[Path]:
@@ -210,9 +215,7 @@ def traced_instances(path: Path, geometric: dict) -> tuple[list, list, object, C
     for f, m in zip(frames, masked):
         near = f.valid_depth & (np.nan_to_num(f.depth) < config.max_depth)
         truth.update(dict(zip(*[a.tolist() for a in np.unique(f.instance_mask[near], return_counts=True)])))
-        ids, n = np.unique(np.stack([m.instance_mask[near], f.instance_mask[near]], 1), axis=0,
-                           return_counts=True)
-        pairs.update({(int(a), int(b)): int(c) for (a, b), c in zip(ids, n) if a})
+        count_pairs(pairs, m.instance_mask[near], f.instance_mask[near])
     return frames, masked, config, pairs, truth
 
 
@@ -301,7 +304,6 @@ def voxel_objects(frames: list, codes: np.ndarray, size: float, max_depth: float
 def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int]]]:
     """Every weak-link split (``split_weak_links``) of the clusters of one scene's keyframes:
     the cluster's share of weak voxels and the ground-truth object of each part."""
-
     from gom_graph.masks import geometric as G
 
     frames = keyframes(SyntheticSequence(path))
