@@ -201,15 +201,23 @@ KEYFRAME_BINS = ((1, 4), (5, 9), (10, 21), (22, 10_000))
 """Keyframe-count bins of the segments suite's instance table."""
 
 
+def unmasked_keyframes(path: Path, geometric: dict) -> tuple[list, object, list]:
+    """One scene's keyframes, the geometric source's config from the settings ``geometric``,
+    and the keyframes without their masks (what the source sees)."""
+    from gom_graph.masks.geometric import GeometricMaskConfig
+
+    frames = keyframes(SyntheticSequence(path))
+    bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+    return frames, GeometricMaskConfig(**geometric), bare
+
+
 def traced_instances(path: Path, geometric: dict) -> tuple[list, list, object, Counter, Counter]:
     """The geometric source on one scene's keyframes, traced by the dataset's masks: (keyframes,
     their geometric masks, the source's config, pixel counts by (instance, ground-truth id) and
     by ground-truth id, within ``max_depth``)."""
-    from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
+    from gom_graph.masks.geometric import geometric_masks
 
-    frames = keyframes(SyntheticSequence(path))
-    config = GeometricMaskConfig(**geometric)
-    bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+    frames, config, bare = unmasked_keyframes(path, geometric)
     masked = geometric_masks(bare, SimpleNamespace(geometric=config))
     pairs, truth = Counter(), Counter()
     for f, m in zip(frames, masked):
@@ -306,9 +314,7 @@ def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int]]]:
     the cluster's share of weak voxels and the ground-truth object of each part."""
     from gom_graph.masks import geometric as G
 
-    frames = keyframes(SyntheticSequence(path))
-    config = G.GeometricMaskConfig(**geometric)
-    bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+    frames, config, bare = unmasked_keyframes(path, geometric)
     vmap = G.build_voxel_map(bare, config)
     owner = voxel_objects(frames, vmap.codes, config.voxel_size, config.max_depth)
     free = np.flatnonzero(~G.support_and_structure(vmap.centres, config)[0])
