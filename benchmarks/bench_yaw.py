@@ -2,6 +2,7 @@
 the heading error (measured here).
 
     python benchmarks/bench_yaw.py --data outputs/bench_data/report_seed11 --views 3 --max-objects 104
+    python benchmarks/bench_yaw.py --data outputs/bench_data/mapping_full --views 3 --max-objects 102 --set icp.refit_turn_deg=null
 
 For the mapping benchmark's objects (its view selection, its mapper settings: the floor plane and
 the train split's typical sizes), the mapper's ICP initialisation (``ObjectMapper.pose_hypotheses``,
@@ -11,7 +12,9 @@ distance between the true mesh and the same mesh turned about its centre by that
 whose turned truth lies within a few centimetres of the truth is one the views can hardly tell
 apart (depth noise is 1-2 cm); ``floor`` is the Chamfer distance of the mesh to itself (two
 surface samples), the sampling's own limit. ``--show-hypotheses`` also prints every ICP
-hypothesis of each miss that is not a flip.
+hypothesis of each miss that is not a flip. The initial boxes' IoU with the true boxes (world
+axis-aligned, as the mapping benchmark scores the maps) is printed too; ``--set`` overrides
+mapper settings (``icp.refit_turn_deg=null`` turns the box refit off).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 import torch
 
 from gom_graph import metrics
+from gom_graph.config import with_overrides
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.geometry import rot_z
 from gom_graph.mapping.object_mapper import ObjectMapper
@@ -62,10 +66,12 @@ def main() -> None:
     parser.add_argument("--show-hypotheses", action="store_true",
                         help="for each miss that is not a flip, print every ICP hypothesis "
                              "(heading error, cost, fitness, rmse, free-space violation, box)")
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="override mapper settings, e.g. icp.refit_turn_deg=null")
     args = parser.parse_args()
     torch.set_num_threads(1)
     prior = BundledPrior.load()
-    mapper = ObjectMapper(prior, benchmark_mapper_config(200))
+    mapper = ObjectMapper(prior, with_overrides(benchmark_mapper_config(200), args.set))
     rows = []
     for path, sequence, gt in first_objects(args.data, args.max_objects):
         frames = select_views(sequence, gt.object_id, args.views, args.min_pixels)
@@ -78,7 +84,8 @@ def main() -> None:
         best = hypotheses[0]
         error = metrics.signed_yaw_error_deg(best.pose.R_world_obj, gt.pose.R_world_obj)
         row = dict(scene=path.name, object=gt.object_id, category=gt.category,
-                   error=abs(error), flip_cd=metrics.chamfer_distance(
+                   error=abs(error), iou=metrics.box_iou_aabb(best.pose, gt.pose),
+                   flip_cd=metrics.chamfer_distance(
                        turned(gt.mesh_world, gt.pose.t_world_obj, 180.0), gt.mesh_world))
         if abs(error) > args.within:
             row["turned_cd"] = metrics.chamfer_distance(
@@ -96,10 +103,14 @@ def main() -> None:
                           f"half-extents {np.round(h.pose.scale, 2)}", flush=True)
         rows.append(row)
     misses = [r for r in rows if r["error"] > args.within]
+    overrides = f" --set {' '.join(args.set)}" if args.set else ""
     print(f"\nCommand: `python benchmarks/bench_yaw.py --data {args.data} --views {args.views} "
-          f"--max-objects {args.max_objects}`\n")
+          f"--max-objects {args.max_objects}{overrides}`\n")
     print(f"{len(rows)} objects, {args.views} views: heading within {args.within:g} deg for "
-          f"{len(rows) - len(misses)} ({(len(rows) - len(misses)) / max(len(rows), 1):.0%})\n")
+          f"{len(rows) - len(misses)} ({(len(rows) - len(misses)) / max(len(rows), 1):.1%})")
+    ious = np.array([r["iou"] for r in rows])
+    print(f"initial boxes: mean IoU {ious.mean():.3f}, IoU >= 0.5 for {(ious >= 0.5).sum()} "
+          f"({(ious >= 0.5).mean():.1%})\n")
 
     def kind(error: float) -> str:
         return ("flip (165-180 deg)" if error >= 165 else "quarter turn (75-105 deg)"

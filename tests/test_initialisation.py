@@ -17,7 +17,8 @@ import torch
 
 from gom_graph.errors import InputError
 from gom_graph.geometry import rot_z
-from gom_graph.mapping.initialisation import (PoseInitConfig, box_from_points,
+from gom_graph.mapping.initialisation import (PoseInitConfig, box_and_alignment,
+                                              box_from_points, box_yaw,
                                               free_space_violation, initialise_pose,
                                               latent_surface_points)
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
@@ -252,6 +253,33 @@ def test_icp_that_slides_too_far_keeps_the_box_pose() -> None:
         assert 0.0 <= h.fitness <= 1.0 and np.isfinite(h.cost)
     free, _ = initialise_pose(batch, points_obj, normals_obj, np.ones(3), PoseInitConfig())
     assert np.linalg.norm(free.t_world_obj - TRUE_POSE.t_world_obj) < 0.05
+
+
+def test_a_box_that_icp_turns_is_fitted_again_in_the_turned_frame() -> None:
+    # a hypothesis 35 degrees off the object: its box spans the points' diagonal extents; ICP
+    # turns it onto the object, and with the refit its box is fitted again in that frame
+    batch = prepare_observations(scene())
+    points_obj, normals_obj = chair_surface(2000, np.random.default_rng(1))
+    start = 0.6 + math.radians(35.0)
+    args = (batch.points_world, start, batch.camera_centres, np.ones(3), points_obj, normals_obj)
+    off = PoseInitConfig(refit_turn_deg=None)
+    box, pose, *_ = box_and_alignment(*args, off, 0.02)
+    turn = math.degrees(abs(box_yaw(pose) - start))
+    assert turn > 20.0 and yaw_error(pose.R_world_obj, TRUE_POSE.R_world_obj) < 10.0
+    np.testing.assert_allclose(box.scale, box_from_points(
+        batch.points_world, start, batch.camera_centres, np.ones(3), off).scale)
+    on = PoseInitConfig(refit_turn_deg=10.0)
+    refit_box, refit, *_ = box_and_alignment(*args, on, 0.02)
+    assert box_yaw(refit_box) == pytest.approx(box_yaw(pose))
+    assert yaw_error(refit.R_world_obj, TRUE_POSE.R_world_obj) < 10.0
+    err_off = np.abs(np.log(pose.scale[:2] / TRUE_POSE.scale[:2])).mean()
+    err_on = np.abs(np.log(refit.scale[:2] / TRUE_POSE.scale[:2])).mean()
+    assert err_on < err_off - 0.05
+    # a turn below the threshold leaves the hypothesis as it was
+    still, same, *_ = box_and_alignment(*args, PoseInitConfig(refit_turn_deg=90.0), 0.02)
+    np.testing.assert_allclose(same.scale, pose.scale)
+    with pytest.raises(InputError):
+        PoseInitConfig(refit_turn_deg=-1.0)
 
 
 def test_mapper_initialise_recovers_pose_from_the_mean_shape() -> None:

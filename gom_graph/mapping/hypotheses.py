@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from gom_graph.errors import InputError
+from gom_graph.mapping.initialisation import box_yaw
 from gom_graph.mapping.modes import get_mode
 from gom_graph.mapping.observations import ObservationBatch
 from gom_graph.mapping.state import ObjectState
@@ -154,7 +155,7 @@ def score_hypotheses(mapper: RefiningMapper, batch: ObservationBatch, prompt: st
     scored.sort(key=lambda h: h.score)
     for h in scored:
         log.debug("hypothesis yaw %.2f half %s: obs %.4f energy %.4f score %.4f",
-                  float(np.arctan2(h.pose.R_world_obj[1, 0], h.pose.R_world_obj[0, 0])),
+                  box_yaw(h.pose),
                   np.round(h.pose.scale, 3), h.observation, h.energy, h.score)
     return scored
 

@@ -115,6 +115,11 @@ class PoseInitConfig:
     half-extent on both axes, not against the typical extent of the same axis: the box's heading
     may be a quarter turn off, so a cabinet's depth seen along the axis meant for its width is
     not called thin. False: each axis against its own typical extent."""
+    refit_turn_deg: float | None = 10.0
+    """When ICP turns a yaw hypothesis's box by more than this (degrees), the box is fitted to
+    the points again in the turned frame and aligned again: a box fitted in a frame that is not
+    the object's spans the points' diagonal extents, and ICP turns it without resizing it.
+    None: never."""
     floor_contact: float | None = None
     """Only boxes whose observed bottom is at most this far (metres) above ``floor_z`` are
     extended down to it: an object on a table keeps its own bottom. None: every box."""
@@ -124,6 +129,9 @@ class PoseInitConfig:
         if self.thin_extent_ratio is not None and not 0.0 < self.thin_extent_ratio <= 1.0:
             raise InputError(f"thin_extent_ratio must be in (0, 1] or None, got "
                              f"{self.thin_extent_ratio}")
+        if self.refit_turn_deg is not None and not 0.0 <= self.refit_turn_deg <= 180.0:
+            raise InputError(f"refit_turn_deg must be in [0, 180] degrees or None, got "
+                             f"{self.refit_turn_deg}")
 
 
 @dataclass
@@ -315,7 +323,7 @@ def _posed_template(pose: ObjectPose, points_obj: np.ndarray,
 
 def _yaw_only(T: np.ndarray) -> np.ndarray:
     out = np.eye(4)
-    out[:3, :3] = rot_z(float(np.arctan2(T[1, 0], T[0, 0])))
+    out[:3, :3] = rot_z(yaw_of(T[:3, :3]))
     out[:3, 3] = T[:3, 3]
     return out
 
@@ -410,9 +418,9 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         yaws += [config.room_yaw + 0.5 * np.pi * k for k in range(4)]
     hypotheses = []
     for yaw in yaws:
-        box = box_from_points(points, yaw, batch.camera_centres, aspect, config)
-        pose, fitness, rmse, threshold = _aligned_box(points, box, points_obj, normals_obj,
-                                                      config, eval_threshold)
+        box, pose, fitness, rmse, threshold = box_and_alignment(
+            points, yaw, batch.camera_centres, aspect, points_obj, normals_obj, config,
+            eval_threshold)
         template_world, _ = _posed_template(pose, points_obj, normals_obj)
         violation = free_space_violation(template_world, batch, config.free_space_margin)
         hypothesis = PoseHypothesis(yaw, pose, fitness, rmse, violation).score(config, threshold,
@@ -420,7 +428,8 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         # a box completed along a thin axis is the hypothesis's pose, but the yaw is chosen by
         # the boxes of what was observed: completing a wrong yaw's thin axis would otherwise
         # bring its box nearer the typical size and let it win
-        completed = (box_from_points(points, yaw, batch.camera_centres, aspect, config, typical)
+        completed = (box_from_points(points, box_yaw(box), batch.camera_centres, aspect, config,
+                                     typical)
                      if typical is not None and config.thin_extent_ratio is not None else box)
         if not np.allclose(completed.scale, box.scale):
             hypothesis.pose = _aligned_box(points, completed, points_obj, normals_obj, config,
@@ -428,6 +437,33 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         hypotheses.append(hypothesis)
     hypotheses.sort(key=lambda h: h.cost)
     return hypotheses[0].pose, hypotheses
+
+
+def yaw_of(R: np.ndarray) -> float:
+    """Yaw (radians) about world z of a rotation: the heading of its x axis on the floor."""
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def box_yaw(pose: ObjectPose) -> float:
+    """Yaw (radians) of an upright pose about world z."""
+    return yaw_of(pose.R_world_obj)
+
+
+def box_and_alignment(points: np.ndarray, yaw: float, camera_centres: np.ndarray,
+                       aspect: np.ndarray, points_obj: np.ndarray, normals_obj: np.ndarray,
+                       config: PoseInitConfig, eval_threshold: float
+                       ) -> tuple[ObjectPose, ObjectPose, float, float, float]:
+    """(box, aligned pose, fitness, rmse, threshold) of one yaw hypothesis: the box around the
+    points in the yaw's frame and its ICP alignment. When ICP turns the box by more than
+    ``config.refit_turn_deg``, the box is fitted again in the turned frame and aligned again
+    (a box fitted in a frame at 45 degrees to the object spans its diagonals)."""
+    box = box_from_points(points, yaw, camera_centres, aspect, config)
+    aligned = _aligned_box(points, box, points_obj, normals_obj, config, eval_threshold)
+    turn = (box_yaw(aligned[0]) - yaw + np.pi) % (2.0 * np.pi) - np.pi
+    if config.refit_turn_deg is not None and abs(np.degrees(turn)) > config.refit_turn_deg:
+        box = box_from_points(points, box_yaw(aligned[0]), camera_centres, aspect, config)
+        aligned = _aligned_box(points, box, points_obj, normals_obj, config, eval_threshold)
+    return (box, *aligned)
 
 
 def _aligned_box(points: np.ndarray, box: ObjectPose, points_obj: np.ndarray,
