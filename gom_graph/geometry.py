@@ -44,6 +44,12 @@ def rot_z(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def yaw_of(R: np.ndarray) -> float:
+    """Yaw (radians) about world z of a rotation, the inverse of ``rot_z`` on upright ones: the
+    heading of its x axis on the floor."""
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
 def make_T(R: np.ndarray, t: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R

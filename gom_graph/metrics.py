@@ -37,7 +37,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, HalfspaceIntersection, cKDTree
 
 from gom_graph.errors import InputError
-from gom_graph.geometry import so3_log
+from gom_graph.geometry import so3_log, yaw_of
 from gom_graph.types import ObjectPose
 
 DEFAULT_NUM_SAMPLES = 10_000
@@ -147,8 +147,7 @@ def box_iou_aabb(a: ObjectPose, b: ObjectPose) -> float:
 def signed_yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:
     """Heading (degrees, -180..180) about the world z axis that turns ``R_est`` onto ``R_true``
     (``R_est^T R_true``): the signed yaw error of an upright object."""
-    R = np.asarray(R_est).T @ np.asarray(R_true)
-    return float(np.degrees(np.arctan2(R[1, 0], R[0, 0])))
+    return float(np.degrees(yaw_of(np.asarray(R_est).T @ np.asarray(R_true))))
 
 
 def yaw_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> float:

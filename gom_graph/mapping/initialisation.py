@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from gom_graph.errors import InputError
-from gom_graph.geometry import rot_z
+from gom_graph.geometry import rot_z, yaw_of
 from gom_graph.mapping.observations import ObservationBatch
 from gom_graph.prior.base import ShapePrior
 from gom_graph.shape.field import ShapeDecoder
@@ -437,11 +437,6 @@ def initialise_pose(batch: ObservationBatch, points_obj: np.ndarray, normals_obj
         hypotheses.append(hypothesis)
     hypotheses.sort(key=lambda h: h.cost)
     return hypotheses[0].pose, hypotheses
-
-
-def yaw_of(R: np.ndarray) -> float:
-    """Yaw (radians) about world z of a rotation: the heading of its x axis on the floor."""
-    return float(np.arctan2(R[1, 0], R[0, 0]))
 
 
 def box_yaw(pose: ObjectPose) -> float:
