@@ -126,7 +126,7 @@ def main() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
     jobs = make_jobs(args.objects, args.views, args.iterations, args.width)
-    spec = refine_spec(SurrogatePrior, torch_threads=1, fn=timed_refine)  # prior built per worker
+    spec = refine_spec(SurrogatePrior, threads=1, fn=timed_refine)  # prior built per worker
     print(f"# {args.objects} objects x {args.iterations} iterations, {args.views} views, "
           f"1 torch thread per worker, load average at start {os.getloadavg()[0]:.1f}")
 

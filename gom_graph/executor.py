@@ -15,12 +15,14 @@ dependency (``pip install gom-graph[ray]``): this module never imports it at imp
 Each result is a ``TaskResult`` carrying a value or an error string, so one failing object
 (an exception, or a worker process that dies) costs only that object, after ``max_retries``
 retries. Every task carries its own seed; the worker seeds torch with it and runs with a fixed
-number of torch threads, so ``local`` and ``ray`` give the same results. See docs/scale_out.md.
+number of torch and Open3D threads, so ``local`` and ``ray`` give the same results. See
+docs/scale_out.md.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import re
 import traceback
@@ -32,7 +34,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from gom_graph.errors import InputError
-from gom_graph.threads import torch_threads as _torch_threads
+from gom_graph.threads import compute_threads as _compute_threads
 
 log = logging.getLogger(__name__)
 
@@ -88,9 +90,9 @@ class WorkerSpec:
     """Positional arguments of ``setup``."""
     setup_kwargs: Mapping[str, Any] = field(default_factory=dict)
     """Keyword arguments of ``setup``."""
-    torch_threads: int | None = 1
-    """torch threads while a task runs (None: leave as is). Part of determinism: a float
-    reduction may round differently with another thread count."""
+    threads: int | None = 1
+    """torch and Open3D threads while a task runs (None: leave as is). Part of determinism: a
+    float reduction may round differently with another thread count."""
 
 
 def object_seed(base_seed: int, object_id: int, round_index: int = 0) -> int:
@@ -109,9 +111,16 @@ def run_object_task(spec: WorkerSpec, state: Any, task: ObjectTask) -> Any:
     """Run one task the same way on every executor: seed torch, fix the threads, call fn."""
     import torch
 
-    with _torch_threads(spec.torch_threads):
+    with _compute_threads(spec.threads):
         torch.manual_seed(task.seed)
         return spec.fn(state, task)
+
+
+def run_sequence_task(fn: Callable[[Any], Any], threads: int | None, item: Any) -> Any:
+    """Run one per-sequence task the same way on every executor: ``fn(item)`` with a fixed
+    number of torch and Open3D threads (see ``gom_graph.threads.compute_threads``)."""
+    with _compute_threads(threads):
+        return fn(item)
 
 
 class ObjectWorker:
@@ -119,7 +128,7 @@ class ObjectWorker:
 
     def __init__(self, spec: WorkerSpec) -> None:
         self.spec = spec
-        with _torch_threads(spec.torch_threads):
+        with _compute_threads(spec.threads):
             self.state = spec.setup(*spec.setup_args, **dict(spec.setup_kwargs))
 
     def run(self, task: ObjectTask) -> Any:
@@ -139,9 +148,11 @@ class Executor(ABC):
         """One result per task, in task order."""
 
     @abstractmethod
-    def map_sequences(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[TaskResult]:
+    def map_sequences(self, fn: Callable[[Any], Any], items: Sequence[Any],
+                      threads: int | None = 1) -> list[TaskResult]:
         """``fn(item)`` for every item, one result per item in order (key = index). ``fn`` gets
-        its seed from the item: nothing random is shared between items."""
+        its seed from the item: nothing random is shared between items. Each task runs with
+        ``threads`` torch and Open3D threads (None: leave as is), the same on every executor."""
 
     def close(self) -> None:
         """Release the workers."""
@@ -181,8 +192,10 @@ class LocalExecutor(Executor):
             worker = self._workers[spec] = ObjectWorker(spec)
         return [self._attempt(task.object_id, worker.run, task) for task in tasks]
 
-    def map_sequences(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[TaskResult]:
-        return [self._attempt(i, fn, item) for i, item in enumerate(items)]
+    def map_sequences(self, fn: Callable[[Any], Any], items: Sequence[Any],
+                      threads: int | None = 1) -> list[TaskResult]:
+        task = functools.partial(run_sequence_task, fn, threads)
+        return [self._attempt(i, task, item) for i, item in enumerate(items)]
 
     def _attempt(self, key: int, fn: Callable[[Any], Any], arg: Any) -> TaskResult:
         for attempt in range(1, self.max_retries + 2):
@@ -297,10 +310,11 @@ class RayExecutor(Executor):
         self._ray.get([pool[i % len(pool)].ping.remote() for i in range(n_calls)])
 
     # ------------------------------------------------------------------ sequences
-    def map_sequences(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[TaskResult]:
+    def map_sequences(self, fn: Callable[[Any], Any], items: Sequence[Any],
+                      threads: int | None = 1) -> list[TaskResult]:
         for spec in list(self._pools):  # idle actors would hold the CPUs the tasks need
             self.release(spec)
-        remote = self._ray.remote(num_cpus=self.cpus_per_worker, max_retries=0)(fn)
+        remote = self._ray.remote(num_cpus=self.cpus_per_worker, max_retries=0)(run_sequence_task)
         jobs = deque(_Job(i, item) for i, item in enumerate(items))
         in_flight: dict[Any, _Job] = {}
         results: dict[int, TaskResult] = {}
@@ -308,7 +322,7 @@ class RayExecutor(Executor):
             while jobs:  # Ray queues them by resources
                 job = jobs.popleft()
                 job.attempts += 1
-                in_flight[remote.remote(job.arg)] = job
+                in_flight[remote.remote(fn, threads, job.arg)] = job
             [ref], _ = self._ray.wait(list(in_flight), num_returns=1)
             job = in_flight.pop(ref)
             error, _ = self._collect(ref, job, results)

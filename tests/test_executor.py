@@ -63,6 +63,13 @@ def square(item: int) -> int:
     return item * item
 
 
+def thread_counts(item: object) -> tuple[int, int]:
+    import open3d as o3d
+    import torch
+
+    return torch.get_num_threads(), o3d.utility.get_max_threads()
+
+
 def tasks_of(payloads: list) -> list[ObjectTask]:
     return [ObjectTask(10 + i, p, object_seed(7, 10 + i)) for i, p in enumerate(payloads)]
 
@@ -202,6 +209,18 @@ def test_ray_map_sequences(ray_executor) -> None:
     assert [r.value for r in remote] == [r.value for r in local] == [9, None, 25]
     assert remote[1].error == local[1].error == "ValueError: negative item"
     assert remote[1].attempts == 2 and local[1].attempts == 1
+
+
+def test_sequence_tasks_run_with_the_same_threads_on_both_executors(ray_executor) -> None:
+    # A whole-sequence result depends on the thread counts in the last float bits (torch's
+    # reductions, Open3D's ICP), and a Ray worker starts with one thread where this process
+    # has one per core.
+    before = thread_counts(None)
+    for threads in (1, 2):
+        [remote] = ray_executor.map_sequences(thread_counts, [None], threads=threads)
+        [local] = LocalExecutor().map_sequences(thread_counts, [None], threads=threads)
+        assert tuple(remote.value) == tuple(local.value) == (threads, threads)
+    assert thread_counts(None) == before
 
 
 def test_ray_maps_a_tiny_scene_like_local(ray_executor) -> None:

@@ -84,14 +84,14 @@ def refine_object(worker: MapperWorker, task: ObjectTask) -> tuple[Any, list[flo
 
 
 def refine_spec(prior: Any, mapper_config: Any = None, prior_kwargs: dict | None = None,
-                torch_threads: int | None = 1,
+                threads: int | None = 1,
                 fn: Callable[[Any, ObjectTask], Any] = refine_object) -> WorkerSpec:
     """The ``WorkerSpec`` of step (a); build it once per mapping run and reuse it every round.
 
     With ``ray`` a prior object is pickled once per worker; a registry name or factory is
     built on the worker instead (nothing large leaves the driver)."""
     return WorkerSpec(fn=fn, setup=build_mapper_worker, setup_args=(prior, mapper_config, prior_kwargs),
-                      torch_threads=torch_threads)
+                      threads=threads)
 
 
 def refine_task(object_id: int, job: RefineJob, base_seed: int, round_index: int) -> ObjectTask:
