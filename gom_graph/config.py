@@ -379,6 +379,7 @@ LIMITS: dict[str, tuple[float, float]] = {
     "executor.num_workers": (1, 100_000),
     "executor.max_retries": (0, 100),
     "executor.local_max_retries": (0, 100),
+    "executor.sequence_threads": (1, 1_024),
 }
 """Inclusive [low, high] range of numeric config values: a run outside them is a typo or would
 not finish (``mapper.iterations = 1e9`` is years of CPU time), so it is refused up front."""

@@ -389,6 +389,11 @@ class ExecutorConfig:
     """ray: retries of a task that raised or whose worker died."""
     local_max_retries: int = 0
     """local: retries of a task that raised (deterministic code fails again, hence 0)."""
+    sequence_threads: int | None = 1
+    """torch and Open3D threads of each per-sequence task (batch mapping), the same on both
+    executors so that ``local`` and ``ray`` give the same maps (None: each process's own
+    counts, which may differ in the last bits). The per-object refinement inside a sequence
+    runs on one thread either way."""
 
 
 EXECUTORS: dict[str, type[Executor]] = {"local": LocalExecutor, "ray": RayExecutor}

@@ -53,3 +53,21 @@ def test_batch_maps_each_sequence_and_reports_a_broken_one(dataset, tmp_path) ->
         doc = json.loads((out / "map.json").read_text())
         assert len(doc["objects"]) == result.value["objects"]
     assert not (tmp_path / "out" / "broken").exists()  # nothing half-written
+
+
+def test_batch_runs_each_sequence_with_the_configured_thread_count(tmp_path, monkeypatch) -> None:
+    import gom_graph.executor as executor_module
+
+    seen = {}
+
+    class Recording(executor_module.LocalExecutor):
+        def map_sequences(self, fn, items, threads=1):
+            seen["threads"], seen["items"] = threads, len(items)
+            return []
+
+    monkeypatch.setattr(executor_module, "executor_from_config", lambda config: Recording())
+    config = load_config(None, ["executor.sequence_threads=3"], layers=(DEFAULT_CONFIG,))
+    batch.run_batch([tmp_path / "a", tmp_path / "b"], tmp_path / "out", config)
+    assert seen == {"threads": 3, "items": 2}
+    with pytest.raises(InputError, match="sequence_threads"):
+        load_config(None, ["executor.sequence_threads=0"], layers=(DEFAULT_CONFIG,))

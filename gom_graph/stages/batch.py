@@ -59,5 +59,6 @@ def run_batch(sequences: list[Path], output_root: Path, config: GomConfig,
     check_names(config)
     items = [BatchItem(s, Path(output_root) / s.name, config, overwrite) for s in sequences]
     with executor_from_config(config.executor) as executor:
-        results = executor.map_sequences(map_batch_item, items)
+        results = executor.map_sequences(map_batch_item, items,
+                                         threads=config.executor.sequence_threads)
     return list(zip(sequences, results))
