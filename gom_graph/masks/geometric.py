@@ -31,6 +31,7 @@ from gom_graph.errors import InputError
 from gom_graph.geometry import backproject, transform_points
 from gom_graph.masks.base import UNLABELLED, with_masks, without_instances
 from gom_graph.registry import MASK_SOURCES
+from gom_graph.threads import open3d_threads
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -265,13 +266,9 @@ def fit_planes(centres: np.ndarray, config: GeometricMaskConfig) -> list[Plane]:
     # open3d's RANSAC draws its samples from one shared generator on all its threads (it does
     # not follow OMP_NUM_THREADS): on several threads the draws depend on the scheduling, and
     # a loaded machine gives other planes. One thread, seeded, gives the same planes every run.
-    threads = o3d.utility.get_max_threads()
-    o3d.utility.set_max_threads(1)
-    o3d.utility.random.seed(0)
-    try:
+    with open3d_threads(1):
+        o3d.utility.random.seed(0)
         return _ransac_planes(o3d, centres, config)
-    finally:
-        o3d.utility.set_max_threads(threads)
 
 
 def _ransac_planes(o3d, centres: np.ndarray, config: GeometricMaskConfig) -> list[Plane]:
