@@ -9,7 +9,8 @@ from scipy.interpolate import RegularGridInterpolator
 
 from gom_graph.errors import InputError
 from gom_graph.shape.field import (DEFAULT_WEIGHTS, LatentSpec, ShapeDecoder, load_decoder,
-                                   save_decoder, trilinear)
+                                   save_decoder, trilinear,
+                                   trilinear_fused, trilinear_gather)
 from gom_graph.shape.sdf_samples import SampleConfig, dense_observation, sample_shape
 from gom_graph.shape.training import (DEFAULT_LATENTS, FitConfig, LossConfig, RefitConfig, TrainConfig,
                                       TrainData, fit_latent, fit_latents, reconstruction_loss,
@@ -72,6 +73,58 @@ def test_trilinear_batched_equals_single() -> None:
     batched = trilinear(grids, points, 1.15)
     for b in range(3):
         assert_close(batched[b], trilinear(grids[b], points[b], 1.15))
+
+
+@pytest.mark.parametrize("batched", [False, True])
+def test_trilinear_fused_equals_gather_with_derivatives(batched: bool) -> None:
+    """The two implementations are one function: values and reverse-mode derivatives (grid
+    and points) agree, also on the faces where the clamp acts."""
+    torch.manual_seed(0)
+    lead = (3,) if batched else ()
+    grid = torch.randn(*lead, 2, 5, 5, 5, dtype=torch.float64, requires_grad=True)
+    points = torch.rand(*lead, 60, 3, dtype=torch.float64) * 2.6 - 1.3
+    points[..., :10, 0] = -1.15  # exactly on the lower and upper faces
+    points[..., 10:20, 1] = 1.15
+    points.requires_grad_(True)
+    weights = torch.randn(*lead, 60, 2, dtype=torch.float64)
+    values, grads = [], []
+    for fn in (trilinear_gather, trilinear_fused):
+        out = fn(grid, points, 1.15)
+        values.append(out)
+        grads.append(torch.autograd.grad((out * weights).sum(), (grid, points)))
+    assert_close(values[0], values[1])
+    assert_close(grads[0][0], grads[1][0])
+    assert_close(grads[0][1], grads[1][1])
+
+
+def test_trilinear_forward_mode_takes_the_gathers() -> None:
+    """Under ``jacfwd`` (the factors' Jacobians) ``trilinear`` still differentiates, and its
+    Jacobian is the reverse-mode one."""
+    torch.manual_seed(1)
+    grid = torch.randn(2, 5, 5, 5, dtype=torch.float64)
+    point = torch.tensor([0.3, -0.7, 0.45], dtype=torch.float64)
+    jac_fwd = torch.func.jacfwd(lambda p: trilinear(grid, p, 1.15))(point)
+    jac_rev = torch.func.jacrev(lambda p: trilinear(grid, p, 1.15))(point)
+    assert jac_fwd.shape == (2, 3)
+    assert_close(jac_fwd, jac_rev)
+    with torch.autograd.forward_ad.dual_level():
+        dual = torch.autograd.forward_ad.make_dual(point, torch.tensor([1.0, 0.0, 0.0],
+                                                                      dtype=torch.float64))
+        tangent = torch.autograd.forward_ad.unpack_dual(trilinear(grid, dual, 1.15)).tangent
+    assert_close(tangent, jac_rev[:, 0])
+
+
+def test_decoder_heads_as_one_product_equal_the_two_heads() -> None:
+    """``forward`` reads both heads in one product; it equals each head on its own."""
+    torch.manual_seed(2)
+    decoder = ShapeDecoder(SMALL, hidden=16)
+    latent = torch.randn(SMALL.shape)
+    points = torch.rand(4, 9, 3) * 2.6 - 1.3
+    sdf, rgb = decoder(latent, points)
+    features, outside = decoder._features(latent, points)
+    assert_close(sdf, decoder.sdf_head(features)[..., 0] + outside)
+    assert_close(rgb, torch.sigmoid(decoder.rgb_head(features)))
+    assert_close(sdf, decoder.sdf(latent, points))
 
 
 def test_decoder_shapes_and_far_field_grows() -> None:

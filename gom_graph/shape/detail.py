@@ -19,7 +19,7 @@ stack into one batch of equal-shape codes.
 The **code** of an object is the flat vector ``[decoder latent | base weight | sdf residual |
 colour residual]``; ``DetailField(decoder, spec)`` is a ``FieldModel`` ``(code, points) ->
 (sdf, rgb)``, so the mapper, mesh extraction and the graph's rendering factor all read the
-same field. Grids are read with the gather-based ``trilinear``, so forward-mode derivatives
+same field. Grids are read with ``shape.field.trilinear``, whose forward-mode derivatives
 (the factors' ``jacfwd``) keep working.
 """
 

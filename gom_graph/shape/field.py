@@ -7,8 +7,11 @@ distance (canonical units) and an RGB colour in [0, 1].
 
 Why a grid: the latent is local (a part of the object changes a part of the latent), which a
 diffusion prior on a flat 4000-vector learns well on a CPU budget, and decoding is one small MLP.
-Trilinear interpolation is written with gathers instead of ``grid_sample`` because torch has no
-forward-mode derivative for ``grid_sampler_3d`` and the factor Jacobians use ``jacfwd``.
+Trilinear interpolation has two exact implementations of one function: torch's fused
+``grid_sample`` (fast, reverse mode only) and gathers of the 8 cell corners, which also have
+forward-mode derivatives (torch has none for ``grid_sampler_3d``, and the factor Jacobians use
+``jacfwd``). ``trilinear`` takes the gathers under ``torch.func`` transforms and forward-mode
+AD, and ``grid_sample`` everywhere else.
 """
 
 from __future__ import annotations
@@ -19,6 +22,8 @@ from pathlib import Path
 
 import torch
 from torch import nn
+from torch._C._functorch import is_functorch_wrapped_tensor
+from torch.autograd import forward_ad
 
 from gom_graph.errors import InputError
 from gom_graph.shape.frames import check_frame
@@ -51,12 +56,55 @@ def trilinear(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.T
     """Interpolate ``grid`` (C, R, R, R), indexed [x, y, z], at ``points`` (..., 3) -> (..., C).
 
     Points outside the grid are clamped to its faces. A batch of grids ``(B, C, R, R, R)``
-    takes points ``(B, ..., 3)`` (grid b is read at points[b]).
+    takes points ``(B, ..., 3)`` (grid b is read at points[b]). The value and its derivatives
+    are those of ``trilinear_gather`` whichever implementation runs (see the module docstring).
     """
+    if _needs_forward_mode(grid, points):
+        return trilinear_gather(grid, points, bound)
+    return trilinear_fused(grid, points, bound)
+
+
+_TOP_MARGIN = 1e-4
+"""Both implementations read a point on the upper face of the grid at ``R - 1 - _TOP_MARGIN``
+vertex units (inside the last cell, where the gathers need a next vertex)."""
+
+
+def _needs_forward_mode(*tensors: torch.Tensor) -> bool:
+    """Some tensor carries a forward-mode tangent or a ``torch.func`` wrapper (jacfwd, vmap)."""
+    for t in tensors:
+        if is_functorch_wrapped_tensor(t):
+            return True
+        if forward_ad._current_level >= 0 and forward_ad.unpack_dual(t).tangent is not None:
+            return True
+    return False
+
+
+def trilinear_fused(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.Tensor:
+    """``trilinear`` by ``torch.nn.functional.grid_sample`` (no forward-mode derivative)."""
+    batched = grid.dim() == 5
+    grids = grid if batched else grid[None]
+    B, C, R = grids.shape[0], grids.shape[1], grids.shape[2]
+    lead = points.shape[1:-1] if batched else points.shape[:-1]
+    # The same clamp as the gathers, in grid_sample's [-1, 1] coordinates (align_corners); it
+    # keeps every read inside the grid, so the padding mode never acts ("border" would zero the
+    # derivative on the lower faces, where the gathers keep it).
+    top = 2.0 * (R - 1 - _TOP_MARGIN) / (R - 1) - 1.0
+    coords = (points / bound).clamp(-1.0, top).reshape(B, -1, 1, 1, 3)
+    # grid_sample reads (x, y, z) coordinates as (W, H, D): put the x axis last.
+    dtype = torch.promote_types(grids.dtype, points.dtype)  # as the gathers' products promote
+    volume = grids.permute(0, 1, 4, 3, 2).to(dtype)
+    out = torch.nn.functional.grid_sample(volume, coords.to(dtype), mode="bilinear",
+                                          padding_mode="zeros", align_corners=True)
+    out = out.reshape(B, C, -1).transpose(1, 2).reshape(B, *lead, C)
+    return out if batched else out[0]
+
+
+def trilinear_gather(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.Tensor:
+    """``trilinear`` by gathers of the 8 cell corners (forward and reverse mode)."""
     batched = grid.dim() == 5
     C, R = grid.shape[-4], grid.shape[-3]
     g = (points + bound) / (2 * bound) * (R - 1)
-    g = g.clamp(0, R - 1 - 1e-4)
+    g = g.clamp(0, R - 1 - _TOP_MARGIN)
     i0 = torch.floor(g.detach()).long()
     f = g - i0.to(g.dtype)
     if batched:
@@ -120,9 +168,11 @@ class ShapeDecoder(nn.Module):
         object still see a smooth field.
         """
         h, outside_dist = self._features(latent, points)
-        sdf = self.sdf_head(h)[..., 0] + outside_dist
-        rgb = torch.sigmoid(self.rgb_head(h))
-        return sdf, rgb
+        # Both heads as one (64 -> 4) product: the same values as two products, at a third of
+        # the cost of their backward (products with 1 and 3 output columns are slow).
+        out = torch.nn.functional.linear(h, torch.cat([self.sdf_head.weight, self.rgb_head.weight]),
+                                         torch.cat([self.sdf_head.bias, self.rgb_head.bias]))
+        return out[..., 0] + outside_dist, torch.sigmoid(out[..., 1:])
 
     def sdf(self, latent: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """The sdf of ``forward`` alone (no colour head), for searches along rays."""
