@@ -7,7 +7,7 @@ distance (canonical units) and an RGB colour in [0, 1].
 
 Why a grid: the latent is local (a part of the object changes a part of the latent), which a
 diffusion prior on a flat 4000-vector learns well on a CPU budget, and decoding is one small MLP.
-Trilinear interpolation has two exact implementations of one function: torch's fused
+Trilinear interpolation has two implementations of one function: torch's fused
 ``grid_sample`` (fast, reverse mode only) and gathers of the 8 cell corners, which also have
 forward-mode derivatives (torch has none for ``grid_sampler_3d``, and the factor Jacobians use
 ``jacfwd``). ``trilinear`` takes the gathers under ``torch.func`` transforms and forward-mode
