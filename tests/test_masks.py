@@ -656,11 +656,13 @@ def test_prompt_auto_size_vote_picks_the_category_of_the_seen_size():
         points_world=np.zeros((4, 3)), camera_centres=np.array([[3.0, 0.5, 1.5], [3.0, -0.5, 1.5]]))
     best, scores = choose_category(mapper, [object()], CategoriseConfig(size_weight=0.0))
     assert all(s.size_nll != 0 for s in scores) and best == "chair"  # a tie: the first
-    best, scores = choose_category(mapper, [object()], CategoriseConfig(size_weight=0.1))
+    config = CategoriseConfig(size_weight=0.1)
+    best, scores = choose_category(mapper, [object()], config)
     assert best == "table"
     by = {s.category: s for s in scores}
     assert by["chair"].score == pytest.approx(by["chair"].observation_loss
-                                              + 3.0 * by["chair"].energy + 0.1 * by["chair"].size_nll)
+                                              + config.energy_weight * by["chair"].energy
+                                              + 0.1 * by["chair"].size_nll)
 
 # ----------------------------------------------------------------------------- CLI
 def test_a_map_without_objects_says_why_and_exits_2(tmp_path, monkeypatch):

@@ -34,9 +34,11 @@ class CategoriseConfig:
     """Candidate categories; empty = every category the prior knows."""
     iterations: int = 30
     """Observation + prior iterations of each candidate's fit."""
-    energy_weight: float = 3.0
-    """Weight of the prior's energy against the final observation loss (3 and 10 scored best
-    of 0-1000 on the tuning objects, benchmarks/RESULTS.md)."""
+    energy_weight: float = 1.0
+    """Weight of the prior's energy against the final observation loss. With the size vote, 1
+    names more of the geometric source's objects right than 3 (the earlier default) on the
+    fresh mask sets and ties on the benchmark seeds and the dataset's masks
+    (benchmarks/RESULTS.md, "Energy weight 1 adopted")."""
     size_weight: float = 0.1
     """Weight of the seen extents' size negative log-likelihood (``size_nll``; 0: the size does
     not vote). 0.1 scored best of 0-3 on the tuning objects (66.7 -> 76.2 %) and raised the
