@@ -6,6 +6,7 @@
     python benchmarks/bench_detail.py scratch-curve --objects 3 --views 3 --iterations 200 400 800
     python benchmarks/bench_detail.py surface --objects 12 --views 3 --modes joint no-prior
     python benchmarks/bench_detail.py coverage --objects 104 --views 1 3 10
+    python benchmarks/bench_detail.py colour --data outputs/bench_data/report_seed11 --objects 52 --views 1 3 --mode joint
 
 ``settings``: the first ``--objects`` objects of the data mapped in one mode from each number of
 views, once per ``--setting NAME:KEY=VALUE,...`` (fields of the benchmark's ``MapperConfig``,
@@ -21,11 +22,18 @@ refinement; for the objects seen in at least the largest of ``--views`` frames, 
 true surface the views see (within ``SEEN_RADIUS`` of any observed depth point) at each number
 of views, overall and per category: how much more of an object more views of the same walk
 can show.
+``colour``: the held-out colour error of ``settings`` split by whether the map covers each
+mask ray (``ColourError``): the share of rays the map misses (rendered black: a shape or pose
+error), the part of the error they make, and the error on the covered rays; per object and
+averaged. ``--skip-objects`` starts later in the object list (``settings`` and ``colour``), so
+that two processes can share the objects.
 """
 
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
 import time
 from pathlib import Path
 
@@ -52,11 +60,11 @@ SEEN_RADIUS = 0.03
 the fitted views counts as seen."""
 
 
-def objects(data: Path, n: int | None) -> list:
-    """(sequence, ground-truth object) of the first ``n`` objects (None: all)."""
+def objects(data: Path, n: int | None, skip: int = 0) -> list:
+    """(sequence, ground-truth object) of ``n`` objects after the first ``skip`` (None: all)."""
     out = [(s, gt) for p in sorted(q for q in data.iterdir() if q.is_dir())
            for s in [SyntheticSequence(p)] for gt in s.ground_truth()]
-    return out[:n]
+    return out[skip:None if n is None else skip + n]
 
 
 def map_one(mapper: ObjectMapper, sequence, gt, frames: list[int], mode: str, pose: str):
@@ -68,7 +76,7 @@ def map_one(mapper: ObjectMapper, sequence, gt, frames: list[int], mode: str, po
 
 
 def run_settings(args: argparse.Namespace, prior: BundledPrior) -> None:
-    picked = objects(args.data, args.objects)
+    picked = objects(args.data, args.objects, args.skip_objects)
     for name, overrides in map(parse_setting, args.setting):
         mapper = ObjectMapper(prior, with_overrides(benchmark_mapper_config(200), overrides))
         for views in args.views:
@@ -89,6 +97,32 @@ def run_settings(args: argparse.Namespace, prior: BundledPrior) -> None:
             m = np.nanmean(np.array(rows), 0)
             print(f"{name} {args.pose} {args.mode} {views}v n={len(rows)}: CD {100 * m[0]:.2f} cm, "
                   f"IoU {m[1]:.3f}, F@2cm {m[2]:.3f}, colour {m[3]:.3f}, {m[4]:.1f} s", flush=True)
+
+
+def run_colour(args: argparse.Namespace, prior: BundledPrior) -> None:
+    picked = objects(args.data, args.objects, args.skip_objects)
+    mapper = ObjectMapper(prior, benchmark_mapper_config(200))
+    print(f"Command: `python benchmarks/bench_detail.py {shlex.join(sys.argv[1:])}`\n")
+    for views in args.views:
+        rows = []
+        for sequence, gt in picked:
+            visible = visible_frames(sequence, gt.object_id, 150)
+            frames = spread_views(visible, views)
+            held = held_out_views(visible, frames, 3)
+            if not frames or not held:
+                continue
+            mapped = map_one(mapper, sequence, gt, frames, args.mode, args.pose)
+            split = mapper.colour_errors(mapped, [ObjectObservation.from_instance(sequence[i], gt.object_id)
+                                                  for i in held])
+            rows.append((split.mean, split.miss_share, split.from_misses, split.on_hits))
+            print(f"{sequence.root.name} object {gt.object_id} ({gt.category}) {views}v: colour err "
+                  f"{split.mean:.3f}, rays missed {split.miss_share:.3f} making {split.from_misses:.3f}, "
+                  f"on covered rays {split.on_hits:.3f}", flush=True)
+        m = np.nanmean(np.array(rows), 0)
+        print(f"| {args.mode} | {views} | {len(rows)} | {m[0]:.3f} | {m[1]:.1%} | {m[2]:.3f} | "
+              f"{m[3]:.3f} |", flush=True)
+    print("\n(mode | views | objects | colour err | rays the map misses | error they make | "
+          "error on covered rays)")
 
 
 def run_scratch_curve(args: argparse.Namespace, prior: BundledPrior) -> None:
@@ -179,9 +213,11 @@ def run_coverage(args: argparse.Namespace, prior: BundledPrior) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=("settings", "scratch-curve", "surface", "coverage"))
+    parser.add_argument("what", choices=("settings", "scratch-curve", "surface", "coverage", "colour"))
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping_full"))
     parser.add_argument("--objects", type=int, default=6)
+    parser.add_argument("--skip-objects", type=int, default=0,
+                        help="settings, colour: start after this many objects")
     parser.add_argument("--views", type=int, nargs="+", default=[3, 10])
     parser.add_argument("--mode", default="no-prior")
     parser.add_argument("--pose", choices=("estimated", "ground-truth"), default="estimated")
@@ -197,7 +233,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     prior = BundledPrior.load()
     runs = {"settings": run_settings, "scratch-curve": run_scratch_curve, "surface": run_surface,
-            "coverage": run_coverage}
+            "coverage": run_coverage, "colour": run_colour}
     runs[args.what](args, prior)
 
 

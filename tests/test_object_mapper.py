@@ -104,6 +104,28 @@ def test_mesh_is_in_world_coordinates() -> None:
     assert np.all(finer.bounds[0] > box.min(0) - 0.1) and np.all(finer.bounds[1] < box.max(0) + 0.1)
 
 
+def test_colour_errors_split_the_error_by_the_rays_the_map_covers() -> None:
+    from dataclasses import replace
+
+    mapper = ObjectMapper(tiny_prior(), MapperConfig(**{**FAST, "iterations": 2}))
+    views = list(scene())
+    mapped = mapper.map_object(views[:2], "a chair", mode="no-prior", init_pose=TRUE_POSE)
+    held = views[2:]
+    split = mapper.colour_errors(mapped, held)
+    assert split.mean == pytest.approx(mapper.colour_error(mapped, held))
+    assert 0.0 <= split.miss_share < 0.5 and 0.0 <= split.on_hits <= 1.0
+    # the uncovered rays' part and the covered rays' mean make up the whole
+    assert split.mean == pytest.approx(split.from_misses + (1 - split.miss_share) * split.on_hits,
+                                       abs=1e-6)
+    # moved 5 m away, the map covers no mask ray: every ray renders black, all of it misses
+    away = replace(mapped, pose=ObjectPose(mapped.pose.R_world_obj,
+                                           mapped.pose.t_world_obj + np.array([5.0, 0.0, 0.0]),
+                                           mapped.pose.scale))
+    gone = mapper.colour_errors(away, held)
+    assert gone.miss_share == 1.0 and math.isnan(gone.on_hits)
+    assert gone.from_misses == pytest.approx(gone.mean) and gone.mean > split.mean
+
+
 def test_refine_without_pose_keeps_the_pose_and_moves_the_shape() -> None:
     prior = tiny_prior()
     mapper = ObjectMapper(prior, MapperConfig(**FAST))

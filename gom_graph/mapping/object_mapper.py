@@ -204,6 +204,23 @@ def prior_step_size(config: MapperConfig, cond: Condition) -> float:
     return config.prior_lr
 
 
+@dataclass(frozen=True)
+class ColourError:
+    """Held-out colour error of a mapped object, split by whether the map covers each ray."""
+
+    COVERED_OPACITY = 0.5
+    """A mask ray whose rendered opacity is at least this is covered by the map."""
+
+    mean: float
+    """Mean absolute RGB error (0..1) over the mask rays (``ObjectMapper.colour_error``)."""
+    miss_share: float
+    """Share of the mask rays the map does not cover: a shape or pose error, not a colour one."""
+    from_misses: float
+    """The part of ``mean`` the uncovered rays make (their error summed, over all rays)."""
+    on_hits: float
+    """Mean error over the covered rays (NaN when none): the colour where the shape is."""
+
+
 class ObjectMapper:
     """Maps one object at a time; holds no per-object state between calls."""
 
@@ -361,12 +378,17 @@ class ObjectMapper:
         self.sink.log_object(mapped)
         return mapped
 
-    @torch.no_grad()
     def colour_error(self, mapped: MappedObject, observations: Observations,
                      max_rays: int = 2048) -> float:
         """Mean absolute RGB error (0..1) of the object's rendered colour against the observed
         colour on the mask pixels of ``observations`` (views not used for fitting, to score
         the colour field); a ray that misses the object renders black and counts as error."""
+        return self.colour_errors(mapped, observations, max_rays).mean
+
+    @torch.no_grad()
+    def colour_errors(self, mapped: MappedObject, observations: Observations,
+                      max_rays: int = 2048) -> "ColourError":
+        """``colour_error`` split by whether the map covers each mask ray (``ColourError``)."""
         batch = self.prepare(observations)
         idx = batch.mask_indices
         if len(idx) == 0:
@@ -379,7 +401,12 @@ class ObjectMapper:
                                                 so3_exp_t(state.rotvec), state.t,
                                                 torch.exp(state.log_scale))
         render = render_rays(self.state_field(state), rays_o, rays_d, self.config.render)
-        return float((render.colour - batch.colour[idx]).abs().mean())
+        error = (render.colour - batch.colour[idx]).abs().mean(dim=1)
+        covered = render.opacity >= ColourError.COVERED_OPACITY
+        return ColourError(
+            mean=float(error.mean()), miss_share=float((~covered).float().mean()),
+            from_misses=float(error[~covered].sum() / len(error)),
+            on_hits=float(error[covered].mean()) if bool(covered.any()) else float("nan"))
 
     # ------------------------------------------------------------------ steps
     def field(self, z: torch.Tensor):
