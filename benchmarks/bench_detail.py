@@ -118,6 +118,9 @@ def run_colour(args: argparse.Namespace, prior: BundledPrior) -> None:
             print(f"{sequence.root.name} object {gt.object_id} ({gt.category}) {views}v: colour err "
                   f"{split.mean:.3f}, rays missed {split.miss_share:.3f} making {split.from_misses:.3f}, "
                   f"on covered rays {split.on_hits:.3f}", flush=True)
+        if not rows:  # no object seen in enough frames to hold views out
+            print(f"| {args.mode} | {views} | 0 | - | - | - | - |", flush=True)
+            continue
         m = np.nanmean(np.array(rows), 0)
         print(f"| {args.mode} | {views} | {len(rows)} | {m[0]:.3f} | {m[1]:.1%} | {m[2]:.3f} | "
               f"{m[3]:.3f} |", flush=True)
