@@ -42,7 +42,8 @@ import torch
 
 from bench_prior_sweep import parse_setting
 from gom_graph_bench.mapping import (benchmark_mapper_config, held_out_colour_error,
-                                     held_out_views, score, spread_views, visible_frames)
+                                     held_out_colour_errors, held_out_views, score, spread_views,
+                                     visible_frames)
 from gom_graph.config import with_overrides
 from scipy.spatial import cKDTree
 
@@ -112,8 +113,7 @@ def run_colour(args: argparse.Namespace, prior: BundledPrior) -> None:
             if not frames or not held:
                 continue
             mapped = map_one(mapper, sequence, gt, frames, args.mode, args.pose)
-            split = mapper.colour_errors(mapped, [ObjectObservation.from_instance(sequence[i], gt.object_id)
-                                                  for i in held])
+            split = held_out_colour_errors(mapper, mapped, sequence, gt.object_id, held)
             rows.append((split.mean, split.miss_share, split.from_misses, split.on_hits))
             print(f"{sequence.root.name} object {gt.object_id} ({gt.category}) {views}v: colour err "
                   f"{split.mean:.3f}, rays missed {split.miss_share:.3f} making {split.from_misses:.3f}, "

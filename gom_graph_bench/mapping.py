@@ -34,7 +34,7 @@ from gom_graph.data.procedural import CATEGORIES
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.errors import GomGraphError
 from gom_graph.io.atomic import atomic_write_text
-from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
+from gom_graph.mapping.object_mapper import ColourError, MapperConfig, ObjectMapper
 from gom_graph.mapping.observations import ObjectObservation
 from gom_graph.results import MappedObject
 from gom_graph.prior.base import ShapePrior
@@ -196,13 +196,22 @@ def held_out_views(visible: list[int], used: list[int], n_views: int) -> list[in
     return spread_views(rest, min(n_views, len(rest))) if rest and n_views > 0 else []
 
 
+def held_out_colour_errors(mapper: ObjectMapper, mapped: MappedObject,
+                           sequence: SyntheticSequence, object_id: int,
+                           frames: list[int]) -> ColourError | None:
+    """Colour error of ``mapped`` at the held-out ``frames``, split by the rays the map covers
+    (``ObjectMapper.colour_errors``; None without any frame)."""
+    if not frames:
+        return None
+    return mapper.colour_errors(mapped, [ObjectObservation.from_instance(sequence[i], object_id)
+                                         for i in frames])
+
+
 def held_out_colour_error(mapper: ObjectMapper, mapped: MappedObject, sequence: SyntheticSequence,
                           object_id: int, frames: list[int]) -> float:
     """Colour error of ``mapped`` at the held-out ``frames`` (NaN without any)."""
-    if not frames:
-        return float("nan")
-    return mapper.colour_error(mapped, [ObjectObservation.from_instance(sequence[i], object_id)
-                                        for i in frames])
+    split = held_out_colour_errors(mapper, mapped, sequence, object_id, frames)
+    return float("nan") if split is None else split.mean
 
 
 def _trial_specs(config: MappingBenchConfig) -> list[tuple[int, str, str, str]]:
