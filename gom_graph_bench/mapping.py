@@ -73,6 +73,12 @@ class MappingBenchConfig:
     colour_views: int = 3
     """Held-out views (evenly spaced over the frames not used for fitting) of the colour
     error; 0 skips it."""
+    warm_up_iterations: int = 2
+    """Before the first timed trial, map the first object once per mode for this many
+    iterations, untimed and unscored, so that the process's one-time costs (open3d's and
+    torch's compiler stack's imports, which the first ICP and the first optimiser pull in;
+    first kernel calls) fall outside every trial's ``seconds``. A mapping run pays them once,
+    not per object. 0: no warm-up (the first object's trials carry them)."""
     mapper: MapperConfig = field(default_factory=MapperConfig)
     """The mapper's settings (iterations, rays, ...)."""
 
@@ -263,6 +269,27 @@ def run_object(mapper: ObjectMapper, sequence: SyntheticSequence, gt: GroundTrut
     return trials
 
 
+def warm_up(prior: ShapePrior, config: MappingBenchConfig, sequence: SyntheticSequence,
+            gt: GroundTruthObject) -> float:
+    """Map ``gt`` from one view for ``config.warm_up_iterations`` iterations in each mode of
+    ``config``'s trials, results discarded; returns the seconds it took. Every call of the
+    mapper seeds its own generators, so this leaves the trials' results as they were."""
+    modes = list(dict.fromkeys(mode for _, mode, _, _ in _trial_specs(config)))
+    frames = spread_views(visible_frames(sequence, gt.object_id, config.min_mask_pixels), 1)
+    if not config.warm_up_iterations or not modes or not frames:
+        return 0.0
+    mapper = ObjectMapper(prior, replace(config.mapper, iterations=config.warm_up_iterations))
+    observations = [ObjectObservation.from_instance(sequence[frames[0]], gt.object_id)]
+    start = time.perf_counter()
+    for mode in modes:
+        try:
+            mapper.map_object(observations, gt.category, mode=mode, object_id=gt.object_id,
+                              category=gt.category)
+        except GomGraphError as err:
+            log.warning("warm-up (%s): %s", mode, err)
+    return time.perf_counter() - start
+
+
 def run(sequences: Iterable[Path], prior: ShapePrior, config: MappingBenchConfig,
         progress: Callable[[str], None] = lambda s: None,
         on_object: Callable[[list[Trial]], object] = lambda trials: None) -> list[Trial]:
@@ -270,7 +297,7 @@ def run(sequences: Iterable[Path], prior: ShapePrior, config: MappingBenchConfig
     ``on_object`` gets the trials so far after each object."""
     mapper = ObjectMapper(prior, config.mapper)
     trials: list[Trial] = []
-    n_objects = 0
+    n_objects, warmed = 0, False
     for path in sequences:
         sequence = SyntheticSequence(path)
         for gt in sequence.ground_truth():
@@ -279,6 +306,10 @@ def run(sequences: Iterable[Path], prior: ShapePrior, config: MappingBenchConfig
             n_objects += 1
             if n_objects <= config.skip_objects:
                 continue
+            if not warmed:
+                warmed = True
+                if seconds := warm_up(prior, config, sequence, gt):
+                    progress(f"warm-up, untimed: {seconds:.1f} s")
             progress(f"{sequence.root.name} object {gt.object_id} ({gt.category})")
             trials += run_object(mapper, sequence, gt, config)
             on_object(trials)

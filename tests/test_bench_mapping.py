@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 
 from gom_graph_bench.mapping import (MappingBenchConfig, Trial, prompt_for, run, select_views,
-                                     table_paired, train_half_extents, write_results,
+                                     table_paired, train_half_extents, warm_up, write_results,
                                      wrong_category)
 from gom_graph.data.generate import generate_dataset
 from gom_graph.data.procedural import CATEGORIES
@@ -67,6 +67,26 @@ def test_benchmark_runs_and_writes_tables(tmp_path) -> None:
     assert (tmp_path / "out" / "trials.csv").read_text().count("\n") == len(trials) + 1
     assert (tmp_path / "out" / "cd_by_views.csv").read_text().startswith("method,n_views,chamfer")
     assert np.isfinite([t.iou_aabb for t in done]).all()
+
+
+def test_warm_up_is_untimed_and_leaves_the_results(tmp_path) -> None:
+    [path] = generate_dataset(tmp_path / "data", 1, "test", 3, "one-sided", n_frames=3,
+                              width=80, height=60)
+    mapper = MapperConfig(iterations=3, rays_per_iteration=32, points_per_iteration=16,
+                          mesh_resolution=12, render=RenderConfig(n_samples=8))
+    config = MappingBenchConfig(views=(2,), modes=("joint", "no-prior"), ablation_modes=(),
+                                prompt_variants=(), recon=False, min_mask_pixels=20,
+                                max_objects=1, chamfer_samples=200, colour_views=0,
+                                mapper=mapper)
+    prior, sequence = tiny_prior(), SyntheticSequence(path)
+    gt = sequence.ground_truth()[0]
+    assert warm_up(prior, replace(config, warm_up_iterations=0), sequence, gt) == 0.0
+    assert warm_up(prior, config, sequence, gt) > 0.0
+    cold = run([path], prior, replace(config, warm_up_iterations=0))
+    warm = run([path], prior, config)
+    assert len(cold) == len(warm) == 2 and not any(t.error for t in cold + warm)
+    for a, b in zip(cold, warm):  # every mapper call seeds its own generators
+        assert (a.mode, a.cd, a.iou_aabb, a.yaw_error) == (b.mode, b.cd, b.iou_aabb, b.yaw_error)
 
 
 def test_paired_table_compares_the_same_objects() -> None:

@@ -58,6 +58,10 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="override mapper settings, e.g. prior_lr=0.1 hypotheses.n_candidates=1")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--warm-up-iterations", type=int, default=2,
+                        help="untimed warm-up before the first trial, iterations per mode "
+                             "(0: none, the first object's seconds then carry the process's "
+                             "one-time imports)")
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--data", type=Path, default=Path("outputs/bench_data/mapping"))
     parser.add_argument("--out", type=Path, default=Path("outputs/bench_mapping"))
@@ -89,7 +93,8 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench mapping") -
     else:
         sequences = generate_dataset(args.data, args.scenes, "test", args.seed, "one-sided", args.frames)
     config = MappingBenchConfig(views=tuple(args.views), max_objects=args.max_objects,
-                                skip_objects=args.skip_objects)
+                                skip_objects=args.skip_objects,
+                                warm_up_iterations=args.warm_up_iterations)
     if args.modes:
         config.modes = tuple(args.modes)
     config.mapper = benchmark_mapper_config(args.iterations)
