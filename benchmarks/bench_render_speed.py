@@ -1,4 +1,6 @@
-"""Time of one differentiable render: N rays forward + backward (w.r.t. latent and ray origins).
+"""Time of one differentiable render: N rays forward + backward (w.r.t. latent and ray origins);
+and of one prior step of the bundled prior at the mapper's defaults (NoisePredict, ``prior_k``
+noise draws, the whole ``prior_t_range``).
 
 Run: ``python benchmarks/bench_render_speed.py --rays 1000 --repeats 20``
 """
@@ -35,6 +37,27 @@ def time_render(decoder: ShapeDecoder, latent: torch.Tensor, n_rays: int, repeat
     return times, cpu
 
 
+def time_prior_step(repeats: int, prompt: str = "a chair") -> tuple[list[float], list[float], int]:
+    """Wall-clock and CPU milliseconds of one mapper prior step (``Delta`` of NoisePredict) of
+    the bundled prior at ``MapperConfig``'s defaults; and its number of noise draws."""
+    from gom_graph.mapping.modes import NoisePredict
+    from gom_graph.mapping.object_mapper import MapperConfig
+    from gom_graph.prior.bundled import BundledPrior
+
+    prior, config = BundledPrior.load(), MapperConfig()
+    cond = prior.encode_prompt(prompt)
+    z = prior.mean_latent(prompt)
+    gen = torch.Generator().manual_seed(0)
+    times, cpu = [], []
+    for i in range(repeats + 2):
+        t0, c0 = time.perf_counter(), time.process_time()
+        NoisePredict().delta(prior, z, cond, config.prior_k, config.prior_t_range, gen)
+        if i >= 2:
+            times.append(1000 * (time.perf_counter() - t0))
+            cpu.append(1000 * (time.process_time() - c0))
+    return times, cpu, config.prior_k
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--rays", type=int, default=1000)
@@ -57,6 +80,10 @@ def main() -> None:
         print(f"threads {threads}: wall median {statistics.median(times):.1f} ms "
               f"(min {min(times):.1f}, max {max(times):.1f}), CPU median "
               f"{statistics.median(cpu):.1f} ms, over {len(times)} renders (forward + backward)")
+        times, cpu, k = time_prior_step(args.repeats)
+        print(f"threads {threads}: one prior step ({k} noise draws), wall median "
+              f"{statistics.median(times):.2f} ms (min {min(times):.2f}), CPU median "
+              f"{statistics.median(cpu):.2f} ms, over {len(times)} steps")
 
 
 if __name__ == "__main__":
