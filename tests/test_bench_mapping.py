@@ -69,7 +69,7 @@ def test_benchmark_runs_and_writes_tables(tmp_path) -> None:
     assert np.isfinite([t.iou_aabb for t in done]).all()
 
 
-def test_warm_up_is_untimed_and_leaves_the_results(tmp_path) -> None:
+def test_warm_up_maps_before_the_trials_and_leaves_their_results(tmp_path) -> None:
     [path] = generate_dataset(tmp_path / "data", 1, "test", 3, "one-sided", n_frames=3,
                               width=80, height=60)
     mapper = MapperConfig(iterations=3, rays_per_iteration=32, points_per_iteration=16,
