@@ -275,8 +275,10 @@ def warm_up(prior: ShapePrior, config: MappingBenchConfig, sequence: SyntheticSe
     ``config``'s trials, results discarded; returns the seconds it took. Every call of the
     mapper seeds its own generators, so this leaves the trials' results as they were."""
     modes = list(dict.fromkeys(mode for _, mode, _, _ in _trial_specs(config)))
+    if not config.warm_up_iterations or not modes:
+        return 0.0
     frames = spread_views(visible_frames(sequence, gt.object_id, config.min_mask_pixels), 1)
-    if not config.warm_up_iterations or not modes or not frames:
+    if not frames:
         return 0.0
     mapper = ObjectMapper(prior, replace(config.mapper, iterations=config.warm_up_iterations))
     observations = [ObjectObservation.from_instance(sequence[frames[0]], gt.object_id)]
