@@ -42,6 +42,7 @@ from torch.func import jacfwd, vmap
 
 from gom_graph.errors import InputError
 from gom_graph.factors.batching import BatchedFactors, BatchEntry
+from gom_graph.factors.linearised import point_linearised
 from gom_graph.factors.rendering import TANGENT_DIM, FieldModel, perturb_pose
 from gom_graph.geometry import backproject
 from gom_graph.factors.rendering import robust_unit_noise
@@ -72,6 +73,9 @@ class PointFactorConfig:
     """Seed of the point subsampling."""
     chunk_size: int = 64
     """Factors per vmap call (bounds memory)."""
+    closed_form_jacobian: bool = True
+    """Linearise through the field's closed-form point Jacobian (``factors.linearised``) where
+    the field has one; False: forward-mode AD through the network."""
 
     def __post_init__(self) -> None:
         if self.max_points < 1 or self.min_points < 1:
@@ -235,8 +239,10 @@ class PointFactorBatch(BatchedFactors):
     def __init__(self, field_model: FieldModel, config: PointFactorConfig = PointFactorConfig(),
                  batched: bool = True) -> None:
         bound = dict(field_model=field_model, sigma=config.sigma, robust_k=config.robust_k)
+        linearised = point_linearised(field_model) if config.closed_form_jacobian else field_model
         super().__init__(field_model, config, batched,
-                         jacobian_fn=partial(point_residual_and_jacobian, **bound),
+                         jacobian_fn=partial(point_residual_and_jacobian,
+                                             **{**bound, "field_model": linearised}),
                          residual_only_fn=partial(point_residual_only, **bound))
         self.residual_fn: Callable[..., torch.Tensor] = partial(point_residual, **bound)
         """The pure error function ``(delta, *inputs) -> (P,)`` of this batch's factors."""

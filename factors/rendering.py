@@ -31,6 +31,7 @@ from torch.func import jacfwd, vmap
 
 from gom_graph.errors import InputError
 from gom_graph.factors.batching import BatchedFactors, BatchEntry
+from gom_graph.factors.linearised import point_linearised
 from gom_graph.geometry import pixel_rays_cam, so3_exp_t
 from gom_graph.observation_model import (ObservationModel, ViewSample, colour_residual,
                                          depth_residual, frame_regions, huber_irls, miss_residual,
@@ -91,6 +92,11 @@ class RenderFactorConfig:
     float32_search: bool = True
     """Run the surface model's detached search along the rays (most of a factor's cost) in
     float32; the differentiated evaluation at the found points stays float64."""
+    closed_form_jacobian: bool = True
+    """Linearise through the field's closed-form point Jacobian (``factors.linearised``: three
+    point tangents through the network instead of forward-mode AD with six ray tangents; the
+    same derivatives to rounding, about twice as fast). False, or a field without
+    ``point_jacobian``: forward-mode AD through the network."""
     residual_model: str = "surface"
     """One of RESIDUAL_MODELS: "surface" (detached search along the ray, two differentiated
     points per ray: 3-6x cheaper) or "volume" (NeuS volume rendering, every sample
@@ -483,10 +489,12 @@ class FactorBatch(BatchedFactors):
         search = ({"search_model": float32_field(field_model)}
                   if config.residual_model == "surface" and config.float32_search else {})
         rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound, **search)
+        linearised = point_linearised(field_model) if config.closed_form_jacobian else field_model
+        jac_rays_fn = partial(rays_fn, field_model=linearised)
         aux_fn = (partial(search_along_rays, field_model=field_model, render_config=config.render,
                           **search) if config.residual_model == "surface" else None)
         super().__init__(field_model, config, batched,
-                         jacobian_fn=partial(residual_and_jacobian, residual_fn=rays_fn),
+                         jacobian_fn=partial(residual_and_jacobian, residual_fn=jac_rays_fn),
                          residual_only_fn=partial(residual_only, residual_fn=rays_fn),
                          aux_fn=aux_fn)
         self.robust = True

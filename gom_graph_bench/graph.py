@@ -467,6 +467,17 @@ class SolveScalingConfig:
     """RenderFactorConfig (None: the back-end's default)."""
     seed: int = 0
     """Perturbation seed."""
+    jacobians: tuple[str, ...] = ("closed-form",)
+    """Linearisations to time (``JACOBIANS``): "closed-form" (the field's point Jacobian, the
+    default) and / or "forward-ad" (forward-mode AD through the network, the code before it).
+    With several, each (keyframes, objects) alternates between them, on the same problem."""
+    repeats: int = 1
+    """Rounds per (keyframes, objects, linearisation), alternating with the other
+    linearisations: the machine's speed drifts within minutes, alternation spreads it evenly."""
+
+
+JACOBIANS: dict[str, bool] = {"closed-form": True, "forward-ad": False}
+"""Linearisation name -> ``RenderFactorConfig.closed_form_jacobian`` (the point factors follow)."""
 
 
 def scaling_scene(n_keyframes: int, n_objects: int, width: int, height: int):
@@ -591,16 +602,38 @@ def time_round(problem: BatchProblem, lm_iterations: int) -> dict:
 def run_solve_scaling(config: SolveScalingConfig = SolveScalingConfig(),
                       progress: Callable[[str], None] = lambda s: None) -> list[dict]:
     """One row per (keyframes, objects)."""
+    unknown = [j for j in config.jacobians if j not in JACOBIANS]
+    if unknown or not config.jacobians:
+        raise InputError(f"unknown linearisation(s) {unknown or '(none given)'}; known: "
+                         f"{', '.join(JACOBIANS)}")
+    if config.repeats < 1:
+        raise InputError(f"repeats must be >= 1, got {config.repeats}")
+    base = config.factor if config.factor is not None else BackendConfig().factor
     rows = []
     for n_objects in config.objects:
         for n_keyframes in config.keyframes:
             progress(f"{n_keyframes} keyframes, {n_objects} objects")
             frames, objects = scaling_scene(n_keyframes, n_objects, config.width, config.height)
-            problem = scaling_problem(frames, objects, config)
-            row = dict(keyframes=n_keyframes, objects=n_objects)
-            row.update(time_round(problem, config.lm_iterations))
-            rows.append(row)
+            for repeat in range(config.repeats):
+                for jacobian in config.jacobians:
+                    factor = dataclasses.replace(base, closed_form_jacobian=JACOBIANS[jacobian])
+                    problem = scaling_problem(frames, objects,
+                                              dataclasses.replace(config, factor=factor))
+                    row = dict(keyframes=n_keyframes, objects=n_objects, jacobian=jacobian,
+                               repeat=repeat)
+                    row.update(time_round(problem, config.lm_iterations))
+                    rows.append(row)
     return rows
+
+
+def scaling_means(rows: list[dict], key: str = "round_s") -> list[dict]:
+    """Mean and spread of ``key`` per (keyframes, objects, linearisation) over the repeats."""
+    groups: dict[tuple, list[float]] = {}
+    for r in rows:
+        groups.setdefault((r["keyframes"], r["objects"], r["jacobian"]), []).append(r[key])
+    return [dict(keyframes=k, objects=o, jacobian=j, runs=len(v), mean=float(np.mean(v)),
+                 min=float(np.min(v)), max=float(np.max(v)))
+            for (k, o, j), v in groups.items()]
 
 
 def loglog_slope(x: list[float], y: list[float]) -> float:

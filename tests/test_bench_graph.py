@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from gom_graph.data.generate import generate_dataset
+from gom_graph.errors import InputError
 from gom_graph.graph.association import AssociationConfig
 from gom_graph_bench import graph as gb
 
@@ -77,6 +79,28 @@ def test_run_solve_scaling_smoke():
     slopes = gb.scaling_slopes(rows)
     assert set(slopes) >= {"vs keyframes, 1 objects", "vs objects, 3 keyframes"}
     assert all(np.isfinite(v) for v in slopes.values())
+
+
+def test_run_solve_scaling_alternates_linearisations_with_equal_results():
+    """With the trained decoder, the closed-form point Jacobian and forward-mode AD through the
+    network give the same round (errors equal to rounding); rows alternate between them."""
+    from gom_graph.factors.rendering import RenderFactorConfig
+    from gom_graph.observation_model import ObservationModel
+
+    small_masks = RenderFactorConfig(model=ObservationModel(min_mask_pixels=20))
+    config = gb.SolveScalingConfig(keyframes=(4,), objects=(1,), lm_iterations=2, field="decoder",
+                                   factor=small_masks, jacobians=("closed-form", "forward-ad"),
+                                   repeats=2)
+    rows = gb.run_solve_scaling(config)
+    assert [(r["jacobian"], r["repeat"]) for r in rows] == [
+        ("closed-form", 0), ("forward-ad", 0), ("closed-form", 1), ("forward-ad", 1)]
+    for row in rows[1:]:
+        assert row["error_final"] < row["error_initial"]
+        np.testing.assert_allclose(row["error_final"], rows[0]["error_final"], rtol=1e-9)
+    means = gb.scaling_means(rows)
+    assert [(m["jacobian"], m["runs"]) for m in means] == [("closed-form", 2), ("forward-ad", 2)]
+    with pytest.raises(InputError):
+        gb.run_solve_scaling(dataclasses.replace(config, jacobians=("reverse",)))
 
 
 def test_run_odometry_vs_graph_smoke(tmp_path: Path):

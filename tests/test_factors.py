@@ -326,3 +326,73 @@ def test_surface_search_is_reused_where_the_error_was_just_evaluated(scene):
     graph.error(retract_key(values, X(1), np.full(6, 1e-3)))
     assert batch.n_aux_calls > calls, "new values must search again"
 
+
+
+# ----------------------------------------------------------------------------- closed-form field Jacobian
+def _field_cases():
+    """(name, field, latent) of every field kind with a ``point_jacobian``."""
+    from gom_graph.shape.detail import DetailField, DetailSpec, object_code
+    from gom_graph.shape.field import LatentSpec, ShapeDecoder
+
+    decoder_field, code = _decoder_field_and_code(decoder_weight=0.3)
+    decoder = decoder_field.decoder
+    torch.manual_seed(1)
+    latent = 0.5 * torch.randn(decoder.spec.shape, dtype=torch.float64)
+    bright = code.clone()
+    bright[-3 * 4 ** 3:] += 0.6  # colour residual pushes some colours over 1: the clamp acts
+    spec = DetailSpec(6, 4)
+    scratch = DetailField(None, decoder.spec.shape, spec)
+    gen = torch.Generator().manual_seed(2)
+    scratch_code = object_code(torch.zeros(decoder.spec.shape, dtype=torch.float64),
+                               0.05 * torch.randn(spec.size, generator=gen, dtype=torch.float64),
+                               "sphere")
+    return [("decoder", decoder, latent), ("detail", decoder_field, code),
+            ("detail, colour clamped", decoder_field, bright), ("scratch", scratch, scratch_code)]
+
+
+@pytest.mark.parametrize("case", range(4))
+def test_closed_form_point_jacobian_equals_forward_mode_ad(case):
+    """``point_jacobian`` gives the field's values and, to rounding, forward-mode AD's
+    derivative w.r.t. the points, inside the grid and outside it (where the sdf grows with the
+    distance to the grid), with the colour clamp acting."""
+    from torch.func import jacfwd, vmap
+
+    name, field, latent = _field_cases()[case]
+    gen = torch.Generator().manual_seed(3)
+    points = 1.4 * (2 * torch.rand(400, 3, generator=gen, dtype=torch.float64) - 1)
+    assert (points.abs() > 1.15).any(-1).sum() > 50, "some points outside the grid"
+    with torch.no_grad():  # the random test decoder's weights require grad
+        sdf, rgb, sdf_p, rgb_p = field.point_jacobian(latent, points)
+        sdf_ref, rgb_ref = field(latent, points)
+    np.testing.assert_allclose(sdf, sdf_ref, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(rgb, rgb_ref, rtol=0, atol=1e-12)
+    one = lambda p: field(latent, p[None])  # noqa: E731
+    with torch.no_grad():
+        sdf_jac = vmap(jacfwd(lambda p: one(p)[0][0]))(points)
+        rgb_jac = vmap(jacfwd(lambda p: one(p)[1][0]))(points)
+    assert sdf_jac.abs().max() > 0.1
+    np.testing.assert_allclose(sdf_p, sdf_jac, rtol=0, atol=1e-10 * float(sdf_jac.abs().max()))
+    np.testing.assert_allclose(rgb_p, rgb_jac, rtol=0, atol=1e-10 * max(1.0, float(rgb_jac.abs().max())))
+    if name == "detail, colour clamped":
+        assert ((rgb_ref == 1.0).all(-1)).any(), "the clamp must act on some point"
+
+
+@pytest.mark.parametrize("model", ["surface", "volume"])
+def test_closed_form_linearisation_equals_forward_mode_through_the_network(scene, model):
+    """A rendering factor linearised through the field's closed-form point Jacobian (the
+    default) has the residual and, to rounding, the Jacobian of forward-mode AD through the
+    network."""
+    frames, objects = scene
+    field, code = _decoder_field_and_code(decoder_weight=0.3)
+    values = perturbed_values(frames, objects)
+    out = {}
+    for closed in (True, False):
+        config = _config(50, True, residual_model=model, closed_form_jacobian=closed)
+        batch, _ = _batch(frames, objects, config, field=field, latent=code)
+        out[closed] = [batch.linearize_entry(i, values) for i in range(len(batch))]
+    for (r_closed, b_closed), (r_ad, b_ad) in zip(out[True], out[False]):
+        assert np.abs(r_ad).max() > 0.1
+        np.testing.assert_allclose(r_closed, r_ad, rtol=0, atol=1e-12)
+        for J_closed, J_ad in zip(b_closed, b_ad):
+            assert np.abs(J_ad).max() > 1e-2
+            np.testing.assert_allclose(J_closed, J_ad, rtol=0, atol=1e-9 * np.abs(J_ad).max())

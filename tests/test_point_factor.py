@@ -254,3 +254,21 @@ def test_wide_basin_pulls_a_drifted_camera_back_without_silhouette_overlap():
     error = T_true.between(result.atPose3(X(0)))
     assert np.linalg.norm(error.translation()) < 0.02, error.translation()
     assert np.linalg.norm(gtsam.Rot3.Logmap(error.rotation())) < np.deg2rad(1.0)
+
+
+def test_closed_form_linearisation_equals_forward_mode_through_the_network(scene):
+    """Linearised through the decoder's closed-form point Jacobian (the default), a point
+    factor has the residual and, to rounding, the Jacobian of forward-mode AD through it."""
+    frames, objects = scene
+    field, latent = _mlp_field()
+    values = perturbed_values(frames, objects)
+    out = {}
+    for closed in (True, False):
+        batch, _ = _batch(frames, objects, field, latent,
+                          PointFactorConfig(closed_form_jacobian=closed))
+        out[closed] = [batch.linearize_entry(i, values) for i in range(len(batch))]
+    for (r_closed, b_closed), (r_ad, b_ad) in zip(out[True], out[False]):
+        assert np.abs(r_ad).max() > 0.5
+        np.testing.assert_allclose(r_closed, r_ad, rtol=0, atol=1e-12)
+        for J_closed, J_ad in zip(b_closed, b_ad):
+            np.testing.assert_allclose(J_closed, J_ad, rtol=0, atol=1e-9 * np.abs(J_ad).max())

@@ -138,7 +138,7 @@ class BatchProblem:
         return (FactorBatch(self.field_model, self.factor_config),
                 PointFactorBatch(self.field_model, point_config(
                     self.factor_config.model, self.config.observation_factors.max_points,
-                    self.factor_config.seed)))
+                    self.factor_config.seed, self.factor_config.closed_form_jacobian)))
 
     def build(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, FactorBatch]:
         """The graph of the current estimate (latents fixed)."""

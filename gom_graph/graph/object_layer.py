@@ -115,7 +115,8 @@ class ObjectLayer:
         field_model = object_field(prior, self.detail_spec)
         self.batch = FactorBatch(field_model, self.factor_config)
         self.point_batch = PointFactorBatch(field_model, point_config(
-            self.factor_config.model, config.observation_factors.max_points, self.factor_config.seed))
+            self.factor_config.model, config.observation_factors.max_points, self.factor_config.seed,
+            self.factor_config.closed_form_jacobian))
         self.associator = Associator(config.association)
         self.objects: dict[int, _LayerObject] = {}
         self.frames: dict[int, RGBDFrame] = {}

@@ -50,10 +50,13 @@ def factor_config(base: RenderFactorConfig, mapper_config) -> RenderFactorConfig
     return dataclasses.replace(base, model=mapper_config.observation_model(), render=render)
 
 
-def point_config(model: ObservationModel, max_points: int, seed: int) -> PointFactorConfig:
-    """Point-factor settings of the observation model."""
+def point_config(model: ObservationModel, max_points: int, seed: int,
+                 closed_form_jacobian: bool = True) -> PointFactorConfig:
+    """Point-factor settings of the observation model (``closed_form_jacobian``: the
+    rendering factors' setting, so that one switch sets both)."""
     return PointFactorConfig(max_points=max_points, sigma=model.point_sigma,
-                             robust_k=model.huber_delta, seed=seed)
+                             robust_k=model.huber_delta, seed=seed,
+                             closed_form_jacobian=closed_form_jacobian)
 
 
 @dataclass

@@ -33,7 +33,7 @@ from typing import Callable
 import torch
 
 from gom_graph.errors import InputError
-from gom_graph.shape.field import trilinear
+from gom_graph.shape.field import trilinear, trilinear_with_gradient
 
 BASES: dict[str, float] = {"decoder": 1.0, "sphere": 0.0}
 """Base fields by name -> the base weight stored in the code."""
@@ -169,6 +169,39 @@ class DetailField:
         sdf = sdf + trilinear(sdf_grid, inside, self.spec.bound)[..., 0]
         rgb = rgb + trilinear(colour_grid, inside, self.spec.bound)
         return sdf, rgb.clamp(0.0, 1.0)
+
+    def point_jacobian(self, code: torch.Tensor, points: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``__call__`` with its derivative w.r.t. the points in closed form: sdf (...),
+        rgb (..., 3), d sdf / d p (..., 3), d rgb / d p (..., 3, 3) (channel, coordinate).
+        Needs a decoder with ``point_jacobian`` (``supports_point_jacobian``)."""
+        latent, weight, detail = self.split(code)
+        sdf_grid, colour_grid = split_detail(detail, self.spec)
+        sdf, rgb = sphere_field(points)
+        sdf_t = points / torch.sqrt((points * points).sum(-1) + 1e-12)[..., None]
+        rgb_t = torch.zeros(*points.shape[:-1], 3, 3, dtype=points.dtype, device=points.device)
+        if self.decoder is not None:
+            w = weight.reshape(tuple(weight.shape) + (1,) * (points.dim() - 1 - weight.dim()))
+            dec_sdf, dec_rgb, dec_sdf_t, dec_rgb_t = self.decoder.point_jacobian(latent, points)
+            sdf = w * dec_sdf + (1 - w) * sdf
+            sdf_t = w[..., None] * dec_sdf_t + (1 - w[..., None]) * sdf_t
+            rgb = w[..., None] * dec_rgb + (1 - w[..., None]) * rgb
+            rgb_t = w[..., None, None] * dec_rgb_t
+        b = self.spec.bound
+        inside = points.clamp(-b, b)
+        held = ((points >= -b) & (points <= b)).to(points.dtype)
+        grid_sdf, grid_sdf_t = trilinear_with_gradient(sdf_grid, inside, b)
+        grid_rgb, grid_rgb_t = trilinear_with_gradient(colour_grid, inside, b)
+        sdf = sdf + grid_sdf[..., 0]
+        sdf_t = sdf_t + grid_sdf_t[..., 0].movedim(0, -1) * held
+        rgb = rgb + grid_rgb
+        rgb_t = rgb_t + grid_rgb_t.movedim(0, -1) * held[..., None, :]
+        kept = ((rgb >= 0.0) & (rgb <= 1.0)).to(rgb.dtype)  # the clamp's derivative
+        return sdf, rgb.clamp(0.0, 1.0), sdf_t, rgb_t * kept[..., None]
+
+    def supports_point_jacobian(self) -> bool:
+        """Whether ``point_jacobian`` can run: no decoder, or one that has it."""
+        return self.decoder is None or hasattr(self.decoder, "point_jacobian")
 
 
 def grid_smoothness(grid: torch.Tensor) -> torch.Tensor:

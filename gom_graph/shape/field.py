@@ -101,6 +101,21 @@ def trilinear_fused(grid: torch.Tensor, points: torch.Tensor, bound: float) -> t
 
 def trilinear_gather(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.Tensor:
     """``trilinear`` by gathers of the 8 cell corners (forward and reverse mode)."""
+    return _trilinear_corners(grid, points, bound, with_gradient=False)[0]
+
+
+def trilinear_with_gradient(grid: torch.Tensor, points: torch.Tensor,
+                            bound: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``trilinear_gather`` (the same values, to the bit) and its derivative w.r.t. the points:
+    (..., C) and (3, ..., C), row j the derivative along point coordinate j (zero where the
+    clamp to the grid's faces holds the point)."""
+    out, gradient = _trilinear_corners(grid, points, bound, with_gradient=True)
+    assert gradient is not None
+    return out, gradient
+
+
+def _trilinear_corners(grid: torch.Tensor, points: torch.Tensor, bound: float,
+                       with_gradient: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
     batched = grid.dim() == 5
     C, R = grid.shape[-4], grid.shape[-3]
     g = (points + bound) / (2 * bound) * (R - 1)
@@ -117,16 +132,27 @@ def trilinear_gather(grid: torch.Tensor, points: torch.Tensor, bound: float) -> 
     base = (i0[..., 0] * R + i0[..., 1]) * R + i0[..., 2] + offset
     fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
     out = 0.0
+    gx = gy = gz = 0.0
     for dx in (0, 1):
         wx = fx if dx else 1 - fx
         for dy in (0, 1):
-            wxy = wx * (fy if dy else 1 - fy)
+            wy = fy if dy else 1 - fy
+            wxy = wx * wy
             for dz in (0, 1):
                 wz = fz if dz else 1 - fz
                 idx = base + ((dx * R + dy) * R + dz)
                 feat = flat[idx.reshape(-1)].reshape(*idx.shape, C)
                 out = out + (wxy * wz)[..., None] * feat
-    return out
+                if with_gradient:  # d w / d f of each axis: +1 on the upper corner, -1 below
+                    gx = gx + ((1 if dx else -1) * wy * wz)[..., None] * feat
+                    gy = gy + ((1 if dy else -1) * wx * wz)[..., None] * feat
+                    gz = gz + ((1 if dz else -1) * wxy)[..., None] * feat
+    if not with_gradient:
+        return out, None
+    raw = (points + bound) / (2 * bound) * (R - 1)
+    held = ((raw >= 0) & (raw <= R - 1 - _TOP_MARGIN)).to(points.dtype) * ((R - 1) / (2 * bound))
+    gradient = torch.stack([gx, gy, gz]) * held.movedim(-1, 0)[..., None]
+    return out, gradient
 
 
 def positional_encoding(points: torch.Tensor, n_freqs: int) -> torch.Tensor:
@@ -135,6 +161,24 @@ def positional_encoding(points: torch.Tensor, n_freqs: int) -> torch.Tensor:
     for k in range(n_freqs):
         feats += [torch.sin((2.0 ** k) * math.pi * points), torch.cos((2.0 ** k) * math.pi * points)]
     return torch.cat(feats, -1)
+
+
+def positional_encoding_gradient(points: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """(3, ..., 3 (1 + 2 n_freqs)): row j the derivative of ``positional_encoding`` along point
+    coordinate j."""
+    eye = torch.eye(3, dtype=points.dtype, device=points.device)
+    eye = eye.reshape(3, *([1] * (points.dim() - 1)), 3)
+    rows = [eye.expand(3, *points.shape)]
+    for k in range(n_freqs):
+        c = (2.0 ** k) * math.pi
+        rows += [eye * (c * torch.cos(c * points)), eye * (-c * torch.sin(c * points))]
+    return torch.cat(rows, -1)
+
+
+def softplus_slope(pre: torch.Tensor, softplus: nn.Softplus) -> torch.Tensor:
+    """d softplus / d x at ``pre``, with torch's threshold (the identity above it)."""
+    z = pre * softplus.beta
+    return torch.where(z > softplus.threshold, torch.ones_like(pre), torch.sigmoid(z))
 
 
 class ShapeDecoder(nn.Module):
@@ -178,6 +222,43 @@ class ShapeDecoder(nn.Module):
         """The sdf of ``forward`` alone (no colour head), for searches along rays."""
         h, outside_dist = self._features(latent, points)
         return self.sdf_head(h)[..., 0] + outside_dist
+
+    def point_jacobian(self, latent: torch.Tensor, points: torch.Tensor
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``forward`` with its derivative w.r.t. the points, in closed form: sdf (...),
+        rgb (..., 3), d sdf / d p (..., 3) and d rgb / d p (..., 3, 3) (channel, coordinate).
+
+        The values are those of ``forward`` under forward-mode AD (the gathers), to the bit.
+        Three point tangents through the network cost less than forward-mode AD through it
+        with the six ray tangents of a rendering factor (``factors.linearised``).
+        """
+        b = self.spec.bound
+        inside = points.clamp(-b, b)
+        held = ((points >= -b) & (points <= b)).to(points.dtype)  # d inside / d points
+        off = points - inside
+        norm = torch.sqrt((off ** 2).sum(-1) + 1e-12)
+        outside_dist = norm - 1e-6
+        feat, feat_t = trilinear_with_gradient(latent, inside, b)
+        x = torch.cat([feat, positional_encoding(inside, self.n_freqs)], -1)
+        x_t = torch.cat([feat_t, positional_encoding_gradient(inside, self.n_freqs)], -1)
+        h, h_t = x, x_t * held.movedim(-1, 0)[..., None]
+        for layer in self.trunk:
+            if isinstance(layer, nn.Linear):
+                pre = layer(h)
+                h_t = torch.matmul(h_t, layer.weight.T)
+            elif isinstance(layer, nn.Softplus):
+                h_t = h_t * softplus_slope(pre, layer)
+                h = layer(pre)
+            else:
+                raise TypeError(f"point_jacobian does not know the layer {layer}")
+        weight = torch.cat([self.sdf_head.weight, self.rgb_head.weight])
+        out = torch.nn.functional.linear(h, weight, torch.cat([self.sdf_head.bias, self.rgb_head.bias]))
+        out_t = torch.matmul(h_t, weight.T)
+        rgb = torch.sigmoid(out[..., 1:])
+        sdf_t = out_t[..., 0] + (off * (1 - held) / norm[..., None]).movedim(-1, 0)
+        rgb_t = out_t[..., 1:] * (rgb * (1 - rgb))
+        return (out[..., 0] + outside_dist, rgb, sdf_t.movedim(0, -1),
+                rgb_t.movedim(0, -1))
 
     def _features(self, latent: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Trunk features at the clamped points and the distance of the points to the grid."""

@@ -32,8 +32,8 @@ SYNTHETIC_ROW_COLUMNS = ["trajectory", "sequence", "source", "keyframes", "objec
 SUMMARY_COLUMNS = ["trajectory", "source", "sequences", "ate_odometry", "ate_graph",
                    "ate_reduction", "iou", "iou_gt_cameras", "iou_gap", "cd", "cd_gt_cameras",
                    "seconds_graph"]
-SCALING_COLUMNS = ["keyframes", "objects", "render_factors", "build_s", "solve_s", "round_s",
-                   "cpu_s", "iterations", "error_initial", "error_final"]
+SCALING_COLUMNS = ["keyframes", "objects", "jacobian", "repeat", "render_factors", "build_s",
+                   "solve_s", "round_s", "cpu_s", "iterations", "error_initial", "error_final"]
 TUM_COLUMNS = ["source", "frames", "objects", "ate_odometry", "ate_graph", "ate_reduction",
                "unreliable_steps", "sigma_rot_deg", "sigma_trans", "graph_error_initial",
                "graph_error", "seconds_odometry", "seconds_graph"]
@@ -67,15 +67,22 @@ def scaling(args: argparse.Namespace) -> None:
         factor = RenderFactorConfig(model=ObservationModel(min_mask_pixels=args.min_mask_pixels))
     config = gb.SolveScalingConfig(keyframes=tuple(args.keyframes), objects=tuple(args.objects),
                                    field=args.field, lm_iterations=args.lm_iterations,
-                                   factor=factor)
-    gb.run_solve_scaling(gb.SolveScalingConfig(keyframes=(4,), objects=(1,), field=args.field))  # warm-up
+                                   factor=factor, jacobians=tuple(args.jacobians),
+                                   repeats=args.repeats)
+    gb.run_solve_scaling(gb.SolveScalingConfig(keyframes=(4,), objects=(1,), field=args.field,
+                                               jacobians=config.jacobians))  # warm-up
     rows = gb.run_solve_scaling(config, progress)
     print(f"\nfield {args.field}, {config.lm_iterations} LM iterations per round, "
           f"{config.width}x{config.height} frames\n")
     print(gb.markdown_table(rows, SCALING_COLUMNS))
+    if len(config.jacobians) > 1 or config.repeats > 1:
+        print("\nround_s over the repeats:\n")
+        print(gb.markdown_table(gb.scaling_means(rows), ["keyframes", "objects", "jacobian", "runs",
+                                                         "mean", "min", "max"]))
+    first = [r for r in rows if r["repeat"] == 0 and r["jacobian"] == config.jacobians[0]]
     for key in ("round_s", "cpu_s"):
-        print(f"\nlog-log slopes of {key}:")
-        for name, slope in gb.scaling_slopes(rows, key).items():
+        print(f"\nlog-log slopes of {key} ({config.jacobians[0]}):")
+        for name, slope in gb.scaling_slopes(first, key).items():
             print(f"- {name}: {slope:.2f}")
 
 
@@ -114,6 +121,12 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
     parser.add_argument("--min-mask-pixels", type=int, default=None,
                         help="scaling: smallest mask that gives an observation (default: the "
                              "observation model's; 20 keeps the small 64x48 masks)")
+    parser.add_argument("--jacobians", nargs="+", default=["closed-form"],
+                        choices=list(gb.JACOBIANS),
+                        help="scaling: linearisations to time, alternating (closed-form: the "
+                             "field's point Jacobian; forward-ad: forward-mode AD through it)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="scaling: rounds per size and linearisation, alternating")
     parser.add_argument("--sources", nargs="+", default=None,
                         help="pose sources (default: kiss-icp open3d-rgbd; tum: open3d-rgbd kiss-icp)")
     parser.add_argument("--frame-stride", type=int, default=1)
