@@ -601,7 +601,7 @@ def time_round(problem: BatchProblem, lm_iterations: int) -> dict:
 
 def run_solve_scaling(config: SolveScalingConfig = SolveScalingConfig(),
                       progress: Callable[[str], None] = lambda s: None) -> list[dict]:
-    """One row per (keyframes, objects)."""
+    """One row per (keyframes, objects, repeat, linearisation)."""
     unknown = [j for j in config.jacobians if j not in JACOBIANS]
     if unknown or not config.jacobians:
         raise InputError(f"unknown linearisation(s) {unknown or '(none given)'}; known: "

@@ -118,8 +118,8 @@ def _trilinear_corners(grid: torch.Tensor, points: torch.Tensor, bound: float,
                        with_gradient: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
     batched = grid.dim() == 5
     C, R = grid.shape[-4], grid.shape[-3]
-    g = (points + bound) / (2 * bound) * (R - 1)
-    g = g.clamp(0, R - 1 - _TOP_MARGIN)
+    raw = (points + bound) / (2 * bound) * (R - 1)
+    g = raw.clamp(0, R - 1 - _TOP_MARGIN)
     i0 = torch.floor(g.detach()).long()
     f = g - i0.to(g.dtype)
     if batched:
@@ -149,7 +149,6 @@ def _trilinear_corners(grid: torch.Tensor, points: torch.Tensor, bound: float,
                     gz = gz + ((1 if dz else -1) * wxy)[..., None] * feat
     if not with_gradient:
         return out, None
-    raw = (points + bound) / (2 * bound) * (R - 1)
     held = ((raw >= 0) & (raw <= R - 1 - _TOP_MARGIN)).to(points.dtype) * ((R - 1) / (2 * bound))
     gradient = torch.stack([gx, gy, gz]) * held.movedim(-1, 0)[..., None]
     return out, gradient
@@ -255,7 +254,8 @@ class ShapeDecoder(nn.Module):
         out = torch.nn.functional.linear(h, weight, torch.cat([self.sdf_head.bias, self.rgb_head.bias]))
         out_t = torch.matmul(h_t, weight.T)
         rgb = torch.sigmoid(out[..., 1:])
-        sdf_t = out_t[..., 0] + (off * (1 - held) / norm[..., None]).movedim(-1, 0)
+        # d outside_dist / d p = off / norm: off is zero wherever the clamp lets the point through
+        sdf_t = out_t[..., 0] + (off / norm[..., None]).movedim(-1, 0)
         rgb_t = out_t[..., 1:] * (rgb * (1 - rgb))
         return (out[..., 0] + outside_dist, rgb, sdf_t.movedim(0, -1),
                 rgb_t.movedim(0, -1))
