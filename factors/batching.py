@@ -117,6 +117,11 @@ class BatchedFactors:
     def _default_noise(self, sample: Any) -> gtsam.noiseModel.Base:
         raise NotImplementedError
 
+    def _aux_args(self, ids: list[int]) -> tuple[torch.Tensor, ...]:
+        """Per-factor tensors (stacked over ``ids``) that ``aux_fn`` takes after the sample
+        tensors (none by default)."""
+        return ()
+
     def _stack_samples(self, samples: list[Any]) -> tuple[torch.Tensor, ...]:
         """The per-factor sample tensors of a chunk of equally padded samples, stacked."""
         raise NotImplementedError
@@ -206,7 +211,8 @@ class BatchedFactors:
             args = self._stack_args(ids[start:start + size], inputs[start:start + size], n_rows)
             with torch.no_grad():
                 if self._aux_fn is not None:
-                    aux = reuse[n_chunk] if reuse is not None else self._aux_fn(*args)
+                    aux = (reuse[n_chunk] if reuse is not None else
+                           self._aux_fn(*args, *self._aux_args(ids[start:start + size])))
                     self.n_aux_calls += reuse is None
                     aux_chunks.append(aux)
                     args = (*args, *aux)

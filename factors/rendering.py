@@ -37,6 +37,7 @@ from gom_graph.observation_model import (ObservationModel, ViewSample, colour_re
                                          depth_residual, frame_regions, huber_irls, miss_residual,
                                          object_scale, ray_shares, region_counts, sample_weights,
                                          silhouette_residual)
+from gom_graph.shape.field import trilinear_gather
 from gom_graph.shape.renderer import RenderConfig, render_rays
 from gom_graph.types import RGBDFrame
 
@@ -92,6 +93,15 @@ class RenderFactorConfig:
     float32_search: bool = True
     """Run the surface model's detached search along the rays (most of a factor's cost) in
     float32; the differentiated evaluation at the found points stays float64."""
+    search_grid: int = 48
+    """Vertices per axis of a grid of each object's sdf (float32 with ``float32_search``),
+    sampled once per latent over the field's domain (``grid_bound``). The surface search's
+    samples along the ray (``render.n_samples`` reads) read that grid; the field itself is read
+    at the five samples the results use (the first crossing's two, the three around the
+    smallest sdf) and by the Newton steps: 11 reads per ray instead of 38. The found surfaces
+    match the direct search's to rounding on all but a few grazing rays; a graph round of 80
+    keyframes x 10 objects takes 30% less time (benchmarks/RESULTS.md). 0: every read is the
+    field's. Fields without a domain (analytic ones) are always searched directly."""
     closed_form_jacobian: bool = True
     """Linearise through the field's closed-form point Jacobian (``factors.linearised``: three
     point tangents through the network instead of forward-mode AD with six ray tangents; the
@@ -314,29 +324,94 @@ def _ray_samples(rays: torch.Tensor, config: RenderConfig) -> torch.Tensor:
     return t_near[:, None] + (t_far - t_near)[:, None] * steps[None, :]
 
 
+def _sdf_of(field_model: FieldModel) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """The field's sdf alone (its ``sdf`` method where it has one)."""
+    return getattr(field_model, "sdf", None) or (lambda z, p: field_model(z, p)[0])
+
+
+def sdf_grid(field_model: FieldModel, latent: torch.Tensor, resolution: int, bound: float,
+             chunk: int = 32768) -> torch.Tensor:
+    """(1, R, R, R) sdf of the field at the vertices of a grid over [-bound, bound]^3, indexed
+    [x, y, z] as ``shape.field.trilinear`` reads it (detached, in the latent's dtype)."""
+    if resolution < 2:
+        raise InputError(f"an sdf grid needs at least 2 vertices per axis, got {resolution}")
+    sdf_of = _sdf_of(field_model)
+    axis = torch.linspace(-bound, bound, resolution, dtype=latent.dtype)
+    points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    with torch.no_grad():
+        values = torch.cat([sdf_of(latent.detach(), points[i:i + chunk])
+                            for i in range(0, points.shape[0], chunk)])
+    return values.reshape(1, resolution, resolution, resolution)
+
+
+def grid_bound(field_model: FieldModel, box_pad: float) -> float | None:
+    """Half-width of a field's sdf grid, or None for a field that has none.
+
+    A learned field (a decoder or a detail field) declares its domain as ``spec.bound``:
+    outside it the field grows by the distance to it, as ``grid_sdf`` does, so the grid covers
+    that domain (or the padded box the rays are sampled in, where that is larger). Other
+    fields (the analytic test and box fields) are cheap to read and have sharp edges a grid
+    would round: they are searched directly.
+    """
+    own = getattr(getattr(field_model, "spec", None), "bound", None)
+    return max(float(own), box_pad) if isinstance(own, (int, float)) else None
+
+
+def grid_sdf(grid: torch.Tensor, points: torch.Tensor, bound: float) -> torch.Tensor:
+    """The sdf of an ``sdf_grid`` at ``points`` (...): trilinear inside the grid, plus the
+    distance to the grid outside it (rays that miss the box are sampled outside it)."""
+    inside = points.clamp(-bound, bound)
+    return trilinear_gather(grid, inside, bound)[..., 0] + (points - inside).norm(dim=-1)
+
+
+def _first_crossing(sdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per ray (row): whether the sdf samples cross from + to -, and the index of the sample
+    before the first crossing (0 where there is none)."""
+    crossing = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
+    return crossing.any(-1), torch.argmax(crossing.to(torch.int64), -1)
+
+
 def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Tensor,
-                   config: RenderConfig, search_model: FieldModel | None = None
+                   config: RenderConfig, search_model: FieldModel | None = None,
+                   coarse_sdf: torch.Tensor | None = None, grid_bound: float | None = None
                    ) -> tuple[torch.Tensor, ...]:
     """Detached search along each ray: (t_surface (P,), d sdf / dt there (P,), t_min (P,),
     hit (P,) bool, sample spacing (P,)).
 
     ``t_surface`` is the first +/- crossing of the sdf (linear interpolation; the ray's closest
-    approach where there is none), ``t_min`` the refined (parabola) location of the smallest sdf.
+    approach where there is none), refined by two Newton steps inside its bracketing samples;
+    ``t_min`` the refined (parabola) location of the smallest sdf.
     With a ``search_model`` (a float32 copy of ``field_model``, ``float32_field``) the search
     runs in float32 (faster on a CPU); its results come back in the rays' dtype.
+    With a ``coarse_sdf`` (``sdf_grid`` of the field over ``[-grid_bound, grid_bound]^3``,
+    ``config.box_pad`` when None) the samples along the ray read that grid; the field is read
+    again at the grid's first crossing and around its smallest sdf (where a grazing ray's
+    crossing hides when the grid rounds it away), the crossing and minimum are found on those
+    values, and the Newton steps read the field.
     """
     if search_model is not None:
-        found = surface_points(search_model, latent.detach().float(), rays.detach().float(), config)
+        coarse = coarse_sdf.float() if coarse_sdf is not None else None
+        found = surface_points(search_model, latent.detach().float(), rays.detach().float(), config,
+                               coarse_sdf=coarse, grid_bound=grid_bound)
         return tuple(x.to(rays.dtype) if x.is_floating_point() else x for x in found)
-    sdf_of = getattr(field_model, "sdf", None) or (lambda z, p: field_model(z, p)[0])
+    sdf_of = _sdf_of(field_model)
     with torch.no_grad():
         o, d = rays[:, :3].detach(), rays[:, 3:].detach()
         t = _ray_samples(rays, config)
-        sdf = sdf_of(latent, o[:, None] + t[..., None] * d[:, None])
+        samples = o[:, None] + t[..., None] * d[:, None]
+        if coarse_sdf is None:
+            sdf = sdf_of(latent, samples)
+        else:
+            sdf = grid_sdf(coarse_sdf.to(samples.dtype), samples,
+                           config.box_pad if grid_bound is None else grid_bound)
         n = t.shape[1]
-        crossing = (sdf[:, :-1] > 0) & (sdf[:, 1:] <= 0)
-        has_hit = crossing.any(-1)
-        first = torch.argmax(crossing.to(torch.int64), -1)
+        if coarse_sdf is not None:
+            first_grid = _first_crossing(sdf)[1]
+            i_grid = sdf.argmin(-1).clamp(1, n - 2)
+            at = torch.stack([first_grid, first_grid + 1, i_grid - 1, i_grid, i_grid + 1], -1)
+            sdf = sdf.scatter(1, at, sdf_of(latent, torch.gather(
+                samples, 1, at[..., None].expand(*at.shape, 3))))
+        has_hit, first = _first_crossing(sdf)
         i_min = sdf.argmin(-1).clamp(1, n - 2)
         gather = lambda x, i: torch.gather(x, 1, i[:, None])[:, 0]  # noqa: E731
         s0, s1 = gather(sdf, first), gather(sdf, first + 1)
@@ -462,6 +537,23 @@ def search_along_rays(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
     return surface_points(field_model, latent, rays, render_config, search_model)
 
 
+def search_along_rays_on_grid(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
+                              T_world_cam: torch.Tensor, latent: torch.Tensor,
+                              rays_cam: torch.Tensor, depth_obs: torch.Tensor,
+                              depth_valid: torch.Tensor, mask: torch.Tensor,
+                              colour_obs: torch.Tensor, active: torch.Tensor,
+                              weights: torch.Tensor, coarse_sdf: torch.Tensor, *,
+                              field_model: FieldModel, render_config: RenderConfig,
+                              grid_bound: float,
+                              search_model: FieldModel | None = None) -> tuple[torch.Tensor, ...]:
+    """``search_along_rays`` whose samples read the object's ``sdf_grid`` ``coarse_sdf`` over
+    ``[-grid_bound, grid_bound]^3``."""
+    delta = torch.zeros(TANGENT_DIM, dtype=torch.float64)
+    rays = canonical_rays(delta, T_world_obj, log_scale, T_world_cam, rays_cam)
+    return surface_points(field_model, latent, rays, render_config, search_model, coarse_sdf,
+                          grid_bound)
+
+
 def residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor, T_world_cam: torch.Tensor,
                   latent: torch.Tensor, rays_cam: torch.Tensor, *observed: torch.Tensor,
                   residual_fn: Callable) -> torch.Tensor:
@@ -491,8 +583,27 @@ class FactorBatch(BatchedFactors):
         rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound, **search)
         linearised = point_linearised(field_model) if config.closed_form_jacobian else field_model
         jac_rays_fn = partial(rays_fn, field_model=linearised)
-        aux_fn = (partial(search_along_rays, field_model=field_model, render_config=config.render,
+        if config.search_grid < 0 or config.search_grid == 1:
+            raise InputError(f"search_grid must be 0 (off) or at least 2, got {config.search_grid}")
+        self._grid_bound = grid_bound(field_model, config.render.box_pad)
+        self.uses_search_grid = (bool(config.search_grid) and config.residual_model == "surface"
+                                 and self._grid_bound is not None)
+        """Whether the search reads per-object sdf grids (``RenderFactorConfig.search_grid``;
+        only for fields with a domain, ``grid_bound``)."""
+        if self.uses_search_grid:
+            search_fn = partial(search_along_rays_on_grid, grid_bound=self._grid_bound)
+        else:
+            search_fn = search_along_rays
+        aux_fn = (partial(search_fn, field_model=field_model, render_config=config.render,
                           **search) if config.residual_model == "surface" else None)
+        search_model = search.get("search_model")
+        self._grid_model = search_model if search_model is not None else field_model
+        """The field the sdf grids sample: the search's (float32) copy where it has one."""
+        self._grid_float32 = search_model is not None
+        self._grids: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+        """Object pose key -> (the latent it was sampled for, its sdf grid)."""
+        self.n_grids_built = 0
+        """How many sdf grids were sampled (for tests and benchmarks)."""
         super().__init__(field_model, config, batched,
                          jacobian_fn=partial(residual_and_jacobian, residual_fn=jac_rays_fn),
                          residual_only_fn=partial(residual_only, residual_fn=rays_fn),
@@ -504,6 +615,25 @@ class FactorBatch(BatchedFactors):
 
     def residual_dim(self, entry_id: int) -> int:
         return self._entries[entry_id].sample.n_pixels * self.config.n_terms
+
+    def _aux_args(self, ids: list[int]) -> tuple[torch.Tensor, ...]:
+        if not self.uses_search_grid:
+            return ()
+        return (torch.stack([self._object_grid(i) for i in ids]),)
+
+    def _object_grid(self, entry_id: int) -> torch.Tensor:
+        """The sdf grid of an entry's object, sampled again when its latent has changed."""
+        entry = self._entries[entry_id]
+        key = entry.keys[0]
+        held = self._grids.get(key)
+        if held is None or not (held[0] is entry.latent or torch.equal(held[0], entry.latent)):
+            latent = entry.latent.to(torch.float32) if self._grid_float32 else entry.latent
+            assert self._grid_bound is not None
+            grid = sdf_grid(self._grid_model, latent, self.config.search_grid, self._grid_bound)
+            held = (entry.latent, grid)
+            self._grids[key] = held
+            self.n_grids_built += 1
+        return held[1]
 
     def _sample_rows(self, sample: PixelSample) -> int:
         return sample.n_pixels

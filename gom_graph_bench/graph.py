@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 import logging
 import math
 import time
@@ -467,13 +468,19 @@ class SolveScalingConfig:
     """RenderFactorConfig (None: the back-end's default)."""
     seed: int = 0
     """Perturbation seed."""
+    seeds: tuple[int, ...] = ()
+    """Perturbation seeds to run, each a problem of its own (empty: ``seed`` alone)."""
     jacobians: tuple[str, ...] = ("closed-form",)
     """Linearisations to time (``JACOBIANS``): "closed-form" (the field's point Jacobian, the
     default) and / or "forward-ad" (forward-mode AD through the network, the code before it).
     With several, each (keyframes, objects) alternates between them, on the same problem."""
+    search_grids: tuple[int | None, ...] = (None,)
+    """Surface-search grids to time (``RenderFactorConfig.search_grid``: vertices per axis of
+    each object's sdf grid, 0 for none; None: the factor configuration's own). With several,
+    each (keyframes, objects) alternates between them as between the linearisations."""
     repeats: int = 1
-    """Rounds per (keyframes, objects, linearisation), alternating with the other
-    linearisations: the machine's speed drifts within minutes, alternation spreads it evenly."""
+    """Rounds per (keyframes, objects, linearisation, search grid), alternating with the other
+    variants: the machine's speed drifts within minutes, alternation spreads it evenly."""
 
 
 JACOBIANS: dict[str, bool] = {"closed-form": True, "forward-ad": False}
@@ -577,9 +584,15 @@ def scaling_problem(frames: list[RGBDFrame], objects: list, config: SolveScaling
     return problem
 
 
-def time_round(problem: BatchProblem, lm_iterations: int) -> dict:
-    """Seconds to build the graph and run ``lm_iterations`` LM iterations on it."""
+def time_round(problem: BatchProblem, lm_iterations: int,
+               reference: BatchProblem | None = None) -> dict:
+    """Seconds to build the graph and run ``lm_iterations`` LM iterations on it. With a
+    ``reference`` (the same problem under other factor settings, built outside the timing),
+    ``error_final_reference`` is the reference graph's error at the final values: the
+    objective of one setting, compared across settings."""
     import gtsam
+
+    reference_graph = reference.build()[0] if reference is not None else None
 
     start = time.perf_counter()
     cpu_start = time.process_time()
@@ -593,10 +606,13 @@ def time_round(problem: BatchProblem, lm_iterations: int) -> dict:
     optimizer.optimize()
     end = time.perf_counter()
     n_render = sum(len(r.observations) for r in problem.objects.values())
-    return dict(render_factors=n_render, factors=graph.size(), build_s=built - start,
-                solve_s=end - built, round_s=end - start, cpu_s=time.process_time() - cpu_start,
-                iterations=int(optimizer.iterations()),
-                error_initial=graph.error(values), error_final=graph.error(optimizer.values()))
+    row = dict(render_factors=n_render, factors=graph.size(), build_s=built - start,
+               solve_s=end - built, round_s=end - start, cpu_s=time.process_time() - cpu_start,
+               iterations=int(optimizer.iterations()),
+               error_initial=graph.error(values), error_final=graph.error(optimizer.values()))
+    if reference_graph is not None:
+        row["error_final_reference"] = reference_graph.error(optimizer.values())
+    return row
 
 
 def run_solve_scaling(config: SolveScalingConfig = SolveScalingConfig(),
@@ -609,37 +625,57 @@ def run_solve_scaling(config: SolveScalingConfig = SolveScalingConfig(),
     if config.repeats < 1:
         raise InputError(f"repeats must be >= 1, got {config.repeats}")
     base = config.factor if config.factor is not None else BackendConfig().factor
+    if not config.search_grids:
+        raise InputError("no search grid given (None: the factor configuration's own)")
+    grids = [base.search_grid if g is None else g for g in config.search_grids]
+    bad = [g for g in grids if g < 0 or g == 1]
+    if bad:
+        raise InputError(f"search grids must be 0 (off) or at least 2 vertices per axis, got {bad}")
+    # the objective every variant's final values are also scored by: the first variant's
+    reference = dataclasses.replace(base, closed_form_jacobian=JACOBIANS[config.jacobians[0]],
+                                    search_grid=grids[0])
+    several = len(config.jacobians) > 1 or len(grids) > 1
     rows = []
     for n_objects in config.objects:
         for n_keyframes in config.keyframes:
             progress(f"{n_keyframes} keyframes, {n_objects} objects")
             frames, objects = scaling_scene(n_keyframes, n_objects, config.width, config.height)
-            for repeat in range(config.repeats):
-                for jacobian in config.jacobians:
-                    factor = dataclasses.replace(base, closed_form_jacobian=JACOBIANS[jacobian])
-                    problem = scaling_problem(frames, objects,
-                                              dataclasses.replace(config, factor=factor))
+            for seed, repeat in itertools.product(config.seeds or (config.seed,),
+                                                  range(config.repeats)):
+                for jacobian, grid in itertools.product(config.jacobians, grids):
+                    factor = dataclasses.replace(base, closed_form_jacobian=JACOBIANS[jacobian],
+                                                 search_grid=grid)
+                    problem = scaling_problem(frames, objects, dataclasses.replace(
+                        config, factor=factor, seed=seed))
+                    ref = (scaling_problem(frames, objects, dataclasses.replace(
+                        config, factor=reference, seed=seed)) if several else None)
                     row = dict(keyframes=n_keyframes, objects=n_objects, jacobian=jacobian,
-                               repeat=repeat)
-                    row.update(time_round(problem, config.lm_iterations))
+                               search_grid=grid, seed=seed, repeat=repeat)
+                    row.update(time_round(problem, config.lm_iterations, ref))
                     rows.append(row)
     return rows
 
 
 def scaling_means(rows: list[dict], key: str = "round_s") -> list[dict]:
-    """Mean and spread of ``key`` per (keyframes, objects, linearisation) over the repeats."""
+    """Mean and spread of ``key`` per (keyframes, objects, linearisation, search grid) over the
+    seeds and repeats."""
     groups: dict[tuple, list[float]] = {}
     for r in rows:
-        groups.setdefault((r["keyframes"], r["objects"], r["jacobian"]), []).append(r[key])
-    return [dict(keyframes=k, objects=o, jacobian=j, runs=len(v), mean=float(np.mean(v)),
-                 min=float(np.min(v)), max=float(np.max(v)))
-            for (k, o, j), v in groups.items()]
+        groups.setdefault((r["keyframes"], r["objects"], r["jacobian"], r.get("search_grid")),
+                          []).append(r[key])
+    return [dict(keyframes=k, objects=o, jacobian=j, search_grid=g, runs=len(v),
+                 mean=float(np.mean(v)), min=float(np.min(v)), max=float(np.max(v)))
+            for (k, o, j, g), v in groups.items()]
 
 
 def loglog_slope(x: list[float], y: list[float]) -> float:
-    """Least-squares slope of log y against log x (1 = linear growth)."""
-    lx, ly = np.log(np.asarray(x, float)), np.log(np.asarray(y, float))
-    return float(np.polyfit(lx, ly, 1)[0])
+    """Least-squares slope of log y against log x (1 = linear growth); NaN without two distinct
+    positive x with positive y."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    keep = (x > 0) & (y > 0) & np.isfinite(x) & np.isfinite(y)
+    if len(np.unique(x[keep])) < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(x[keep]), np.log(y[keep]), 1)[0])
 
 
 def scaling_slopes(rows: list[dict], key: str = "round_s") -> dict[str, float]:

@@ -18,6 +18,9 @@ def test_loglog_slope_recovers_powers():
     x = [10, 20, 40, 80]
     assert gb.loglog_slope(x, [2.0 * v for v in x]) == pytest.approx(1.0)
     assert gb.loglog_slope(x, [0.1 * v ** 2 for v in x]) == pytest.approx(2.0)
+    # one distinct size, or zero counts (no rendering factor): no slope, not an SVD error
+    assert np.isnan(gb.loglog_slope([40, 40], [1.0, 2.0]))
+    assert np.isnan(gb.loglog_slope([0, 0], [1.0, 2.0]))
 
 
 def _pose(x):
@@ -101,6 +104,33 @@ def test_run_solve_scaling_alternates_linearisations_with_equal_results():
     assert [(m["jacobian"], m["runs"]) for m in means] == [("closed-form", 2), ("forward-ad", 2)]
     with pytest.raises(InputError):
         gb.run_solve_scaling(dataclasses.replace(config, jacobians=("reverse",)))
+
+
+def test_run_solve_scaling_alternates_search_grids():
+    """Rows alternate between the direct search and the grid search; both rounds lower the
+    error to nearly the same value (the grid search finds the same surfaces but on a few rays)."""
+    from gom_graph.factors.rendering import RenderFactorConfig
+    from gom_graph.observation_model import ObservationModel
+
+    small_masks = RenderFactorConfig(model=ObservationModel(min_mask_pixels=20))
+    config = gb.SolveScalingConfig(keyframes=(4,), objects=(1,), lm_iterations=2, field="decoder",
+                                   factor=small_masks, search_grids=(0, 48), seeds=(0, 1))
+    rows = gb.run_solve_scaling(config)
+    assert [(r["seed"], r["search_grid"]) for r in rows] == [(0, 0), (0, 48), (1, 0), (1, 48)]
+    for row in rows:
+        assert row["error_final"] < row["error_initial"]
+    assert rows[0]["error_initial"] != pytest.approx(rows[2]["error_initial"]), "seeds differ"
+    for direct, grid in (rows[:2], rows[2:]):
+        # scored by the first variant's objective (the direct search): its own error there
+        np.testing.assert_allclose(direct["error_final_reference"], direct["error_final"], rtol=1e-12)
+        np.testing.assert_allclose(grid["error_final_reference"], direct["error_final"], rtol=0.02)
+    means = gb.scaling_means(rows)
+    assert [(m["search_grid"], m["runs"]) for m in means] == [(0, 2), (48, 2)]
+    default = gb.run_solve_scaling(dataclasses.replace(config, search_grids=(None,)))
+    assert default[0]["search_grid"] == RenderFactorConfig().search_grid
+    for bad in ((1,), ()):
+        with pytest.raises(InputError):
+            gb.run_solve_scaling(dataclasses.replace(config, search_grids=bad))
 
 
 def test_run_odometry_vs_graph_smoke(tmp_path: Path):

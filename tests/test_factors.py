@@ -13,6 +13,7 @@ from gom_graph.factors import (FactorBatch, RenderFactorConfig,
                                log_scale_prior, odometry_factor, pose_prior, robust_unit_noise,
                                sample_pixels,
                                up_axis_factor, yaw_prior_factor)
+from gom_graph.errors import InputError
 from gom_graph.geometry import rot_z
 from gom_graph.observation_model import ObservationModel
 from gom_graph.testing import (box_field, default_scene, ellipsoid_field, numerical_blocks,
@@ -396,3 +397,76 @@ def test_closed_form_linearisation_equals_forward_mode_through_the_network(scene
         for J_closed, J_ad in zip(b_closed, b_ad):
             assert np.abs(J_ad).max() > 1e-2
             np.testing.assert_allclose(J_closed, J_ad, rtol=0, atol=1e-9 * np.abs(J_ad).max())
+
+
+def test_sdf_grid_holds_the_field_at_its_vertices_and_grows_by_the_distance_outside():
+    from gom_graph.factors.rendering import grid_sdf, sdf_grid
+
+    field, code = _decoder_field_and_code()
+    grid = sdf_grid(field, code, 5, 1.15)
+    axis = torch.linspace(-1.15, 1.15, 5, dtype=torch.float64)
+    vertex = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1)
+    np.testing.assert_allclose(grid[0].numpy(), field.sdf(code, vertex).detach().numpy(), atol=1e-12)
+    # (the upper faces are read 1e-4 vertex units inside, as ``shape.field.trilinear`` does)
+    np.testing.assert_allclose(grid_sdf(grid, vertex, 1.15).numpy(), grid[0].numpy(), atol=1e-4)
+    inner = vertex[:-1, :-1, :-1]
+    np.testing.assert_allclose(grid_sdf(grid, inner, 1.15).numpy(), grid[0, :-1, :-1, :-1].numpy(),
+                               atol=1e-12)
+    face = torch.tensor([[1.15, 0.3, -0.2]], dtype=torch.float64)
+    out = face + torch.tensor([[0.4, 0.0, 0.0]], dtype=torch.float64)
+    np.testing.assert_allclose(grid_sdf(grid, out, 1.15).numpy(),
+                               grid_sdf(grid, face, 1.15).numpy() + 0.4, atol=1e-12)
+    with pytest.raises(InputError, match="at least 2"):
+        sdf_grid(field, code, 1, 1.15)
+
+
+def test_grid_search_finds_the_surfaces_of_the_direct_search(scene):
+    """The search whose samples read an sdf grid finds the direct search's surfaces: the same
+    hits, and the same depths and smallest sdf to well under a millimetre, on all but a few
+    rays; the factors' residuals then agree to rounding on nearly every row."""
+    frames, objects = scene
+    field, code = _decoder_field_and_code()
+    values = perturbed_values(frames, objects)
+    found, rows = {}, {}
+    for grid in (0, 48):
+        config = _config(112, True, residual_model="surface", search_grid=grid)
+        batch, _ = _batch(frames, objects, config, field=field, latent=code)
+        assert batch.uses_search_grid == bool(grid)
+        rows[grid] = np.concatenate([batch.error_entry(i, values) for i in range(len(batch))])
+        found[grid] = [torch.cat(x) for x in zip(*batch._cache.aux)]
+    (t0, _, m0, h0, _), (t1, _, m1, h1, _) = found[0], found[48]
+    assert h0.sum() > 100 and (~h0).sum() > 30, "hits and misses present"
+    assert (h0 != h1).float().mean() <= 0.01
+    both = h0 & h1
+    assert ((t1 - t0).abs()[both] > 1e-4).float().mean() <= 0.01
+    assert ((m1 - m0).abs() > 1e-2).float().mean() <= 0.05
+    close = np.abs(rows[48] - rows[0]) <= 1e-4 * np.abs(rows[0]).max()
+    assert close.mean() >= 0.98, close.mean()
+
+
+def test_search_grids_are_sampled_once_per_object_and_again_for_a_new_latent(scene):
+    frames, objects = scene
+    field, code = _decoder_field_and_code()
+    config = _config(50, residual_model="surface", search_grid=16)
+    batch, graph = _batch(frames, objects, config, field=field, latent=code)
+    values = perturbed_values(frames, objects)
+    graph.error(values)
+    assert batch.n_grids_built == len(objects)
+    graph.error(retract_key(values, X(1), np.full(6, 1e-3)))
+    assert batch.n_grids_built == len(objects), "new poses reuse the grids"
+    first = batch._entries[0].keys[0]
+    for entry in batch._entries:  # the first object's shape changes
+        if entry.keys[0] == first:
+            entry.latent = code + 0.01
+    graph.error(retract_key(values, X(1), np.full(6, 2e-3)))
+    assert batch.n_grids_built == len(objects) + 1, "a new latent samples its object's grid again"
+
+
+def test_analytic_fields_are_searched_without_a_grid(scene):
+    frames, objects = scene
+    batch, graph = _batch(frames, objects, _config(50, residual_model="surface", search_grid=48))
+    assert not batch.uses_search_grid
+    graph.error(perturbed_values(frames, objects))
+    assert batch.n_grids_built == 0
+    with pytest.raises(InputError, match="search_grid"):
+        FactorBatch(ellipsoid_field, _config(50, search_grid=1))

@@ -32,8 +32,9 @@ SYNTHETIC_ROW_COLUMNS = ["trajectory", "sequence", "source", "keyframes", "objec
 SUMMARY_COLUMNS = ["trajectory", "source", "sequences", "ate_odometry", "ate_graph",
                    "ate_reduction", "iou", "iou_gt_cameras", "iou_gap", "cd", "cd_gt_cameras",
                    "seconds_graph"]
-SCALING_COLUMNS = ["keyframes", "objects", "jacobian", "repeat", "render_factors", "build_s",
-                   "solve_s", "round_s", "cpu_s", "iterations", "error_initial", "error_final"]
+SCALING_COLUMNS = ["keyframes", "objects", "jacobian", "search_grid", "seed", "repeat",
+                   "render_factors", "build_s", "solve_s", "round_s", "cpu_s", "iterations",
+                   "error_initial", "error_final", "error_final_reference"]
 TUM_COLUMNS = ["source", "frames", "objects", "ate_odometry", "ate_graph", "ate_reduction",
                "unreliable_steps", "sigma_rot_deg", "sigma_trans", "graph_error_initial",
                "graph_error", "seconds_odometry", "seconds_graph"]
@@ -68,18 +69,26 @@ def scaling(args: argparse.Namespace) -> None:
     config = gb.SolveScalingConfig(keyframes=tuple(args.keyframes), objects=tuple(args.objects),
                                    field=args.field, lm_iterations=args.lm_iterations,
                                    factor=factor, jacobians=tuple(args.jacobians),
-                                   repeats=args.repeats)
+                                   search_grids=tuple(args.search_grids or [None]),
+                                   seeds=tuple(args.seeds), repeats=args.repeats)
     gb.run_solve_scaling(gb.SolveScalingConfig(keyframes=(4,), objects=(1,), field=args.field,
-                                               jacobians=config.jacobians))  # warm-up
+                                               jacobians=config.jacobians,
+                                               search_grids=config.search_grids))  # warm-up
     rows = gb.run_solve_scaling(config, progress)
     print(f"\nfield {args.field}, {config.lm_iterations} LM iterations per round, "
           f"{config.width}x{config.height} frames\n")
     print(gb.markdown_table(rows, SCALING_COLUMNS))
-    if len(config.jacobians) > 1 or config.repeats > 1:
-        print("\nround_s over the repeats:\n")
-        print(gb.markdown_table(gb.scaling_means(rows), ["keyframes", "objects", "jacobian", "runs",
-                                                         "mean", "min", "max"]))
-    first = [r for r in rows if r["repeat"] == 0 and r["jacobian"] == config.jacobians[0]]
+    several = len(config.jacobians) > 1 or len(config.search_grids) > 1
+    if several or config.repeats > 1 or len(config.seeds) > 1:
+        keys = ["round_s"] + (["error_final_reference"] if several else [])
+        for key in keys:
+            print(f"\n{key} over the seeds and repeats:\n")
+            print(gb.markdown_table(gb.scaling_means(rows, key), [
+                "keyframes", "objects", "jacobian", "search_grid", "runs", "mean", "min", "max"]))
+    first = [r for r in rows if r["repeat"] == 0 and r["jacobian"] == config.jacobians[0]
+             and r["search_grid"] == rows[0]["search_grid"] and r["seed"] == rows[0]["seed"]]
+    if len({(r["keyframes"], r["objects"]) for r in first}) < 2:
+        return  # one problem size: no slopes
     for key in ("round_s", "cpu_s"):
         print(f"\nlog-log slopes of {key} ({config.jacobians[0]}):")
         for name, slope in gb.scaling_slopes(first, key).items():
@@ -125,6 +134,11 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
                         choices=list(gb.JACOBIANS),
                         help="scaling: linearisations to time, alternating (closed-form: the "
                              "field's point Jacobian; forward-ad: forward-mode AD through it)")
+    parser.add_argument("--search-grids", type=int, nargs="+", default=None,
+                        help="scaling: surface-search sdf grids to time, alternating (vertices "
+                             "per axis, 0: none; default: the factor configuration's)")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[],
+                        help="scaling: perturbation seeds, one problem each (default: seed 0)")
     parser.add_argument("--repeats", type=int, default=1,
                         help="scaling: rounds per size and linearisation, alternating")
     parser.add_argument("--sources", nargs="+", default=None,
