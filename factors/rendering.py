@@ -99,7 +99,7 @@ class RenderFactorConfig:
     samples along the ray (``render.n_samples`` reads) read that grid; the field itself is read
     at the five samples the results use (the first crossing's two, the three around the
     smallest sdf) and by the Newton steps: 11 reads per ray instead of 38. The found surfaces
-    match the direct search's to rounding on all but a few grazing rays; a graph round of 80
+    match the direct search's on nearly every ray; a graph round of 80
     keyframes x 10 objects takes 30% less time (benchmarks/RESULTS.md). 0: every read is the
     field's. Fields without a domain (analytic ones) are always searched directly."""
     closed_form_jacobian: bool = True
@@ -371,6 +371,19 @@ def _first_crossing(sdf: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return crossing.any(-1), torch.argmax(crossing.to(torch.int64), -1)
 
 
+def _sdf_on_grid(sdf_of: Callable, latent: torch.Tensor, samples: torch.Tensor,
+                 coarse_sdf: torch.Tensor, bound: float) -> torch.Tensor:
+    """(P, n) sdf at the samples (P, n, 3) of each ray: the grid's, with the field's own at the
+    grid's first crossing and at the three samples around its smallest sdf (where a grazing
+    ray's crossing hides when the grid rounds it away)."""
+    sdf = grid_sdf(coarse_sdf.to(samples.dtype), samples, bound)
+    first = _first_crossing(sdf)[1]
+    i_min = sdf.argmin(-1).clamp(1, sdf.shape[1] - 2)
+    at = torch.stack([first, first + 1, i_min - 1, i_min, i_min + 1], -1)
+    exact = sdf_of(latent, torch.gather(samples, 1, at[..., None].expand(*at.shape, 3)))
+    return sdf.scatter(1, at, exact)
+
+
 def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Tensor,
                    config: RenderConfig, search_model: FieldModel | None = None,
                    coarse_sdf: torch.Tensor | None = None, grid_bound: float | None = None
@@ -402,15 +415,9 @@ def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Te
         if coarse_sdf is None:
             sdf = sdf_of(latent, samples)
         else:
-            sdf = grid_sdf(coarse_sdf.to(samples.dtype), samples,
-                           config.box_pad if grid_bound is None else grid_bound)
+            sdf = _sdf_on_grid(sdf_of, latent, samples, coarse_sdf,
+                               config.box_pad if grid_bound is None else grid_bound)
         n = t.shape[1]
-        if coarse_sdf is not None:
-            first_grid = _first_crossing(sdf)[1]
-            i_grid = sdf.argmin(-1).clamp(1, n - 2)
-            at = torch.stack([first_grid, first_grid + 1, i_grid - 1, i_grid, i_grid + 1], -1)
-            sdf = sdf.scatter(1, at, sdf_of(latent, torch.gather(
-                samples, 1, at[..., None].expand(*at.shape, 3))))
         has_hit, first = _first_crossing(sdf)
         i_min = sdf.argmin(-1).clamp(1, n - 2)
         gather = lambda x, i: torch.gather(x, 1, i[:, None])[:, 0]  # noqa: E731
