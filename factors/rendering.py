@@ -100,7 +100,7 @@ class RenderFactorConfig:
     at the five samples the results use (the first crossing's two, the three around the
     smallest sdf) and by the Newton steps: 11 reads per ray instead of 38. The found surfaces
     match the direct search's on nearly every ray; a graph round of 80
-    keyframes x 10 objects takes 30% less time (benchmarks/RESULTS.md). 0: every read is the
+    keyframes x 10 objects takes about 30% less time (benchmarks/RESULTS.md). 0: every read is the
     field's. Fields without a domain (analytic ones) are always searched directly."""
     closed_form_jacobian: bool = True
     """Linearise through the field's closed-form point Jacobian (``factors.linearised``: three
