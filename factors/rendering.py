@@ -112,6 +112,11 @@ class RenderFactorConfig:
     points per ray: 3-6x cheaper) or "volume" (NeuS volume rendering, every sample
     differentiated)."""
 
+    def __post_init__(self) -> None:
+        if self.search_grid < 0 or self.search_grid == 1:
+            raise InputError(f"search_grid must be 0 (off) or at least 2 vertices per axis, "
+                             f"got {self.search_grid}")
+
     @property
     def use_colour(self) -> bool:
         return self.model.colour_weight > 0
@@ -590,8 +595,6 @@ class FactorBatch(BatchedFactors):
         rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound, **search)
         linearised = point_linearised(field_model) if config.closed_form_jacobian else field_model
         jac_rays_fn = partial(rays_fn, field_model=linearised)
-        if config.search_grid < 0 or config.search_grid == 1:
-            raise InputError(f"search_grid must be 0 (off) or at least 2, got {config.search_grid}")
         self._grid_bound = grid_bound(field_model, config.render.box_pad)
         self.uses_search_grid = (bool(config.search_grid) and config.residual_model == "surface"
                                  and self._grid_bound is not None)

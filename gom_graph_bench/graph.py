@@ -628,9 +628,8 @@ def run_solve_scaling(config: SolveScalingConfig = SolveScalingConfig(),
     if not config.search_grids:
         raise InputError("no search grid given (None: the factor configuration's own)")
     grids = [base.search_grid if g is None else g for g in config.search_grids]
-    bad = [g for g in grids if g < 0 or g == 1]
-    if bad:
-        raise InputError(f"search grids must be 0 (off) or at least 2 vertices per axis, got {bad}")
+    for g in grids:  # RenderFactorConfig checks each before anything runs
+        dataclasses.replace(base, search_grid=g)
     # the objective every variant's final values are also scored by: the first variant's
     reference = dataclasses.replace(base, closed_form_jacobian=JACOBIANS[config.jacobians[0]],
                                     search_grid=grids[0])

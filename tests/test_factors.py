@@ -468,5 +468,6 @@ def test_analytic_fields_are_searched_without_a_grid(scene):
     assert not batch.uses_search_grid
     graph.error(perturbed_values(frames, objects))
     assert batch.n_grids_built == 0
-    with pytest.raises(InputError, match="search_grid"):
-        FactorBatch(ellipsoid_field, _config(50, search_grid=1))
+    for bad in (1, -1):
+        with pytest.raises(InputError, match="search_grid"):
+            _config(50, search_grid=bad)
