@@ -37,7 +37,7 @@ from gom_graph.observation_model import (ObservationModel, ViewSample, colour_re
                                          depth_residual, frame_regions, huber_irls, miss_residual,
                                          object_scale, ray_shares, region_counts, sample_weights,
                                          silhouette_residual)
-from gom_graph.shape.field import trilinear_gather
+from gom_graph.shape.field import sample_on_grid, trilinear_gather
 from gom_graph.shape.renderer import RenderConfig, render_rays
 from gom_graph.types import RGBDFrame
 
@@ -340,13 +340,8 @@ def sdf_grid(field_model: FieldModel, latent: torch.Tensor, resolution: int, bou
     [x, y, z] as ``shape.field.trilinear`` reads it (detached, in the latent's dtype)."""
     if resolution < 2:
         raise InputError(f"an sdf grid needs at least 2 vertices per axis, got {resolution}")
-    sdf_of = _sdf_of(field_model)
-    axis = torch.linspace(-bound, bound, resolution, dtype=latent.dtype)
-    points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
-    with torch.no_grad():
-        values = torch.cat([sdf_of(latent.detach(), points[i:i + chunk])
-                            for i in range(0, points.shape[0], chunk)])
-    return values.reshape(1, resolution, resolution, resolution)
+    sdf_of, code = _sdf_of(field_model), latent.detach()
+    return sample_on_grid(lambda p: sdf_of(code, p), resolution, bound, latent.dtype, chunk)[None]
 
 
 def grid_bound(field_model: FieldModel, box_pad: float) -> float | None:

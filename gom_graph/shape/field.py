@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import torch
 from torch import nn
@@ -152,6 +153,18 @@ def _trilinear_corners(grid: torch.Tensor, points: torch.Tensor, bound: float,
     held = ((raw >= 0) & (raw <= R - 1 - _TOP_MARGIN)).to(points.dtype) * ((R - 1) / (2 * bound))
     gradient = torch.stack([gx, gy, gz]) * held.movedim(-1, 0)[..., None]
     return out, gradient
+
+
+@torch.no_grad()
+def sample_on_grid(values: Callable[[torch.Tensor], torch.Tensor], resolution: int, bound: float,
+                   dtype: torch.dtype = torch.float32, chunk: int = 65536) -> torch.Tensor:
+    """``values(points)`` (one value per point) at the vertices of a ``resolution``^3 grid over
+    [-bound, bound]^3, as an (R, R, R) tensor indexed [x, y, z] like ``trilinear``'s grids;
+    evaluated ``chunk`` points at a time."""
+    axis = torch.linspace(-bound, bound, resolution, dtype=dtype)
+    points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
+    out = torch.cat([values(points[i:i + chunk]) for i in range(0, len(points), chunk)])
+    return out.reshape(resolution, resolution, resolution)
 
 
 def positional_encoding(points: torch.Tensor, n_freqs: int) -> torch.Tensor:

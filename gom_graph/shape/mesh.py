@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import trimesh
 
+from gom_graph.shape.field import sample_on_grid
 from gom_graph.types import ObjectPose
 
 log = logging.getLogger(__name__)
@@ -30,11 +31,9 @@ EXTENT = 1.1
 def decode_grid(decoder: FieldModel, latent: torch.Tensor, resolution: int = 64,
                 extent: float = EXTENT, chunk: int = 65536) -> np.ndarray:
     """sdf on a ``resolution``^3 grid over [-extent, extent]^3, indexed [x, y, z]."""
-    axis = torch.linspace(-extent, extent, resolution)
-    points = torch.stack(torch.meshgrid(axis, axis, axis, indexing="ij"), -1).reshape(-1, 3)
     latent = latent.detach().to(torch.float32)
-    sdf = torch.cat([decoder(latent, points[i:i + chunk])[0] for i in range(0, len(points), chunk)])
-    return sdf.reshape(resolution, resolution, resolution).numpy()
+    return sample_on_grid(lambda p: decoder(latent, p)[0], resolution, extent,
+                          chunk=chunk).numpy()
 
 
 @torch.no_grad()
