@@ -1,9 +1,10 @@
 """Calibration of the odometry step covariances: mean NEES of the keyframe steps per pose source.
 
 Usage: python benchmarks/bench_step_noise.py [--scenes 4] [--frames 30] [--sources kiss-icp,...]
-       [--tum ../shared/data/tum_fr3_cabinet] [--set odometry.key=value ...]
+       [--data DIR] [--tum ../shared/data/tum_fr3_cabinet] [--set odometry.key=value ...]
 Generates ``--scenes`` synthetic one-sided sequences (seed 0, split test, 320 x 240) into a
-temporary folder, runs each pose source with the default config (plus ``--set`` overrides) and
+temporary folder (or reads the first ``--scenes`` of ``--data``, a ``gom-graph generate``
+folder), runs each pose source with the default config (plus ``--set`` overrides) and
 prints, per source, the mean and median NEES ``e^T Sigma^-1 e`` of the keyframe steps, with ``e``
 the Log of (estimated step)^-1 (true step) in [rot, trans] order (``odometry.step_noise.step_nees``). A
 calibrated 6-dof Gaussian has mean NEES 6. The TUM sequence is evaluated the same way when
@@ -25,6 +26,7 @@ from gom_graph.odometry.config import pose_source
 from gom_graph.odometry.step_noise import step_nees
 from gom_graph.odometry.track import track
 from gom_graph.registry import DATASETS
+from gom_graph.stages.batch import sequence_folders
 from gom_graph.stages.checks import load_plugins
 
 DEFAULT_TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
@@ -55,6 +57,8 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=4)
     parser.add_argument("--frames", type=int, default=30)
     parser.add_argument("--sources", default="kiss-icp,open3d-rgbd,host-drift")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="a `gom-graph generate` folder instead of the generated sequences")
     parser.add_argument("--tum", type=Path, default=DEFAULT_TUM)
     parser.add_argument("--set", dest="overrides", action="append", default=[])
     args = parser.parse_args()
@@ -64,10 +68,13 @@ def main() -> None:
           "| time |")
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as folder:
-        paths = generate_dataset(Path(folder), args.scenes, "test", 0, "one-sided", args.frames)
+        paths = ((sequence_folders(args.data) or [args.data])[:args.scenes] if args.data else
+                 generate_dataset(Path(folder), args.scenes, "test", 0, "one-sided", args.frames))
         synthetic = [[d[i] for i in range(len(d))]
                      for d in (DATASETS.create("synthetic", p) for p in paths)]
-        report(f"synthetic ({args.scenes} x {args.frames})", synthetic, sources, args.overrides)
+        name = (f"{args.data} ({len(paths)} sequences)" if args.data else
+                f"synthetic ({args.scenes} x {args.frames})")
+        report(name, synthetic, sources, args.overrides)
     if args.tum.is_dir():
         tum = DATASETS.create("tum", args.tum)
         report("TUM fr3 cabinet", [[tum[i] for i in range(len(tum))]], sources, args.overrides)

@@ -4,12 +4,15 @@ Usage (``gom-graph bench graph ...`` or ``python benchmarks/bench_graph.py ...``
   gom-graph bench graph synthetic [--scenes 3] [--frames 100] [--prior analytic]
   gom-graph bench graph scaling [--field analytic] [--lm-iterations 3]
   gom-graph bench graph tum [--prior analytic-box] [--sources open3d-rgbd kiss-icp]
-  gom-graph bench graph all
+  gom-graph bench graph main-job --data DIR [--scenes 4] [--sources kiss-icp open3d-rgbd]
+  gom-graph bench graph all            (synthetic, scaling, tum)
 
 synthetic: camera ATE of odometry alone vs. the object graph, object IoU / CD with the graph's
 cameras vs. ground-truth cameras (gom_graph_bench.graph.run_odometry_vs_graph).
 scaling: seconds per graph round vs. keyframes and objects, log-log slopes (run_solve_scaling).
 tum: TUM fr3 cabinet, ATE alone vs. with the cabinet as an object (run_tum_cabinet_graph).
+main-job: ``gom-graph map`` with its defaults on generated scenes, per pose source and with
+ground-truth cameras (gom_graph_bench.main_job.run_main_job).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from gom_graph.config import with_overrides
 from gom_graph.factors.rendering import RenderFactorConfig
 from gom_graph.observation_model import ObservationModel
 from gom_graph_bench import graph as gb
+from gom_graph_bench import main_job as mj
 
 SYNTHETIC_ROW_COLUMNS = ["trajectory", "sequence", "source", "keyframes", "objects", "mapped",
                          "ate_odometry", "ate_graph", "ate_reduction", "iou", "iou_gt_cameras",
@@ -35,6 +39,11 @@ SUMMARY_COLUMNS = ["trajectory", "source", "sequences", "ate_odometry", "ate_gra
 SCALING_COLUMNS = ["keyframes", "objects", "jacobian", "search_grid", "seed", "repeat",
                    "render_factors", "build_s", "solve_s", "round_s", "cpu_s", "iterations",
                    "error_initial", "error_final", "error_final_reference"]
+MAIN_JOB_COLUMNS = ["sequence", "source", "objects", "ate_odometry", "ate_graph", "ate_ratio",
+                    "iou", "iou_gt_cameras", "iou_gap", "cd", "cd_gt_cameras", "seconds"]
+MAIN_JOB_SUMMARY_COLUMNS = ["source", "sequences", "ate_odometry", "ate_graph", "ate_ratio",
+                            "worst_ate_ratio", "iou", "iou_gt_cameras", "iou_gap",
+                            "worst_iou_gap", "cd", "cd_gt_cameras"]
 TUM_COLUMNS = ["source", "frames", "objects", "ate_odometry", "ate_graph", "ate_reduction",
                "unreliable_steps", "sigma_rot_deg", "sigma_trans", "graph_error_initial",
                "graph_error", "seconds_odometry", "seconds_graph"]
@@ -108,9 +117,22 @@ def tum(args: argparse.Namespace) -> None:
     print(gb.markdown_table(rows, TUM_COLUMNS))
 
 
+def main_job(args: argparse.Namespace) -> None:
+    if args.data is None:
+        raise SystemExit("main-job needs --data: a `gom-graph generate` folder")
+    config = mj.MainJobConfig(data=args.data, sources=tuple(args.sources), scenes=args.scenes,
+                              overrides=tuple(args.set))
+    rows = mj.run_main_job(config, progress)
+    print("\ngom-graph map with its defaults and the dataset's masks; ATE (m) over keyframes, "
+          "IoU over the objects any run of a scene matched (0 where missed), CD (m)\n")
+    print(gb.markdown_table(rows, MAIN_JOB_COLUMNS, digits=4))
+    print()
+    print(gb.markdown_table(mj.summarise_main_job(rows), MAIN_JOB_SUMMARY_COLUMNS, digits=4))
+
+
 def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> None:
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=["synthetic", "scaling", "tum", "all"])
+    parser.add_argument("what", choices=["synthetic", "scaling", "tum", "main-job", "all"])
     parser.add_argument("--data-root", type=Path, default=gb.DEFAULT_DATA_ROOT,
                         help="where the synthetic sequences are generated (and reused)")
     parser.add_argument("--trajectories", nargs="+", default=["one-sided", "orbit"])
@@ -144,18 +166,20 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
     parser.add_argument("--sources", nargs="+", default=None,
                         help="pose sources (default: kiss-icp open3d-rgbd; tum: open3d-rgbd kiss-icp)")
     parser.add_argument("--frame-stride", type=int, default=1)
-    parser.add_argument("--data", type=Path, default=None, help="TUM cabinet folder")
+    parser.add_argument("--data", type=Path, default=None,
+                        help="tum: the TUM cabinet folder; main-job: a `gom-graph generate` folder")
     parser.add_argument("--init-views", type=int, default=None,
                         help="initialise objects from their first n observations only")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="back-end overrides (synthetic, tum), e.g. "
-                             "observation_factors.points=false odometry_robust_k=null")
+                             "observation_factors.points=false odometry_robust_k=null; "
+                             "main-job: run config overrides, e.g. backend.rounds=2")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     logging.basicConfig(level=logging.WARNING)
-    jobs = {"synthetic": synthetic, "scaling": scaling, "tum": tum}
-    for name in (jobs if args.what == "all" else [args.what]):
+    jobs = {"synthetic": synthetic, "scaling": scaling, "tum": tum, "main-job": main_job}
+    for name in (["synthetic", "scaling", "tum"] if args.what == "all" else [args.what]):
         job_args = argparse.Namespace(**vars(args))
         if job_args.prior is None:
             job_args.prior = "analytic-box" if name == "tum" else "analytic"
