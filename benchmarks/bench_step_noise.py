@@ -22,12 +22,13 @@ import numpy as np
 
 from gom_graph.config import load_config
 from gom_graph.data.generate import generate_dataset
+from gom_graph.errors import InputError
 from gom_graph.odometry.config import pose_source
 from gom_graph.odometry.step_noise import step_nees
 from gom_graph.odometry.track import track
 from gom_graph.registry import DATASETS
-from gom_graph.stages.batch import sequence_folders
 from gom_graph.stages.checks import load_plugins
+from gom_graph_bench.main_job import scene_paths
 
 DEFAULT_TUM = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "tum_fr3_cabinet"
 
@@ -64,11 +65,15 @@ def main() -> None:
     args = parser.parse_args()
     load_plugins()
     sources = args.sources.split(",")
+    try:
+        given = scene_paths(args.data, args.scenes) if args.data else None
+    except InputError as error:
+        raise SystemExit(f"bench_step_noise: {error}") from None
     print("| data | source | keyframe steps | mean NEES | median NEES | unreliable frame steps "
           "| time |")
     print("|---|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as folder:
-        paths = ((sequence_folders(args.data) or [args.data])[:args.scenes] if args.data else
+        paths = (given if given else
                  generate_dataset(Path(folder), args.scenes, "test", 0, "one-sided", args.frames))
         synthetic = [[d[i] for i in range(len(d))]
                      for d in (DATASETS.create("synthetic", p) for p in paths)]
