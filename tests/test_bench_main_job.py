@@ -66,3 +66,14 @@ def test_bad_requests_are_input_errors(tmp_path: Path):
         mj.run_main_job(mj.MainJobConfig(tmp_path, ("ground-truth",)))
     with pytest.raises(InputError, match="no sequence folder"):
         mj.run_main_job(mj.MainJobConfig(tmp_path / "missing"))
+
+
+def test_the_command_maps_four_sequences_unless_told(tmp_path: Path, monkeypatch):
+    from gom_graph_bench.commands import graph as command
+
+    seen = []
+    monkeypatch.setattr(mj, "run_main_job", lambda config, progress: seen.append(config) or [])
+    command.main(["main-job", "--data", str(tmp_path)])
+    command.main(["main-job", "--data", str(tmp_path), "--scenes", "2", "--sources", "kiss-icp"])
+    assert [(c.scenes, c.sources) for c in seen] == [(4, ("kiss-icp", "open3d-rgbd")),
+                                                     (2, ("kiss-icp",))]

@@ -136,7 +136,8 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
     parser.add_argument("--data-root", type=Path, default=gb.DEFAULT_DATA_ROOT,
                         help="where the synthetic sequences are generated (and reused)")
     parser.add_argument("--trajectories", nargs="+", default=["one-sided", "orbit"])
-    parser.add_argument("--scenes", type=int, default=3, help="scenes per trajectory kind")
+    parser.add_argument("--scenes", type=int, default=None,
+                        help="scenes per trajectory kind (default 3); main-job: sequences of --data (4)")
     parser.add_argument("--frames", type=int, default=100)
     parser.add_argument("--width", type=int, default=160)
     parser.add_argument("--height", type=int, default=120)
@@ -185,6 +186,8 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
             job_args.prior = "analytic-box" if name == "tum" else "analytic"
         if job_args.sources is None:
             job_args.sources = ["open3d-rgbd", "kiss-icp"] if name == "tum" else ["kiss-icp", "open3d-rgbd"]
+        if job_args.scenes is None:
+            job_args.scenes = mj.MainJobConfig.scenes if name == "main-job" else 3
         if job_args.lm_iterations is None:
             job_args.lm_iterations = 3 if name == "scaling" else 30
         start = time.perf_counter()
