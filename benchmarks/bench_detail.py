@@ -16,7 +16,10 @@ and seconds per object. ``scratch-curve``: the scratch mode at several total ite
 (its loss history in windows, and the CD), to see when it has converged. ``surface``: where
 the CD of each object comes from, per mode at one number of views: accuracy (mapped surface to
 truth), completeness (truth to mapped surface) on the true surface the views saw (within
-``SEEN_RADIUS`` of an observed depth point) and on the rest, and the CD of the same refinement's
+``SEEN_RADIUS`` of an observed depth point) and on the rest, the share of the fitted views'
+observed depth points farther than ``HOLE_DISTANCE`` from the mapped surface (holes and lost
+parts where the views looked, whatever the pose) beside the share of them farther than that
+from the true surface (the views' own depth noise), and the CD of the same refinement's
 mesh at each ``--mesh-resolutions`` with the seconds its extraction took. ``coverage``: no
 refinement; for the objects seen in at least the largest of ``--views`` frames, the share of the
 true surface the views see (within ``SEEN_RADIUS`` of any observed depth point) at each number
@@ -59,6 +62,16 @@ SAMPLES = 3000
 SEEN_RADIUS = 0.03
 """``surface``: a true surface sample within this distance (m) of an observed depth point of
 the fitted views counts as seen."""
+HOLE_DISTANCE = 0.02
+"""``surface``: an observed depth point of the fitted views farther than this (m) from the
+mapped surface is off the map (a hole in, or a part missing from, what the views saw)."""
+
+
+def off_the_map(mesh, points: np.ndarray, samples: int = 50000) -> float:
+    """Share of ``points`` farther than ``HOLE_DISTANCE`` from ``mesh``'s surface (its
+    ``samples`` area-uniform points, a few mm apart on furniture-sized objects)."""
+    surface = metrics.sample_surface(mesh, samples)
+    return float((cKDTree(surface).query(np.asarray(points))[0] > HOLE_DISTANCE).mean())
 
 
 def objects(data: Path, n: int | None, skip: int = 0) -> list:
@@ -157,14 +170,17 @@ def run_surface(args: argparse.Namespace, prior: BundledPrior) -> None:
         observations = [ObjectObservation.from_instance(sequence[i], gt.object_id) for i in frames]
         batch = mapper.prepare(observations)
         observed = cKDTree(np.asarray(batch.points_world))
-        line = [f"{sequence.root.name} {gt.object_id} {gt.category}"]
+        noisy = off_the_map(gt.mesh_world, batch.points_world)  # the views' own noise floor
+        line = [f"{sequence.root.name} {gt.object_id} {gt.category}, observed points off the "
+                f"truth {noisy:.1%}"]
         for mode in args.modes:
             mapped = mapper.map_object(batch, f"a {gt.category}", mode=mode)
             parts = metrics.chamfer_parts(mapped.mesh_world, gt.mesh_world, SAMPLES)
             seen = observed.query(parts.ref_points)[0] < SEEN_RADIUS
             row = [parts.chamfer, parts.pred_to_ref.mean(), parts.ref_to_pred.mean(),
                    parts.ref_to_pred[seen].mean() if seen.any() else np.nan,
-                   parts.ref_to_pred[~seen].mean() if (~seen).any() else np.nan, seen.mean()]
+                   parts.ref_to_pred[~seen].mean() if (~seen).any() else np.nan, seen.mean(),
+                   off_the_map(mapped.mesh_world, batch.points_world), noisy]
             for resolution in args.mesh_resolutions:
                 start = time.perf_counter()
                 mesh = mapper.world_mesh_of(mapped, resolution)
@@ -172,16 +188,19 @@ def run_surface(args: argparse.Namespace, prior: BundledPrior) -> None:
                 row += [metrics.chamfer_distance(mesh, gt.mesh_world, SAMPLES), seconds]
             totals.setdefault(mode, []).append(row)
             line.append(f"{mode}: CD {100 * row[0]:.2f} (acc {100 * row[1]:.2f}, comp seen "
-                        f"{100 * row[3]:.2f} / unseen {100 * row[4]:.2f}) cm, seen {row[5]:.0%}")
+                        f"{100 * row[3]:.2f} / unseen {100 * row[4]:.2f}) cm, seen {row[5]:.0%}, "
+                        f"observed points off the map {row[6]:.1%}")
         print(" | ".join(line), flush=True)
     resolutions = " | ".join(f"CD {r}^3 (cm) | s {r}^3" for r in args.mesh_resolutions)
     print(f"\n| mode | objects | CD (cm) | accuracy (cm) | completeness (cm) | completeness, seen "
-          f"(cm) | completeness, unseen (cm) | true surface seen | {resolutions} |")
-    print("|---" * (8 + 2 * len(args.mesh_resolutions)) + "|")
+          f"(cm) | completeness, unseen (cm) | true surface seen | observed points off the map | "
+          f"observed points off the truth | "
+          f"{resolutions} |")
+    print("|---" * (10 + 2 * len(args.mesh_resolutions)) + "|")
     for mode, rows in totals.items():
         m = np.nanmean(np.array(rows), 0)
-        cells = [f"{100 * v:.2f}" for v in m[:5]] + [f"{m[5]:.0%}"]
-        cells += [f"{100 * m[6 + 2 * i]:.2f} | {m[7 + 2 * i]:.2f}"
+        cells = [f"{100 * v:.2f}" for v in m[:5]] + [f"{m[5]:.0%}", f"{m[6]:.1%}", f"{m[7]:.1%}"]
+        cells += [f"{100 * m[8 + 2 * i]:.2f} | {m[9 + 2 * i]:.2f}"
                   for i in range(len(args.mesh_resolutions))]
         print(f"| {mode} | {len(rows)} | " + " | ".join(cells) + " |")
 

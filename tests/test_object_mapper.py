@@ -13,7 +13,8 @@ import torch
 
 from gom_graph.errors import InputError
 from gom_graph.mapping.modes import MODES, Interleaved, Sequential
-from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper, ObjectState
+from gom_graph.mapping.object_mapper import (MapperConfig, ObjectMapper, ObjectState,
+                                             step_size_factor)
 from gom_graph.results import MappedObject
 from gom_graph.shape.renderer import RenderConfig
 from gom_graph.types import ObjectPose
@@ -230,3 +231,42 @@ def test_gaussian_latent_init_has_the_latent_shape() -> None:
     state = mapper.initialise(list(scene()), "a chair")
     assert state.z.shape == (prior.latent_spec.size,)
     assert not torch.allclose(state.z, prior.mean_latent("chair"))
+
+
+def test_step_size_factor_falls_along_a_half_cosine() -> None:
+    assert step_size_factor(0.1, 0.0) == 1.0
+    assert step_size_factor(0.1, 1.0) == pytest.approx(0.1)
+    assert step_size_factor(0.1, 0.5) == pytest.approx(0.55)
+    values = [step_size_factor(0.2, p) for p in np.linspace(0, 1, 11)]
+    assert all(a > b for a, b in zip(values, values[1:]))
+    assert all(step_size_factor(1.0, p) == 1.0 for p in np.linspace(0, 1, 11))
+    with pytest.raises(InputError, match="lr_final_fraction"):
+        MapperConfig(lr_final_fraction=0.0)
+
+
+def test_each_refinement_lowers_its_step_sizes_to_the_final_fraction(monkeypatch) -> None:
+    prior = tiny_prior()
+    mapper = ObjectMapper(prior, MapperConfig(**FAST, lr_final_fraction=0.1))
+    seen: list[list[float]] = []
+    step = ObjectMapper._observation_step
+
+    def recording(self, state, batch, points, optimiser, *args, **kwargs):
+        seen.append([g["lr"] for g in optimiser.param_groups])
+        return step(self, state, batch, points, optimiser, *args, **kwargs)
+
+    monkeypatch.setattr(ObjectMapper, "_observation_step", recording)
+    state = ObjectState.from_pose(START, prior.mean_latent("table"))
+    mapper.refine(state, list(scene()), "a chair", iterations=9, mode="no-prior")
+    first, last = np.array(seen[0]), np.array(seen[-1])
+    assert len(seen) == 9
+    assert first[0] == FAST["lr"] and first[-1] == FAST["scale_lr"]
+    np.testing.assert_allclose(last, 0.1 * first)
+    assert all(a[0] > b[0] for a, b in zip(seen, seen[1:]))
+
+
+def test_stratified_samples_change_the_refinement_and_stay_deterministic() -> None:
+    prior = tiny_prior()
+    runs = [ObjectMapper(prior, MapperConfig(**{**FAST, "iterations": 4}, stratified_samples=s))
+            .map_object(list(scene()), "a chair", init_pose=START) for s in (True, True, False)]
+    assert runs[0].loss_history == runs[1].loss_history
+    assert runs[0].loss_history != runs[2].loss_history

@@ -148,3 +148,27 @@ def test_jacfwd_through_decoder_and_renderer() -> None:
     assert_close(j_lat, r_lat)
     assert_close(j_o, r_o)
     assert float(j_lat.detach().abs().sum()) > 0 and float(j_o.detach().abs().sum()) > 0
+
+
+def test_stratified_offsets_keep_the_depth_and_check_their_shape() -> None:
+    """Samples at random depths within their bins render the sphere's metric depth as the
+    evenly spaced ones do; zero offsets put them one bin apart; a wrong shape is an error."""
+    o, d = camera_rays(POSE_R, POSE_T, np.array([0.5, 0.5, 0.5]))
+    config = RenderConfig()
+    generator = torch.Generator().manual_seed(0)
+    offsets = torch.rand((len(o), config.n_samples), generator=generator, dtype=o.dtype)
+    jittered = render_rays(sphere_field, o, d, config, offsets)
+    t_true, hit_true = sphere_depth(o, d)
+    t_exit, _ = sphere_depth(o + 3.0 * d, -d)
+    inside = hit_true & ((3.0 - t_exit) - t_true > 0.4)  # as in test_metric_depth_within_1cm
+    assert inside.sum() > 100
+    err = (jittered.depth[inside] - t_true[inside]).abs()
+    assert float(err.max()) < 0.015 and float(err.mean()) < 0.005
+    assert not torch.equal(jittered.depth, render_rays(sphere_field, o, d, config).depth)
+    seen = []
+    render_rays(lambda p: (seen.append(p) or sphere_field(p)), o[:1], d[:1], config,
+                torch.zeros((1, config.n_samples), dtype=o.dtype))
+    t = ((seen[0][0] - o[0]) / d[0])[:, 0]
+    assert float((t[1:] - t[:-1]).std()) < 1e-9  # evenly spaced, one bin apart
+    with pytest.raises(ValueError, match="offsets must have shape"):
+        render_rays(sphere_field, o, d, config, offsets[:, :3])

@@ -64,6 +64,11 @@ class MapperConfig:
     """Adam step size of the rotation vector, radians."""
     scale_lr: float = 0.01
     """Adam step size of the log half-extents."""
+    lr_final_fraction: float = 1.0
+    """The observation steps' step sizes (latent, detail grids, pose) fall along a half cosine
+    from their values above to this fraction of them over each refinement (1 keeps them
+    constant). Small late steps leave less of the last ray batches' sampling noise in the
+    field and the pose."""
     upright: bool = True
     """Optimise yaw only (z-up world, upright objects): roll and pitch stay as initialised."""
     prior_every: int = 2
@@ -123,6 +128,10 @@ class MapperConfig:
     """Width (pixels) of the band around each mask whose rays should miss the object."""
     render: RenderConfig = field(default_factory=lambda: RenderConfig(n_samples=32))
     """Volume rendering (samples per ray, opacity sharpness)."""
+    stratified_samples: bool = False
+    """Observation steps place each ray's samples at random depths within their evenly
+    spaced bins (drawn afresh each step) instead of at fixed depths, so the field is
+    constrained between the fixed sample depths too."""
     depth_weight: float = ObservationModel.depth_weight
     """Weight of the depth term."""
     colour_weight: float = ObservationModel.colour_weight
@@ -190,10 +199,18 @@ class MapperConfig:
         if not 0.0 <= self.prior_observed_weight <= 1.0:
             raise InputError("prior_observed_weight must be in [0, 1], "
                              f"got {self.prior_observed_weight}")
+        if not 0.0 < self.lr_final_fraction <= 1.0:
+            raise InputError(f"lr_final_fraction must be in (0, 1], got {self.lr_final_fraction}")
         if not (self.aspect_weight >= 0.0 and math.isfinite(self.aspect_weight)):
             raise InputError(f"aspect_weight must be finite and >= 0, got {self.aspect_weight}")
         if self.rays_per_iteration < 1 or self.iterations < 0:
             raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
+
+
+def step_size_factor(final_fraction: float, progress: float) -> float:
+    """Multiplier of the observation steps' step sizes at ``progress`` (0 at the first step of
+    a refinement, 1 at its last): a half cosine from 1 down to ``final_fraction``."""
+    return final_fraction + (1.0 - final_fraction) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
 def prior_step_size(config: MapperConfig, cond: Condition) -> float:
@@ -328,11 +345,15 @@ class ObjectMapper:
         size = self.size_term(mode_spec, prompt, state, batch) if optimise_pose else None
         history: list[float] = []
         plan = mode_spec.schedule.plan(iterations, self.config.prior_every)
+        base_lrs = [] if optimiser is None else [g["lr"] for g in optimiser.param_groups]
         prior_grad = None
         for i, step in enumerate(plan):
             iteration = start_iteration + i
             if step.observe and optimiser is not None:
                 self._gate_detail(state, mode_spec, (i + 0.5) / len(plan))
+                factor = step_size_factor(self.config.lr_final_fraction, i / max(len(plan) - 1, 1))
+                for group, lr in zip(optimiser.param_groups, base_lrs):
+                    group["lr"] = lr * factor
                 history.append(self._observation_step(state, batch, points, optimiser,
                                                       generator, object_id, iteration, size,
                                                       prior_grad))
@@ -477,7 +498,9 @@ class ObjectMapper:
         rays_o, rays_d = world_to_object_rays_t(batch.rays_o[idx], batch.rays_d[idx], R,
                                                 state.t, scale)
         field = self.state_field(state)
-        render: RenderOutput = render_rays(field, rays_o, rays_d, cfg.render)
+        offsets = (torch.rand((len(idx), cfg.render.n_samples), generator=generator,
+                              dtype=rays_o.dtype) if cfg.stratified_samples else None)
+        render: RenderOutput = render_rays(field, rays_o, rays_d, cfg.render, offsets)
         pick = torch.randint(len(points_world), (cfg.points_per_iteration,), generator=generator)
         points_obj = ((points_world[pick] - state.t) @ R) / scale
         sdf_points, _ = field(points_obj)

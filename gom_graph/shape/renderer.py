@@ -89,11 +89,24 @@ def interval_points(t: torch.Tensor, sdf: torch.Tensor,
 
 
 def render_rays(field: FieldFn, rays_o: torch.Tensor, rays_d: torch.Tensor,
-                config: RenderConfig = RenderConfig()) -> RenderOutput:
-    """Render N rays (``rays_o``, ``rays_d``: (N, 3), canonical frame) through ``field``."""
+                config: RenderConfig = RenderConfig(),
+                offsets: torch.Tensor | None = None) -> RenderOutput:
+    """Render N rays (``rays_o``, ``rays_d``: (N, 3), canonical frame) through ``field``.
+
+    ``offsets`` (N, n_samples), values in [0, 1): stratified sampling, sample k at
+    ``(k + offsets[:, k]) / n_samples`` of the chord, so that over many draws every depth of
+    the chord is sampled (an optimiser then constrains the field between the evenly spaced
+    samples too). None: ``n_samples`` evenly spaced samples from end to end of the chord."""
     t_near, t_far, hit = ray_box_interval(rays_o, rays_d, config.box_pad, config.min_t)
-    steps = torch.linspace(0.0, 1.0, config.n_samples, dtype=rays_o.dtype)
-    t = t_near[:, None] + (t_far - t_near)[:, None] * steps[None, :]
+    if offsets is None:
+        steps = torch.linspace(0.0, 1.0, config.n_samples, dtype=rays_o.dtype)[None, :]
+    else:
+        if offsets.shape != (len(rays_o), config.n_samples):
+            raise ValueError(f"offsets must have shape ({len(rays_o)}, {config.n_samples}), "
+                             f"got {tuple(offsets.shape)}")
+        k = torch.arange(config.n_samples, dtype=rays_o.dtype)
+        steps = (k[None, :] + offsets.to(rays_o.dtype)) / config.n_samples
+    t = t_near[:, None] + (t_far - t_near)[:, None] * steps
     points = rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]
     sdf, rgb = field(points)
     phi = torch.sigmoid(config.sharpness * sdf)
