@@ -24,7 +24,9 @@ mesh at each ``--mesh-resolutions`` with the seconds its extraction took. ``cove
 refinement; for the objects seen in at least the largest of ``--views`` frames, the share of the
 true surface the views see (within ``SEEN_RADIUS`` of any observed depth point) at each number
 of views, overall and per category: how much more of an object more views of the same walk
-can show.
+can show; and, for the views of the largest number, the median depth of the mask pixels and the
+share of the observed depth points farther than ``HOLE_DISTANCE`` from the true surface (the
+sensor noise the mapper fits, which grows with the square of the depth).
 ``colour``: the held-out colour error of ``settings`` split by whether the map covers each
 mask ray (``ColourError``): the share of rays the map misses (rendered black: a shape or pose
 error), the part of the error they make, and the error on the covered rays; per object and
@@ -219,18 +221,26 @@ def run_coverage(args: argparse.Namespace, prior: BundledPrior) -> None:
         for views in args.views:
             observations = [ObjectObservation.from_instance(sequence[i], gt.object_id)
                             for i in spread_views(visible, views)]
-            observed = cKDTree(np.asarray(mapper.prepare(observations).points_world))
+            batch = mapper.prepare(observations)
+            observed = cKDTree(np.asarray(batch.points_world))
             row.append(float((observed.query(truth)[0] < SEEN_RADIUS).mean()))
+            if views == max(args.views):
+                largest = batch
+        # the views of the largest count: how far away they are, and how noisy that makes them
+        row += [float(largest.depth[largest.in_mask & largest.depth_valid].median()),
+                off_the_map(gt.mesh_world, largest.points_world)]
         shares.setdefault(gt.category, []).append(row)
         if sum(map(len, shares.values())) == args.objects:
             break
     cols = " | ".join(f"seen, {v} views" for v in args.views)
-    print(f"| category | objects | {cols} |")
-    print("|---" * (2 + len(args.views)) + "|")
+    print(f"| category | objects | {cols} | median depth, {max(args.views)} views (m) | "
+          f"observed points off the truth |")
+    print("|---" * (4 + len(args.views)) + "|")
     everything = [r for rows in shares.values() for r in rows]
     for name, rows in sorted(shares.items()) + [("all", everything)]:
         m = np.mean(np.array(rows), 0)
-        print(f"| {name} | {len(rows)} | " + " | ".join(f"{v:.0%}" for v in m) + " |")
+        print(f"| {name} | {len(rows)} | " + " | ".join(f"{v:.0%}" for v in m[:-2])
+              + f" | {m[-2]:.1f} | {m[-1]:.0%} |")
 
 
 def main() -> None:
