@@ -46,7 +46,8 @@ from gom_graph.factors.linearised import point_linearised
 from gom_graph.factors.rendering import TANGENT_DIM, FieldModel, perturb_pose
 from gom_graph.geometry import backproject
 from gom_graph.factors.rendering import robust_unit_noise
-from gom_graph.observation_model import ObservationModel, point_residual as model_point_residual
+from gom_graph.observation_model import (ObservationModel, depth_noise_scale,
+                                         point_residual as model_point_residual)
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -63,6 +64,9 @@ class PointFactorConfig:
     """Expected point-to-surface distance, metres (the observation model's ``point_sigma``)."""
     robust_k: float = ObservationModel.huber_delta
     """Huber threshold in sigmas (the observation model's ``huber_delta``)."""
+    noise_reference_depth: float = ObservationModel.noise_reference_depth
+    """The observation model's ``noise_reference_depth``: above 0 each point's residual is
+    divided by ``depth_noise_scale`` of its depth (through its weight ``active``)."""
     mask_erosion: int = 1
     """Mask erosion (pixels) before back-projecting: mask borders carry mixed depths. When the
     eroded mask keeps fewer than ``min_points`` depths the mask is used as it is (as the
@@ -97,7 +101,8 @@ class PointSample:
     points_cam: torch.Tensor
     """(P, 3) back-projected depth points in the camera frame, metres."""
     active: torch.Tensor = field(default=None)  # type: ignore[assignment]
-    """(P,) 1 for real points, 0 for padding added by a batch."""
+    """(P,) each point's factor on its residual: 1 for real points (``1 / depth_noise_scale``
+    of its depth with a depth-dependent noise level), 0 for padding added by a batch."""
     weight: float = 1.0
     """Weight of every point of this view in the objective (``observation_model.point_weights``)."""
     pool_size: int | None = None
@@ -150,7 +155,12 @@ def sample_points(frame: RGBDFrame, mask: np.ndarray, config: PointFactorConfig 
     if len(points) > config.max_points:
         rng = rng if rng is not None else np.random.default_rng(config.seed)
         points = points[np.sort(rng.choice(len(points), config.max_points, replace=False))]
-    return PointSample(torch.as_tensor(points, dtype=torch.float64), pool_size=n_valid)
+    points_cam = torch.as_tensor(points, dtype=torch.float64)
+    active = None
+    if config.noise_reference_depth > 0.0:  # the residual of a far point counts less
+        model = ObservationModel(noise_reference_depth=config.noise_reference_depth)
+        active = 1.0 / depth_noise_scale(points_cam[:, 2], model)
+    return PointSample(points_cam, active=active, pool_size=n_valid)
 
 
 # ----------------------------------------------------------------------------- pure error functions

@@ -57,6 +57,11 @@ class ObservationModel:
     """Opacity error scale: the silhouette penalty is ``((opacity - mask) / silhouette_sigma)^2``."""
     point_sigma: float = 0.01
     """Expected point-to-surface distance (metres)."""
+    noise_reference_depth: float = 0.0
+    """0: ``depth_sigma`` and ``point_sigma`` hold at every depth. Above 0 (metres): both
+    grow as ``(z / noise_reference_depth)^2`` beyond that observed depth ``z``, as a
+    structured-light sensor's depth noise does (``depth_noise_scale``), so that far views are
+    fitted less closely than near ones."""
     huber_delta: float = 1.0
     """Huber threshold, in sigmas, of the depth, colour and point terms."""
     depth_weight: float = 1.0
@@ -85,6 +90,9 @@ class ObservationModel:
             if not getattr(self, name) > 0:
                 raise InputError(f"observation model: {name} must be positive, "
                                  f"got {getattr(self, name)}")
+        if not (self.noise_reference_depth >= 0.0 and math.isfinite(self.noise_reference_depth)):
+            raise InputError("observation model: noise_reference_depth must be finite and >= 0, "
+                             f"got {self.noise_reference_depth}")
         if not 0.0 < self.mask_fraction <= 1.0:
             raise InputError(f"observation model: mask_fraction must be in (0, 1], "
                              f"got {self.mask_fraction}")
@@ -146,10 +154,21 @@ def huber(residual: torch.Tensor, delta: float) -> torch.Tensor:
     return torch.where(a < delta, 0.5 * a * a, delta * (a - 0.5 * delta))
 
 
+def depth_noise_scale(depth_obs: torch.Tensor, model: ObservationModel) -> torch.Tensor:
+    """How many times the noise levels at observed z-depth ``depth_obs`` exceed
+    ``depth_sigma`` / ``point_sigma``: ``max(1, (z / noise_reference_depth)^2)``, or 1 with
+    ``noise_reference_depth`` 0 (a missing depth, 0, counts as near)."""
+    if model.noise_reference_depth <= 0.0:
+        return torch.ones_like(depth_obs)
+    return (depth_obs / model.noise_reference_depth).square().clamp_min(1.0)
+
+
 def depth_residual(depth_hat: torch.Tensor, depth_obs: torch.Tensor,
                    model: ObservationModel) -> torch.Tensor:
     """Whitened z-depth residual (before the Huber)."""
-    return (depth_hat - depth_obs) / model.depth_sigma
+    if model.noise_reference_depth <= 0.0:
+        return (depth_hat - depth_obs) / model.depth_sigma
+    return (depth_hat - depth_obs) / (model.depth_sigma * depth_noise_scale(depth_obs, model))
 
 
 def colour_residual(colour_hat: torch.Tensor, colour_obs: torch.Tensor,
@@ -182,11 +201,15 @@ def miss_residual(min_sdf: torch.Tensor, sharpness: float) -> torch.Tensor:
 
 
 def point_residual(sdf_canonical: torch.Tensor, metric_scale: torch.Tensor,
-                   model: ObservationModel) -> torch.Tensor:
+                   model: ObservationModel, depth_obs: torch.Tensor | None = None) -> torch.Tensor:
     """Whitened point-to-surface residual (before the Huber). ``metric_scale`` converts canonical
     sdf units to metres (the geometric mean of the half-extents, detached: a unit conversion
-    must not reward shrinking the object)."""
-    return sdf_canonical * metric_scale / model.point_sigma
+    must not reward shrinking the object). ``depth_obs``: each point's observed z-depth, for
+    ``noise_reference_depth`` (None: every point at the base noise level)."""
+    residual = sdf_canonical * metric_scale / model.point_sigma
+    if depth_obs is None or model.noise_reference_depth <= 0.0:
+        return residual
+    return residual / depth_noise_scale(depth_obs, model)
 
 
 # ----------------------------------------------------------------------------- sample weights

@@ -165,3 +165,43 @@ def test_alternation_never_raises_the_objective():
         assert start <= previous * (1 + 1e-6), (k, start, previous)
         assert stats[f"graph_error_round{k}"] <= start, "LM never raises its error"
     assert stats[f"graph_error_round{ran - 1}"] < 0.8 * stats["graph_error_initial"]
+
+
+def test_depth_dependent_noise_scales_both_residuals_and_both_halves_agree(setup):
+    """With ``noise_reference_depth`` the depth and point residuals are divided by
+    ``max(1, (z / ref)^2)`` of their observed depth; the factors still give the mapper's
+    objective (within 10 %), and the objective falls as the views are taken to be noisier."""
+    from gom_graph.observation_model import depth_noise_scale, depth_residual, point_residual
+
+    model = ObservationModel(noise_reference_depth=2.0)
+    z = torch.tensor([0.0, 1.0, 2.0, 4.0, 6.0])
+    np.testing.assert_allclose(depth_noise_scale(z, model).numpy(), [1, 1, 1, 4, 9])
+    np.testing.assert_allclose(depth_noise_scale(z, ObservationModel()).numpy(), 1.0)
+    residual = depth_residual(z + 0.02, z, model)
+    np.testing.assert_allclose(residual.numpy(), [1, 1, 1, 0.25, 1 / 9], rtol=1e-5)
+    sdf = torch.full((5,), 0.01)
+    np.testing.assert_allclose(point_residual(sdf, torch.tensor(1.0), model, z).numpy(),
+                               [1, 1, 1, 0.25, 1 / 9], rtol=1e-5)
+    assert torch.equal(point_residual(sdf, torch.tensor(1.0), model), torch.ones(5))
+    with pytest.raises(InputError, match="noise_reference_depth"):
+        ObservationModel(noise_reference_depth=-1.0)
+
+    observations, prior, config, mapper = setup
+    noisy_config = dataclasses.replace(config, noise_reference_depth=0.9)  # the views: 1.5-2.3 m
+    noisy_mapper = ObjectMapper(prior, noisy_config)
+    off = ObjectState.from_pose(OFF_POSE, prior.mean_latent("chair"))
+    m_noisy = mapper_objective(noisy_mapper, observations, off)
+    f_noisy = factor_objective(prior, noisy_config, observations, off, "volume")
+    assert abs(f_noisy - m_noisy) < 0.1 * m_noisy, (f_noisy, m_noisy)
+    assert m_noisy < 0.9 * mapper_objective(mapper, observations, off)
+
+
+def test_the_point_pool_keeps_each_points_depth(setup):
+    observations, _, config, _ = setup
+    batch = prepare_observations(observations, config.observations)
+    assert batch.points_depth.shape == (len(batch.points_world),)
+    assert 1.4 < batch.points_depth.min() and batch.points_depth.max() < 2.4  # the views' depths
+    # each point's depth is its distance along the optical axis of one of the views
+    axes = [(T[:3, 3], T[:3, 2]) for T in batch.T_world_cam]
+    along = np.stack([(batch.points_world - c) @ a for c, a in axes], 1)
+    assert np.abs(along - batch.points_depth[:, None]).min(1).max() < 1e-6

@@ -185,6 +185,23 @@ def test_sample_points_erodes_subsamples_and_is_seeded(scene):
     assert not torch.equal(a.points_cam, other.points_cam)
 
 
+def test_depth_dependent_noise_weighs_far_points_less(scene):
+    """With the observation model's ``noise_reference_depth`` each point's weight is
+    ``1 / max(1, (z / ref)^2)`` (the mapper divides its point residuals by the same); without
+    it every point weighs 1; the points themselves do not change."""
+    frame = scene[0][0]
+    mask = frame.instance_mask == 1
+    plain = sample_points(frame, mask, PointFactorConfig(max_points=30, seed=5))
+    ref = 0.8 * float(plain.points_cam[:, 2].median())
+    noisy = sample_points(frame, mask, PointFactorConfig(max_points=30, seed=5,
+                                                         noise_reference_depth=ref))
+    torch.testing.assert_close(noisy.points_cam, plain.points_cam)
+    assert torch.equal(plain.active, torch.ones(30, dtype=torch.float64))
+    z = noisy.points_cam[:, 2]
+    torch.testing.assert_close(noisy.active, 1.0 / (z / ref).square().clamp_min(1.0))
+    assert float(noisy.active.min()) < 1.0
+
+
 def test_small_masks_give_no_factor_and_bad_input_raises(scene, caplog):
     frame = scene[0][0]
     tiny = np.zeros_like(frame.instance_mask, dtype=bool)

@@ -55,7 +55,8 @@ def point_config(model: ObservationModel, max_points: int, seed: int,
     """Point-factor settings of the observation model (``closed_form_jacobian``: the
     rendering factors' setting, so that one switch sets both)."""
     return PointFactorConfig(max_points=max_points, sigma=model.point_sigma,
-                             robust_k=model.huber_delta, seed=seed,
+                             robust_k=model.huber_delta,
+                             noise_reference_depth=model.noise_reference_depth, seed=seed,
                              closed_form_jacobian=closed_form_jacobian)
 
 

@@ -70,6 +70,8 @@ def miss_loss(render: RenderOutput, targets: RayTargets, sharpness: float) -> to
 
 
 def point_loss(sdf_canonical: torch.Tensor, metric_scale: torch.Tensor,
-               model: ObservationModel) -> torch.Tensor:
-    """Observed surface points should lie on the zero level set (``point_residual``)."""
-    return huber(point_residual(sdf_canonical, metric_scale, model), model.huber_delta).mean()
+               model: ObservationModel, depth_obs: torch.Tensor | None = None) -> torch.Tensor:
+    """Observed surface points (observed at z-depths ``depth_obs``) should lie on the zero
+    level set (``point_residual``)."""
+    return huber(point_residual(sdf_canonical, metric_scale, model, depth_obs),
+                 model.huber_delta).mean()

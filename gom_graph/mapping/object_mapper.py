@@ -148,6 +148,9 @@ class MapperConfig:
     """Expected colour error (0..1): colour residuals are divided by it."""
     point_sigma: float = ObservationModel.point_sigma
     """Expected point-to-surface distance (metres)."""
+    noise_reference_depth: float = ObservationModel.noise_reference_depth
+    """0: the two noise levels above hold at every depth; above 0 (metres) both grow as
+    ``(z / noise_reference_depth)^2`` beyond that observed depth (``ObservationModel``)."""
     huber_delta: float = ObservationModel.huber_delta
     """Huber threshold, in sigmas, of the depth, colour and point terms."""
     n_yaw_hypotheses: int = 4
@@ -173,6 +176,7 @@ class MapperConfig:
         return ObservationModel(
             depth_sigma=self.depth_sigma, colour_sigma=self.colour_sigma,
             point_sigma=self.point_sigma, huber_delta=self.huber_delta,
+            noise_reference_depth=self.noise_reference_depth,
             depth_weight=self.depth_weight, colour_weight=self.colour_weight,
             silhouette_weight=self.silhouette_weight, miss_weight=self.miss_weight,
             points_weight=self.points_weight, band_pixels=self.band_pixels,
@@ -504,13 +508,15 @@ class ObjectMapper:
         pick = torch.randint(len(points_world), (cfg.points_per_iteration,), generator=generator)
         points_obj = ((points_world[pick] - state.t) @ R) / scale
         sdf_points, _ = field(points_obj)
+        points_depth = (torch.as_tensor(batch.points_depth, dtype=sdf_points.dtype)[pick]
+                        if model.noise_reference_depth > 0.0 else None)
         metric = torch.exp(state.log_scale.mean()).detach()
         return {
             "depth": losses.depth_loss(render, targets, model),
             "colour": losses.colour_loss(render, targets, model),
             "silhouette": losses.silhouette_loss(render, targets, model),
             "miss": losses.miss_loss(render, targets, cfg.render.sharpness),
-            "points": losses.point_loss(sdf_points, metric, model),
+            "points": losses.point_loss(sdf_points, metric, model, points_depth),
         }
 
     def size_term(self, mode: Mode, prompt: str, state: ObjectState | None = None,

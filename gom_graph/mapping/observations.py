@@ -97,6 +97,8 @@ class ObservationBatch:
     """(N,) bool: the silhouette target (1 in the mask, 0 in the band) is trustworthy."""
     points_world: np.ndarray
     """(P, 3) outlier-filtered back-projected masked depth points."""
+    points_depth: np.ndarray
+    """(P,) the observed z-depth of each of ``points_world`` in its view (metres)."""
     frame_indices: list[int]
     """Frame index of each view."""
     T_world_cam: list[np.ndarray]
@@ -143,13 +145,15 @@ def _frame_rays(obs: ObjectObservation, config: ObservationConfig) -> dict[str, 
 
 
 def _frame_points(obs: ObjectObservation, config: ObservationConfig) -> np.ndarray:
+    """(P, 4): world x, y, z of the view's masked depth points, and each one's z-depth."""
     mask = obs.mask
     if config.point_mask_erosion > 0:
         eroded = ndimage.binary_erosion(mask, iterations=config.point_mask_erosion)
         if (eroded & obs.frame.valid_depth).sum() >= 10:
             mask = eroded
     points_cam = backproject(obs.frame.depth, obs.frame.intrinsics, mask)
-    return transform_points(obs.frame.T_world_cam, points_cam)
+    return np.concatenate([transform_points(obs.frame.T_world_cam, points_cam),
+                           points_cam[:, 2:3]], 1)
 
 
 def conservative_depth(depth: np.ndarray) -> np.ndarray:
@@ -160,12 +164,14 @@ def conservative_depth(depth: np.ndarray) -> np.ndarray:
 
 
 def filter_outliers(points: np.ndarray, neighbours: int, std_ratio: float) -> np.ndarray:
-    """Statistical outlier removal (open3d); returns the inliers."""
+    """Statistical outlier removal (open3d) on the first three columns (x, y, z); returns the
+    inlier rows, every column kept."""
     if neighbours <= 0 or len(points) <= neighbours:
         return points
     import open3d as o3d
 
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        np.ascontiguousarray(points[:, :3], dtype=np.float64)))
     _, keep = cloud.remove_statistical_outlier(nb_neighbors=neighbours, std_ratio=std_ratio)
     return points[np.asarray(keep, dtype=int)]
 
@@ -197,7 +203,8 @@ def prepare_observations(observations: Sequence[ObjectObservation],
         depth_valid=torch.as_tensor(pools["depth_valid"]), colour=f32(pools["colour"]),
         in_mask=torch.as_tensor(pools["in_mask"]),
         silhouette_valid=torch.as_tensor(pools["silhouette_valid"]),
-        points_world=points,
+        points_world=np.ascontiguousarray(points[:, :3]),
+        points_depth=np.ascontiguousarray(points[:, 3]),
         frame_indices=[obs.frame.index for obs in used],
         T_world_cam=[obs.frame.T_world_cam for obs in used],
         depth_images=[conservative_depth(obs.frame.depth) for obs in used],
