@@ -91,6 +91,7 @@ class PointFactorConfig:
             raise InputError(f"sigma and robust_k must be positive, got {self.sigma}, {self.robust_k}")
         if self.mask_erosion < 0:
             raise InputError(f"mask_erosion must be >= 0, got {self.mask_erosion}")
+        ObservationModel(noise_reference_depth=self.noise_reference_depth)  # checks it
 
 
 # ----------------------------------------------------------------------------- point sample

@@ -200,6 +200,8 @@ def test_depth_dependent_noise_weighs_far_points_less(scene):
     z = noisy.points_cam[:, 2]
     torch.testing.assert_close(noisy.active, 1.0 / (z / ref).square().clamp_min(1.0))
     assert float(noisy.active.min()) < 1.0
+    with pytest.raises(InputError, match="noise_reference_depth"):
+        PointFactorConfig(noise_reference_depth=-1.0)
 
 
 def test_small_masks_give_no_factor_and_bad_input_raises(scene, caplog):
