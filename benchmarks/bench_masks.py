@@ -10,6 +10,7 @@ Usage:
                                             [--energy-weight 1] [--energy-weights 0 0.3 3 ...]
                                             [--set KEY=VALUE ...] [--floor]
                                             [--masks dataset|geometric]
+  python benchmarks/bench_masks.py changed --data DIR [DIR ...] [--scenes 4] --set KEY=VALUE ...
   python benchmarks/bench_masks.py timing [--frames 10]
   python benchmarks/bench_masks.py tum --run OUT [--side-run OUT10]
 
@@ -25,10 +26,13 @@ dataset's masks: an object is segmented when one instance, mostly its pixels, ho
 half of its pixels (within ``max_depth``); every other instance is false; and every instance by
 the keyframes it is seen in. Seconds, not minutes.
 splits: every weak-link split of the clusters of each scene's keyframes, its cluster's share of
-weak voxels and the ground-truth object of each part (by the dataset's masks).
+weak voxels, the ground-truth object of each part (by the dataset's masks), and how far apart
+the tops and the colours of its two largest parts are.
 categorise: ``--prompt auto``'s choice for the ground-truth objects of DIR (dataset masks,
 3 views each; with ``--masks geometric`` the geometric source's instances that are mostly one
 object's pixels, as a run fits them): confusion matrix and accuracy.
+changed: the scenes whose geometric masks differ between the shipped settings and ``--set``
+(which published rows a rule change leaves standing); a TUM folder too.
 timing: seconds of the geometric source per keyframe on a generated 640x480 scene and on TUM.
 tum: the output folders of the README's TUM command (all frames, and ``dataset.max_frames=10``
 for the 10 frames of one side) against the fused-points reference of all 58 frames.
@@ -309,9 +313,10 @@ def voxel_objects(frames: list, codes: np.ndarray, size: float, max_depth: float
     return np.where(voxel[at] == codes, owner[at], -1)
 
 
-def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int]]]:
+def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int], float, float]]:
     """Every weak-link split (``split_weak_links``) of the clusters of one scene's keyframes:
-    the cluster's share of weak voxels and the ground-truth object of each part."""
+    the cluster's share of weak voxels, the ground-truth object of each part, and how far apart
+    the tops (m) and the median colours (RGB) of its two largest parts are (``rejoin_top``)."""
     from gom_graph.masks import geometric as G
 
     frames, config, bare = unmasked_keyframes(path, geometric)
@@ -322,10 +327,16 @@ def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int]]]:
     out = []
     for cluster in np.unique(labels):
         members = free[labels == cluster]
-        parts = G.split_weak_links(vmap.centres[members], vmap.counts[members], config)
+        parts = G.split_weak_links(vmap.centres[members], vmap.counts[members], config,
+                                   vmap.colours[members])
         if len(parts) > 1:
+            a, b = sorted(parts, key=len)[-2:]
+            points, colours = vmap.centres[members], vmap.colours[members]
+            top = abs(np.percentile(points[a, 2], 98) - np.percentile(points[b, 2], 98))
+            colour = np.linalg.norm(np.median(colours[a], axis=0) - np.median(colours[b], axis=0))
             out.append((G.weak_share(vmap.counts[members], config),
-                        [Counter(owner[members[p]].tolist()).most_common(1)[0][0] for p in parts]))
+                        [Counter(owner[members[p]].tolist()).most_common(1)[0][0] for p in parts],
+                        float(top), float(colour)))
     return out
 
 
@@ -334,12 +345,14 @@ def splits(args: argparse.Namespace) -> None:
 
     geometric = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
     print(f"\nCommand: `{command_line()}`\n")
-    print("| scene | weak share | objects of the parts | one object |\n|---|---|---|---|")
-    rows = [(f"{data.name}/{path.name}", share, ids)
+    print("| scene | weak share | objects of the parts | one object | tops apart (m) | "
+          "colours apart (RGB) |\n|---|---|---|---|---|---|")
+    rows = [(f"{data.name}/{path.name}", *split)
             for data in args.data for path in scenes_of(data, args.scenes)
-            for share, ids in scene_splits(path, geometric)]
-    for name, share, ids in sorted(rows, key=lambda r: r[1]):
-        print(f"| {name} | {share:.2f} | {', '.join(map(str, ids))} | {len(set(ids)) < len(ids)} |")
+            for split in scene_splits(path, geometric)]
+    for name, share, ids, top, colour in sorted(rows, key=lambda r: r[1]):
+        print(f"| {name} | {share:.2f} | {', '.join(map(str, ids))} | {len(set(ids)) < len(ids)} "
+              f"| {top:.2f} | {colour:.0f} |")
 
 
 def object_views(sequence: SyntheticSequence, path: Path, source: str, max_views: int
@@ -445,6 +458,34 @@ def categorise(args: argparse.Namespace) -> None:
                                for true, scores in fits)
                     cells.append(f"{hits / max(len(fits), 1):.1%} ({hits}/{len(fits)})")
                 print(f"| {weight:g} | " + " | ".join(cells) + " |")
+
+
+def changed(args: argparse.Namespace) -> None:
+    """Scenes whose geometric masks (on the keyframes a run keeps) differ between the shipped
+    settings and the overrides ``--set``: the rows a rule change leaves standing."""
+    import yaml
+
+    from gom_graph.data.tum import TUMSequence
+    from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
+
+    overrides = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    configs = [SimpleNamespace(geometric=GeometricMaskConfig()),
+               SimpleNamespace(geometric=GeometricMaskConfig(**overrides))]
+    print(f"\nCommand: `{command_line()}`\n")
+    print("| scene | keyframes | masks the same | instances, shipped / overrides |\n|---|---|---|---|")
+    same = total = 0
+    for data in args.data:
+        tum = (data / "groundtruth.txt").is_file() and not (data / "meta.json").is_file()
+        for path in [data] if tum else scenes_of(data, args.scenes):
+            frames = keyframes(TUMSequence(path) if tum else SyntheticSequence(path))
+            bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+            masks = [[m.instance_mask for m in geometric_masks(bare, c)] for c in configs]
+            equal = all(np.array_equal(a, b) for a, b in zip(*masks))
+            same, total = same + equal, total + 1
+            counts = [len(np.unique(np.concatenate([m.ravel() for m in ms]))) - 1 for ms in masks]
+            print(f"| {data.name}/{path.name} | {len(frames)} | {'yes' if equal else '**no**'} "
+                  f"| {counts[0]} / {counts[1]} |", flush=True)
+    print(f"\nthe same masks on {same} of {total} scenes")
 
 
 def timing(args: argparse.Namespace) -> None:
@@ -561,6 +602,12 @@ def main() -> None:
     p.add_argument("--floor", action="store_true",
                    help="fit from boxes that reach the scene's floor (as the mapping after the "
                         "floor stage does; a run's category fits come before it)")
+    p = sub.add_parser("changed", help="scenes whose masks differ between the shipped settings "
+                                       "and --set (synthetic datasets, or the TUM folder)")
+    p.add_argument("--data", type=Path, nargs="+", required=True)
+    p.add_argument("--scenes", type=int, default=4)
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="GeometricMaskConfig overrides")
     p = sub.add_parser("timing")
     p.add_argument("--frames", type=int, default=10)
     p = sub.add_parser("tum")
@@ -570,7 +617,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    {"synthetic": synthetic, "segments": segments, "splits": splits, "categorise": categorise, "timing": timing, "tum": tum}[args.suite](args)
+    {"synthetic": synthetic, "segments": segments, "splits": splits, "categorise": categorise, "changed": changed, "timing": timing, "tum": tum}[args.suite](args)
 
 
 if __name__ == "__main__":

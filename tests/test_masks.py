@@ -21,7 +21,8 @@ from gom_graph.data.scene import Scene, SceneConfig, _object_mesh, _room
 from gom_graph.data.synthetic import SyntheticSequence
 from gom_graph.data.trajectory import make_trajectory
 from gom_graph.errors import InputError
-from gom_graph.geometry import rot_z
+from gom_graph.geometry import CameraIntrinsics, rot_z
+from gom_graph.types import RGBDFrame
 from gom_graph.mapping.initialisation import PoseInitConfig
 from gom_graph.masks import geometric, run_mask_stage
 from gom_graph.masks.auto import auto_choice
@@ -343,6 +344,49 @@ def test_a_cluster_seen_sparsely_all_over_is_not_split_at_its_weak_links():
     assert len(geometric.split_weak_links(points, counts, any_share)) == 2
     with pytest.raises(InputError, match="link_max_weak_share"):
         GeometricMaskConfig(link_max_weak_share=1.5)
+
+
+def test_the_two_sides_of_one_object_seen_through_a_gap_are_joined_by_their_top_and_colour():
+    # a bookshelf's two bays, seen past something in front of its middle: they meet only along
+    # a line of mixed-depth voxels and share no floor box, but keep one height and one paint;
+    # a cabinet of another colour or a lower table beside it stays apart
+    config = GeometricMaskConfig()
+    v = config.voxel_size
+    left = box_surface([0, 0, 0], [0.42, 0.3, 1.2], v)
+    right = box_surface([0.57, 0, 0], [0.99, 0.3, 1.2], v)
+    xs = np.arange(0.42 + v, 0.57 - v / 2, v)
+    points, counts = weakly_joined(left, right, np.stack([xs, np.full(len(xs), 0.15),
+                                                          np.full(len(xs), 0.6)], 1))
+    wood = np.tile([[140.0, 100.0, 60.0]], (len(points), 1))
+    assert len(geometric.split_weak_links(points, counts, config)) == 2  # no colours: not compared
+    assert len(geometric.split_weak_links(points, counts, config, wood)) == 1
+    painted = wood.copy()
+    painted[len(left):len(left) + len(right)] = [200.0, 200.0, 190.0]
+    assert len(geometric.split_weak_links(points, counts, config, painted)) == 2
+    lower = right[right[:, 2] <= 0.75 + 1e-9]          # a table of the same wood, 0.45 m lower
+    points, counts = weakly_joined(left, lower, np.stack([xs, np.full(len(xs), 0.15),
+                                                          np.full(len(xs), 0.6)], 1))
+    assert len(geometric.split_weak_links(points, counts, config, wood[:len(points)])) == 2
+    untouched = dataclasses.replace(config, rejoin_top=None)
+    points, counts = weakly_joined(left, right, np.stack([xs, np.full(len(xs), 0.15),
+                                                          np.full(len(xs), 0.6)], 1))
+    assert len(geometric.split_weak_links(points, counts, untouched, wood)) == 2
+    with pytest.raises(InputError, match="rejoin_top"):
+        GeometricMaskConfig(rejoin_top=-0.1)
+    with pytest.raises(InputError, match="rejoin_colour"):
+        GeometricMaskConfig(rejoin_colour=-1.0)
+
+
+def test_the_voxel_map_holds_the_mean_colour_of_its_points():
+    pose = np.eye(4)
+    pose[:3, 3] = [5.0, 5.0, 0.0]                      # every point in the voxel at the origin
+    frame = RGBDFrame(index=0, timestamp=0.0, colour=np.zeros((4, 4, 3), np.uint8),
+                      depth=np.full((4, 4), 1.0, np.float32),
+                      intrinsics=CameraIntrinsics(2.0, 2.0, 2.0, 2.0, 4, 4), T_world_cam=pose)
+    frame.colour[:, :2] = [200, 100, 0]
+    vmap = geometric.build_voxel_map([frame], GeometricMaskConfig(voxel_size=10.0))
+    assert len(vmap.codes) == 1 and vmap.counts[0] == 16
+    np.testing.assert_allclose(vmap.colours[0], [100.0, 50.0, 0.0])
 
 
 def test_the_pieces_of_a_concave_object_are_joined_again_within_one_footprint():

@@ -108,6 +108,16 @@ class GeometricMaskConfig:
     floor footprint of their boxes overlap by at least this fraction of the smaller one's: the
     pieces of a concave or occluded object (a bathtub's rim and its floor, seen through a gap)
     lie within one box, two objects side by side do not. None: footprints are not compared."""
+    rejoin_top: float | None = 0.03
+    """Parts of a weak-link split that meet are joined again when their tops (98th percentile
+    of height) agree within this (metres) and their median colours within ``rejoin_colour``:
+    one object seen through a gap (a bookshelf past something in front of its middle) keeps
+    its height and its paint on both sides, two objects side by side rarely do both. Over the
+    23 weak-link splits of 28 generated seeds, the 20 between objects had tops 0.06-1.2 m
+    apart, the two through one object of one colour tops 0 m and colours 3 and 10 apart
+    (benchmarks/RESULTS.md). None: not compared."""
+    rejoin_colour: float = 30.0
+    """See ``rejoin_top``: the largest distance of the parts' median RGB colours (0-255)."""
     split_footprint: float | None = 0.7
     """A cluster is cut in two by a vertical plane when the floor boxes of its two sides cover
     at most this fraction of the smallest floor box of the whole (two objects touching at a
@@ -172,6 +182,12 @@ class GeometricMaskConfig:
             value = getattr(self, name)
             if value is not None and not 0 < value <= 1:
                 raise InputError(f"masks.geometric.{name} must be in (0, 1] or null, got {value}")
+        if self.rejoin_top is not None and not self.rejoin_top >= 0:
+            raise InputError(f"masks.geometric.rejoin_top must be >= 0 or null, got "
+                             f"{self.rejoin_top}")
+        if not self.rejoin_colour >= 0:
+            raise InputError(f"masks.geometric.rejoin_colour must be >= 0, got "
+                             f"{self.rejoin_colour}")
         if not 0 <= self.split_seen_floor <= 1:
             raise InputError(f"masks.geometric.split_seen_floor must be in [0, 1], got "
                              f"{self.split_seen_floor}")
@@ -195,6 +211,8 @@ class VoxelMap:
     size: float
     counts: np.ndarray | None = None
     """(V,) points of all keyframes in each voxel."""
+    colours: np.ndarray | None = None
+    """(V, 3) mean RGB colour (0-255) of each voxel's points."""
 
 
 def encode(points: np.ndarray, size: float) -> np.ndarray:
@@ -239,13 +257,20 @@ def pixel_step(frame: RGBDFrame, config: GeometricMaskConfig) -> int:
 
 
 def build_voxel_map(frames: list[RGBDFrame], config: GeometricMaskConfig) -> VoxelMap:
-    """The voxels holding at least ``min_voxel_points`` points of all keyframes."""
-    codes = np.concatenate([encode(frame_points(f, config.max_depth, pixel_step(f, config))[0],
-                                   config.voxel_size) for f in frames])
-    unique, counts = np.unique(codes, return_counts=True)
+    """The voxels holding at least ``min_voxel_points`` points of all keyframes, with their
+    point counts and the mean colour of their points."""
+    codes, colours = [], []
+    for f in frames:
+        points, pixels = frame_points(f, config.max_depth, pixel_step(f, config))
+        codes.append(encode(points, config.voxel_size))
+        colours.append(f.colour.reshape(-1, 3)[pixels])
+    codes, colours = np.concatenate(codes), np.concatenate(colours).astype(np.float64)
+    unique, index, counts = np.unique(codes, return_inverse=True, return_counts=True)
+    mean = np.stack([np.bincount(index, colours[:, c], len(unique)) for c in range(3)], 1)
+    mean /= np.maximum(counts, 1)[:, None]
     keep = counts >= config.min_voxel_points
     return VoxelMap(unique[keep], decode_centres(unique[keep], config.voxel_size),
-                    config.voxel_size, counts[keep])
+                    config.voxel_size, counts[keep], mean[keep].astype(np.float32))
 
 
 # ----------------------------------------------------------------------------- support planes
@@ -525,12 +550,13 @@ def weak_share(counts: np.ndarray, config: GeometricMaskConfig) -> float:
     return float(np.mean(counts < config.link_min_points)) if len(counts) else 0.0
 
 
-def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMaskConfig
-                     ) -> list[np.ndarray]:
+def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMaskConfig,
+                     colours: np.ndarray | None = None) -> list[np.ndarray]:
     """An accepted cluster split where only voxels with fewer than ``link_min_points`` points
     join its parts: when its other voxels fall into two or more parts that are objects by
     themselves (``rejection``), each voxel goes to the part of its nearest such voxel.
-    A cluster seen sparsely all over (``link_max_weak_share``) is not split.
+    A cluster seen sparsely all over (``link_max_weak_share``) is not split; parts are joined
+    again by ``rejoin_seams`` (``colours``: the voxels' mean RGB, for ``rejoin_top``).
     Returns index arrays into ``points``, one per instance (the whole cluster when unsplit)."""
     strong = np.flatnonzero(counts >= config.link_min_points)
     whole = [np.arange(len(points))]
@@ -547,18 +573,35 @@ def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMa
     seeds = np.concatenate(parts)
     owner = np.concatenate([np.full(len(part), k) for k, part in enumerate(parts)])
     nearest = owner[cKDTree(points[seeds]).query(points, k=1)[1]]
-    nearest = rejoin_seams(points, nearest, config)
+    nearest = rejoin_seams(points, nearest, config, colours)
     return [np.flatnonzero(nearest == k) for k in np.unique(nearest)]
 
 
-def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskConfig) -> np.ndarray:
+def same_top_and_colour(points: np.ndarray, colours: np.ndarray | None, index: np.ndarray,
+                        k: int, l: int, config: GeometricMaskConfig) -> bool:
+    """Whether parts ``k`` and ``l`` (``index``: the part of each voxel) have tops within
+    ``rejoin_top`` and median colours within ``rejoin_colour`` (False without colours)."""
+    if config.rejoin_top is None or colours is None:
+        return False
+    a, b = index == k, index == l
+    top = abs(np.percentile(points[a, 2], 98) - np.percentile(points[b, 2], 98))
+    colour = np.linalg.norm(np.median(colours[a], axis=0) - np.median(colours[b], axis=0))
+    return bool(top <= config.rejoin_top and colour <= config.rejoin_colour)
+
+
+def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskConfig,
+                 colours: np.ndarray | None = None) -> np.ndarray:
     """``owner`` (the part of each voxel) with parts that meet joined again where they meet
     along a broad seam (at least ``rejoin_contact`` of the smaller part's voxels lie next to
-    the other part) or lie within one floor box (``rejoin_overlap``). Mixed depth between two
+    the other part), lie within one floor box (``rejoin_overlap``), or share their top and
+    colour (``rejoin_top``, with the voxels' ``colours``). Mixed depth between two
     objects links them along a thin line, side by side; the pieces of a sparsely seen object
-    (behind another, with few points per voxel everywhere) meet all along their cut, and the
-    pieces of a concave one (a tub's rim and its floor) share their footprint."""
-    if (config.rejoin_contact is None and config.rejoin_overlap is None) or len(np.unique(owner)) < 2:
+    (behind another, with few points per voxel everywhere) meet all along their cut, the
+    pieces of a concave one (a tub's rim and its floor) share their footprint, and the two
+    sides of one object seen through a gap keep its height and paint."""
+    compare_tops = config.rejoin_top is not None and colours is not None
+    if (config.rejoin_contact is None and config.rejoin_overlap is None and not compare_tops) \
+            or len(np.unique(owner)) < 2:
         return owner
     overlap = np.inf if config.rejoin_overlap is None else config.rejoin_overlap
     contact_fraction = np.inf if config.rejoin_contact is None else config.rejoin_contact
@@ -573,7 +616,8 @@ def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskCon
     lo, hi = part_boxes(points[:, :2], index, len(ids))
     links = [(k, l) for (k, l), voxels in contact.items()
              if len(voxels) >= contact_fraction * min(sizes[k], sizes[l])
-             or footprint_overlap(lo[[k, l]], hi[[k, l]], config.voxel_size) >= overlap]
+             or footprint_overlap(lo[[k, l]], hi[[k, l]], config.voxel_size) >= overlap
+             or same_top_and_colour(points, colours, index, k, l, config)]
     return ids[joined(len(ids), links)][index]
 
 
@@ -699,8 +743,9 @@ def weak_link_parts(vmap: VoxelMap, members: np.ndarray, config: GeometricMaskCo
                     floor: np.ndarray | None) -> list[np.ndarray]:
     """A cluster's voxels (``members``) split at its weak links, then at its footprints."""
     counts = vmap.counts[members] if vmap.counts is not None else np.full(len(members), 1 << 30)
+    colours = vmap.colours[members] if vmap.colours is not None else None
     return [members[part][cut]
-            for part in split_weak_links(vmap.centres[members], counts, config)
+            for part in split_weak_links(vmap.centres[members], counts, config, colours)
             for cut in split_footprints(vmap.centres[members[part]], floor, config)]
 
 
