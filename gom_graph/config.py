@@ -380,6 +380,7 @@ LIMITS: dict[str, tuple[float, float]] = {
     "executor.max_retries": (0, 100),
     "executor.local_max_retries": (0, 100),
     "executor.sequence_threads": (1, 1_024),
+    "executor.open3d_threads": (1, 1_024),
 }
 """Inclusive [low, high] range of numeric config values: a run outside them is a typo or would
 not finish (``mapper.iterations = 1e9`` is years of CPU time), so it is refused up front."""

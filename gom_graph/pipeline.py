@@ -31,6 +31,7 @@ from gom_graph.stages.odometry import Odometry, estimate_odometry, step_noise, w
 from gom_graph.stages.outputs import build_extras, make_sink
 from gom_graph.stages.prior import load_prior
 from gom_graph.stages.progress import status
+from gom_graph.threads import open3d_threads
 from gom_graph.types import RGBDFrame
 from gom_graph.viz.progress import mapping_progress, odometry_progress, progress_enabled
 from gom_graph.viz.sink import Sink
@@ -134,18 +135,20 @@ def map_into(staging: Path, sequence_path: Path, config: GomConfig,
     check_names(config)
     start = time.perf_counter()
     np.random.seed(config.seed)
-    sequence = components.load_sequence(sequence_path, config, show_progress)
-    sink, recording = make_sink(staging, config, components.make_sink)
-    try:
-        result = _map(sequence, config, sink, components, show_progress)
-    finally:
-        sink.close()
-    with status("evaluating against ground truth", show_progress and bool(sequence.ground_truth)):
-        per_object, per_map = (evaluate(result, sequence, config)
-                               if config.evaluation.enabled else ({}, {}))
-    with status("writing outputs", show_progress):
-        extras = build_extras(result, sequence, config, per_object, per_map, recording)
-        outputs.write_outputs(staging, result, extras)
+    with open3d_threads(config.executor.open3d_threads):  # bit-reproducible runs
+        sequence = components.load_sequence(sequence_path, config, show_progress)
+        sink, recording = make_sink(staging, config, components.make_sink)
+        try:
+            result = _map(sequence, config, sink, components, show_progress)
+        finally:
+            sink.close()
+        with status("evaluating against ground truth",
+                    show_progress and bool(sequence.ground_truth)):
+            per_object, per_map = (evaluate(result, sequence, config)
+                                   if config.evaluation.enabled else ({}, {}))
+        with status("writing outputs", show_progress):
+            extras = build_extras(result, sequence, config, per_object, per_map, recording)
+            outputs.write_outputs(staging, result, extras)
     return RunSummary(staging, sequence.name, len(sequence.frames), result, per_object, per_map,
                       sequence.skipped, time.perf_counter() - start, sequence.masks)
 

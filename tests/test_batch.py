@@ -5,6 +5,8 @@ import json
 
 import pytest
 
+from fakes_io import fake_components, fake_map_sequence
+from gom_graph import pipeline
 from gom_graph.errors import InputError
 from gom_graph.stages import batch
 from gom_graph.stages.checks import load_plugins
@@ -71,3 +73,27 @@ def test_batch_runs_each_sequence_with_the_configured_thread_count(tmp_path, mon
     assert seen == {"threads": 3, "items": 2}
     with pytest.raises(InputError, match="sequence_threads"):
         load_config(None, ["executor.sequence_threads=0"], layers=(DEFAULT_CONFIG,))
+
+
+def test_a_run_does_its_open3d_work_on_the_configured_thread_count(tmp_path, monkeypatch) -> None:
+    # open3d's parallel reductions round by the threads' schedule and ignore OMP_NUM_THREADS:
+    # a run holds its own open3d work to executor.open3d_threads and restores the count after
+    import open3d as o3d
+
+    seen = []
+
+    def recording_map_sequence(*args, **kwargs):
+        seen.append(o3d.utility.get_max_threads())
+        return fake_map_sequence(*args, **kwargs)
+
+    components = fake_components(map_sequence=recording_map_sequence)
+    before = o3d.utility.get_max_threads()
+    for k, threads in enumerate(("1", "null")):  # null: open3d's own count (every core)
+        config = load_config(None, ["output.recording=false", f"executor.open3d_threads={threads}"],
+                             layers=(DEFAULT_CONFIG,))
+        pipeline.run_map(tmp_path / "seq", tmp_path / f"out{k}", config,
+                         components=components, show_progress=False)
+    assert seen == [1, before]
+    assert o3d.utility.get_max_threads() == before
+    with pytest.raises(InputError, match="open3d_threads"):
+        load_config(None, ["executor.open3d_threads=0"], layers=(DEFAULT_CONFIG,))
