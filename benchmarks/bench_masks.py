@@ -211,8 +211,12 @@ def unmasked_keyframes(path: Path, geometric: dict) -> tuple[list, object, list]
     from gom_graph.masks.geometric import GeometricMaskConfig
 
     frames = keyframes(SyntheticSequence(path))
-    bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
-    return frames, GeometricMaskConfig(**geometric), bare
+    return frames, GeometricMaskConfig(**geometric), without_masks(frames)
+
+
+def without_masks(frames: list) -> list:
+    """The frames without their instance masks and labels (what the geometric source sees)."""
+    return [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
 
 
 def traced_instances(path: Path, geometric: dict) -> tuple[list, list, object, Counter, Counter]:
@@ -331,12 +335,10 @@ def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int], fl
                                    vmap.colours[members])
         if len(parts) > 1:
             a, b = sorted(parts, key=len)[-2:]
-            points, colours = vmap.centres[members], vmap.colours[members]
-            top = abs(np.percentile(points[a, 2], 98) - np.percentile(points[b, 2], 98))
-            colour = np.linalg.norm(np.median(colours[a], axis=0) - np.median(colours[b], axis=0))
+            top, colour = G.top_and_colour_gaps(vmap.centres[members], vmap.colours[members], a, b)
             out.append((G.weak_share(vmap.counts[members], config),
                         [Counter(owner[members[p]].tolist()).most_common(1)[0][0] for p in parts],
-                        float(top), float(colour)))
+                        top, colour))
     return out
 
 
@@ -477,13 +479,12 @@ def changed(args: argparse.Namespace) -> None:
     for data in args.data:
         tum = (data / "groundtruth.txt").is_file() and not (data / "meta.json").is_file()
         for path in [data] if tum else scenes_of(data, args.scenes):
-            frames = keyframes(TUMSequence(path) if tum else SyntheticSequence(path))
-            bare = [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
+            bare = without_masks(keyframes(TUMSequence(path) if tum else SyntheticSequence(path)))
             masks = [[m.instance_mask for m in geometric_masks(bare, c)] for c in configs]
             equal = all(np.array_equal(a, b) for a, b in zip(*masks))
             same, total = same + equal, total + 1
             counts = [len(np.unique(np.concatenate([m.ravel() for m in ms]))) - 1 for ms in masks]
-            print(f"| {data.name}/{path.name} | {len(frames)} | {'yes' if equal else '**no**'} "
+            print(f"| {data.name}/{path.name} | {len(bare)} | {'yes' if equal else '**no**'} "
                   f"| {counts[0]} / {counts[1]} |", flush=True)
     print(f"\nthe same masks on {same} of {total} scenes")
 

@@ -258,6 +258,13 @@ def test_a_piece_of_wall_is_rejected_and_a_low_bed_is_not():
     assert geometric.rejection(bed, config) is None
 
 
+def bridge_along_x(x0: float, x1: float, y: float, z: float, step: float) -> np.ndarray:
+    """A line of voxel centres from just past ``x0`` to just before ``x1`` at (``y``, ``z``):
+    mixed-depth voxels between two surfaces."""
+    xs = np.arange(x0 + step, x1 - step / 2, step)
+    return np.stack([xs, np.full(len(xs), y), np.full(len(xs), z)], 1)
+
+
 def weakly_joined(first: np.ndarray, second: np.ndarray, bridge: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray]:
     """Two well-seen parts (10 points per voxel) and a bridge of 1-point voxels between them."""
@@ -270,9 +277,7 @@ def test_weak_links_split_two_objects_but_not_one():
     v = config.voxel_size
     table = box_surface([0, 0, 0], [0.9, 0.6, 0.75], v)
     shelf = box_surface([1.2, 0, 0], [1.5, 0.6, 1.0], v)
-    xs = np.arange(0.9 + v, 1.2 - v / 2, v)              # mixed-depth voxels between them
-    points, counts = weakly_joined(table, shelf, np.stack([xs, np.full(len(xs), 0.3),
-                                                           np.full(len(xs), 0.6)], 1))
+    points, counts = weakly_joined(table, shelf, bridge_along_x(0.9, 1.2, 0.3, 0.6, v))
     assert len(np.unique(geometric.connected_clusters(points, v))) == 1  # one cluster by contact
     parts = geometric.split_weak_links(points, counts, config)
     assert len(parts) == 2 and sum(len(p) for p in parts) == len(points)
@@ -290,9 +295,7 @@ def test_objects_joined_beyond_the_largest_object_are_split_not_dropped():
     v = config.voxel_size
     first = box_surface([0, 0, 0], [1.9, 1.6, 0.6], v)
     second = box_surface([2.05, 0, 0], [3.95, 1.6, 0.6], v)
-    xs = np.arange(1.9 + v, 2.05 - v / 2, v)
-    bridge = np.stack([xs, np.full(len(xs), 0.8), np.full(len(xs), 0.3)], 1)
-    points, counts = weakly_joined(first, second, bridge)
+    points, counts = weakly_joined(first, second, bridge_along_x(1.9, 2.05, 0.8, 0.3, v))
     assert geometric.rejection(points, config) == "too large"
     order = np.argsort(geometric.encode(points, v))
     vmap = geometric.VoxelMap(geometric.encode(points, v)[order], points[order], v, counts[order])
@@ -354,23 +357,19 @@ def test_the_two_sides_of_one_object_seen_through_a_gap_are_joined_by_their_top_
     v = config.voxel_size
     left = box_surface([0, 0, 0], [0.42, 0.3, 1.2], v)
     right = box_surface([0.57, 0, 0], [0.99, 0.3, 1.2], v)
-    xs = np.arange(0.42 + v, 0.57 - v / 2, v)
-    points, counts = weakly_joined(left, right, np.stack([xs, np.full(len(xs), 0.15),
-                                                          np.full(len(xs), 0.6)], 1))
+    bridge = bridge_along_x(0.42, 0.57, 0.15, 0.6, v)
+    points, counts = weakly_joined(left, right, bridge)
     wood = np.tile([[140.0, 100.0, 60.0]], (len(points), 1))
     assert len(geometric.split_weak_links(points, counts, config)) == 2  # no colours: not compared
     assert len(geometric.split_weak_links(points, counts, config, wood)) == 1
+    untouched = dataclasses.replace(config, rejoin_top=None)
+    assert len(geometric.split_weak_links(points, counts, untouched, wood)) == 2
     painted = wood.copy()
     painted[len(left):len(left) + len(right)] = [200.0, 200.0, 190.0]
     assert len(geometric.split_weak_links(points, counts, config, painted)) == 2
     lower = right[right[:, 2] <= 0.75 + 1e-9]          # a table of the same wood, 0.45 m lower
-    points, counts = weakly_joined(left, lower, np.stack([xs, np.full(len(xs), 0.15),
-                                                          np.full(len(xs), 0.6)], 1))
+    points, counts = weakly_joined(left, lower, bridge)
     assert len(geometric.split_weak_links(points, counts, config, wood[:len(points)])) == 2
-    untouched = dataclasses.replace(config, rejoin_top=None)
-    points, counts = weakly_joined(left, right, np.stack([xs, np.full(len(xs), 0.15),
-                                                          np.full(len(xs), 0.6)], 1))
-    assert len(geometric.split_weak_links(points, counts, untouched, wood)) == 2
     with pytest.raises(InputError, match="rejoin_top"):
         GeometricMaskConfig(rejoin_top=-0.1)
     with pytest.raises(InputError, match="rejoin_colour"):

@@ -577,16 +577,23 @@ def split_weak_links(points: np.ndarray, counts: np.ndarray, config: GeometricMa
     return [np.flatnonzero(nearest == k) for k in np.unique(nearest)]
 
 
+def top_and_colour_gaps(points: np.ndarray, colours: np.ndarray, a: np.ndarray, b: np.ndarray
+                        ) -> tuple[float, float]:
+    """How far apart the tops (98th percentile of height, metres) and the median colours (RGB)
+    of two parts are (``a``, ``b``: their voxels, boolean masks or indices)."""
+    top = abs(np.percentile(points[a, 2], 98) - np.percentile(points[b, 2], 98))
+    colour = np.linalg.norm(np.median(colours[a], axis=0) - np.median(colours[b], axis=0))
+    return float(top), float(colour)
+
+
 def same_top_and_colour(points: np.ndarray, colours: np.ndarray | None, index: np.ndarray,
                         k: int, l: int, config: GeometricMaskConfig) -> bool:
     """Whether parts ``k`` and ``l`` (``index``: the part of each voxel) have tops within
     ``rejoin_top`` and median colours within ``rejoin_colour`` (False without colours)."""
     if config.rejoin_top is None or colours is None:
         return False
-    a, b = index == k, index == l
-    top = abs(np.percentile(points[a, 2], 98) - np.percentile(points[b, 2], 98))
-    colour = np.linalg.norm(np.median(colours[a], axis=0) - np.median(colours[b], axis=0))
-    return bool(top <= config.rejoin_top and colour <= config.rejoin_colour)
+    top, colour = top_and_colour_gaps(points, colours, index == k, index == l)
+    return top <= config.rejoin_top and colour <= config.rejoin_colour
 
 
 def rejoin_seams(points: np.ndarray, owner: np.ndarray, config: GeometricMaskConfig,
