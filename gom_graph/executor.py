@@ -396,8 +396,8 @@ class ExecutorConfig:
     runs on one thread either way."""
     open3d_threads: int | None = 1
     """Open3D threads of a run's own work outside these tasks: the open3d RGB-D odometry, the
-    step check's and the re-anchoring's ICP, the ICP of the pose initialisation where it runs
-    in the run's process. Open3D's parallel reductions round by the threads' schedule and its
+    step check's ICP, the pose initialisation's ICP where it runs in the run's process (the
+    category fits of ``--prompt auto``). Open3D's parallel reductions round by the threads' schedule and its
     thread count ignores ``OMP_NUM_THREADS``, so on more threads two runs of one sequence
     differ in the last bits, which the alternation can grow into other maps (one 640x480
     scene: box IoU 0.671-0.693 over three runs). One thread makes a run bit-reproducible.
