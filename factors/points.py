@@ -159,8 +159,7 @@ def sample_points(frame: RGBDFrame, mask: np.ndarray, config: PointFactorConfig 
     points_cam = torch.as_tensor(points, dtype=torch.float64)
     active = None
     if config.noise_reference_depth > 0.0:  # the residual of a far point counts less
-        model = ObservationModel(noise_reference_depth=config.noise_reference_depth)
-        active = 1.0 / depth_noise_scale(points_cam[:, 2], model)
+        active = 1.0 / depth_noise_scale(points_cam[:, 2], config.noise_reference_depth)
     return PointSample(points_cam, active=active, pool_size=n_valid)
 
 

@@ -154,13 +154,14 @@ def huber(residual: torch.Tensor, delta: float) -> torch.Tensor:
     return torch.where(a < delta, 0.5 * a * a, delta * (a - 0.5 * delta))
 
 
-def depth_noise_scale(depth_obs: torch.Tensor, model: ObservationModel) -> torch.Tensor:
+def depth_noise_scale(depth_obs: torch.Tensor, reference_depth: float) -> torch.Tensor:
     """How many times the noise levels at observed z-depth ``depth_obs`` exceed
-    ``depth_sigma`` / ``point_sigma``: ``max(1, (z / noise_reference_depth)^2)``, or 1 with
-    ``noise_reference_depth`` 0 (a missing depth, 0, counts as near)."""
-    if model.noise_reference_depth <= 0.0:
+    ``depth_sigma`` / ``point_sigma`` under ``noise_reference_depth`` ``reference_depth``:
+    ``max(1, (z / reference_depth)^2)``, or 1 with ``reference_depth`` 0 (a missing depth, 0,
+    counts as near)."""
+    if reference_depth <= 0.0:
         return torch.ones_like(depth_obs)
-    return (depth_obs / model.noise_reference_depth).square().clamp_min(1.0)
+    return (depth_obs / reference_depth).square().clamp_min(1.0)
 
 
 def depth_residual(depth_hat: torch.Tensor, depth_obs: torch.Tensor,
@@ -168,7 +169,8 @@ def depth_residual(depth_hat: torch.Tensor, depth_obs: torch.Tensor,
     """Whitened z-depth residual (before the Huber)."""
     if model.noise_reference_depth <= 0.0:
         return (depth_hat - depth_obs) / model.depth_sigma
-    return (depth_hat - depth_obs) / (model.depth_sigma * depth_noise_scale(depth_obs, model))
+    scale = depth_noise_scale(depth_obs, model.noise_reference_depth)
+    return (depth_hat - depth_obs) / (model.depth_sigma * scale)
 
 
 def colour_residual(colour_hat: torch.Tensor, colour_obs: torch.Tensor,
@@ -209,7 +211,7 @@ def point_residual(sdf_canonical: torch.Tensor, metric_scale: torch.Tensor,
     residual = sdf_canonical * metric_scale / model.point_sigma
     if depth_obs is None or model.noise_reference_depth <= 0.0:
         return residual
-    return residual / depth_noise_scale(depth_obs, model)
+    return residual / depth_noise_scale(depth_obs, model.noise_reference_depth)
 
 
 # ----------------------------------------------------------------------------- sample weights

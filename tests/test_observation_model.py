@@ -175,8 +175,10 @@ def test_depth_dependent_noise_scales_both_residuals_and_both_halves_agree(setup
 
     model = ObservationModel(noise_reference_depth=2.0)
     z = torch.tensor([0.0, 1.0, 2.0, 4.0, 6.0])
-    np.testing.assert_allclose(depth_noise_scale(z, model).numpy(), [1, 1, 1, 4, 9])
-    np.testing.assert_allclose(depth_noise_scale(z, ObservationModel()).numpy(), 1.0)
+    np.testing.assert_allclose(depth_noise_scale(z, model.noise_reference_depth).numpy(),
+                               [1, 1, 1, 4, 9])
+    off = ObservationModel().noise_reference_depth  # the default
+    np.testing.assert_allclose(depth_noise_scale(z, off).numpy(), 1.0)
     residual = depth_residual(z + 0.02, z, model)
     np.testing.assert_allclose(residual.numpy(), [1, 1, 1, 0.25, 1 / 9], rtol=1e-5)
     sdf = torch.full((5,), 0.01)
