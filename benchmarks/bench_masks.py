@@ -214,6 +214,14 @@ def unmasked_keyframes(path: Path, geometric: dict) -> tuple[list, object, list]
     return frames, GeometricMaskConfig(**geometric), without_masks(frames)
 
 
+def geometric_overrides(items: list[str]) -> dict:
+    """``--set KEY=VALUE`` items as GeometricMaskConfig keyword arguments (values read as YAML:
+    ``null``, numbers, booleans)."""
+    import yaml
+
+    return {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in items)}
+
+
 def without_masks(frames: list) -> list:
     """The frames without their instance masks and labels (what the geometric source sees)."""
     return [dataclasses.replace(f, instance_mask=None, instance_labels={}) for f in frames]
@@ -271,11 +279,9 @@ def segment_scene(path: Path, geometric: dict) -> tuple[int, int, int, list[tupl
 
 
 def segments(args: argparse.Namespace) -> None:
-    import yaml
-
     from gom_graph.masks.geometric import GeometricMaskConfig
 
-    geometric = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    geometric = geometric_overrides(args.set)
     rows = [(f"{data.name}/{path.name}" if len(args.data) > 1 else path.name,
              *segment_scene(path, geometric))
             for data in args.data for path in scenes_of(data, args.scenes)]
@@ -343,9 +349,7 @@ def scene_splits(path: Path, geometric: dict) -> list[tuple[float, list[int], fl
 
 
 def splits(args: argparse.Namespace) -> None:
-    import yaml
-
-    geometric = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    geometric = geometric_overrides(args.set)
     print(f"\nCommand: `{command_line()}`\n")
     print("| scene | weak share | objects of the parts | one object | tops apart (m) | "
           "colours apart (RGB) |\n|---|---|---|---|---|---|")
@@ -465,12 +469,10 @@ def categorise(args: argparse.Namespace) -> None:
 def changed(args: argparse.Namespace) -> None:
     """Scenes whose geometric masks (on the keyframes a run keeps) differ between the shipped
     settings and the overrides ``--set``: the rows a rule change leaves standing."""
-    import yaml
-
     from gom_graph.data.tum import TUMSequence
     from gom_graph.masks.geometric import GeometricMaskConfig, geometric_masks
 
-    overrides = {k: yaml.safe_load(v) for k, v in (item.split("=", 1) for item in args.set)}
+    overrides = geometric_overrides(args.set)
     configs = [SimpleNamespace(geometric=GeometricMaskConfig()),
                SimpleNamespace(geometric=GeometricMaskConfig(**overrides))]
     print(f"\nCommand: `{command_line()}`\n")
