@@ -11,11 +11,17 @@ its silhouette no longer overlaps the object's.
 Residual of point ``k`` (the per-object mapper's ``losses.point_loss``, before its Huber):
 
     x_k = diag(1 / s) R_obj^T (T_world_cam p_k - t_obj)          canonical point
-    r_k = sdf(latent, x_k) * metric_scale / sigma                   whitened, metres / sigma
+    r_k = sdf(latent, x_k) * m_k / sigma                            whitened, metres / sigma
 
-with ``s = exp(log_scale)`` the half-extents and ``metric_scale`` their geometric mean, a
-constant of the linearisation (the mapper detaches it: a unit conversion must not reward
-shrinking the object). A view's points share one weight ``w`` (``PointSample.weight``: 1 by
+with ``s = exp(log_scale)`` the half-extents and ``m_k`` the metres per canonical sdf unit at the
+point (``observation_model.metric_conversion``): by default the geometric mean of ``s``; with
+the observation model's ``point_normal_metric``, ``1 / |n_k / s|`` with ``n_k`` the field's
+canonical unit normal at the point, fixed when the factor is built from the object's and
+camera's estimates then (``PointSample.normals``, ``PointFactorBatch.with_normals``; the mapper
+reads it at every step), so a thin box's broad faces are measured in metres of its thin axis.
+Zero normals (a sample built without estimates) give the geometric mean. ``m_k`` is a constant
+of the linearisation (the mapper detaches it: a unit conversion must not reward reshaping the
+object). A view's points share one weight ``w`` (``PointSample.weight``: 1 by
 default; the back-end sets the observation model's ``point_weights``): the residual is scaled by
 ``sqrt(w)`` and the Huber threshold of the Scalar-reweighted kernel by the same factor, so the
 factor's error is exactly ``w`` times the sum of the mapper's Huber penalties over its points.
@@ -46,7 +52,7 @@ from gom_graph.factors.linearised import point_linearised
 from gom_graph.factors.rendering import TANGENT_DIM, FieldModel, perturb_pose
 from gom_graph.geometry import backproject
 from gom_graph.factors.rendering import robust_unit_noise
-from gom_graph.observation_model import (ObservationModel, depth_noise_scale,
+from gom_graph.observation_model import (ObservationModel, depth_noise_scale, metric_conversion,
                                          point_residual as model_point_residual)
 from gom_graph.types import RGBDFrame
 
@@ -109,6 +115,10 @@ class PointSample:
     pool_size: int | None = None
     """Valid depth points the sample was drawn from (``sample_points``; None: the sample's own
     size)."""
+    normals: torch.Tensor = field(default=None)  # type: ignore[assignment]
+    """(P, 3) the sdf's canonical unit normal at each point when the factor was built
+    (``PointFactorBatch.with_normals``), for the metric conversion; zero rows (the default):
+    the geometric mean of the half-extents."""
 
     def __post_init__(self) -> None:
         self.points_cam = torch.as_tensor(self.points_cam, dtype=torch.float64)
@@ -116,6 +126,12 @@ class PointSample:
             raise InputError(f"points_cam must be (P, 3), got {tuple(self.points_cam.shape)}")
         if self.active is None:
             self.active = torch.ones(self.points_cam.shape[0], dtype=torch.float64)
+        if self.normals is None:
+            self.normals = torch.zeros_like(self.points_cam)
+        self.normals = torch.as_tensor(self.normals, dtype=torch.float64)
+        if self.normals.shape != self.points_cam.shape:
+            raise InputError(f"normals {tuple(self.normals.shape)} do not match the points "
+                             f"{tuple(self.points_cam.shape)}")
 
     @property
     def n_points(self) -> int:
@@ -129,7 +145,8 @@ class PointSample:
         rep = self.points_cam[:1].expand(extra, 3)
         return PointSample(torch.cat([self.points_cam, rep]),
                            torch.cat([self.active, torch.zeros(extra, dtype=torch.float64)]),
-                           self.weight, self.pool_size)
+                           self.weight, self.pool_size,
+                           torch.cat([self.normals, torch.zeros(extra, 3, dtype=torch.float64)]))
 
 
 def sample_points(frame: RGBDFrame, mask: np.ndarray, config: PointFactorConfig = PointFactorConfig(),
@@ -174,9 +191,25 @@ def canonical_points(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: 
     return ((points_cam @ R_cam.T + t_cam - t_obj) @ R_obj) / scale
 
 
-def metric_scale(log_scale: torch.Tensor) -> torch.Tensor:
-    """Canonical sdf units -> metres: the geometric mean of the half-extents (detached)."""
-    return torch.exp(log_scale.detach().mean())
+def metres_per_unit(normals: torch.Tensor, log_scale: torch.Tensor) -> torch.Tensor:
+    """Canonical sdf units -> metres at each point (P,): ``metric_conversion`` of the points'
+    fixed canonical normals (zero rows: the geometric mean of the half-extents), detached."""
+    return metric_conversion(normals, torch.exp(log_scale))
+
+
+def sdf_normals(field_model: FieldModel, latent: torch.Tensor, points: torch.Tensor
+                ) -> torch.Tensor:
+    """(P, 3) unit canonical normals (the normalised sdf gradient; zero where it vanishes) of the
+    field at canonical points (P, 3), by three forward tangents."""
+    tangents = torch.eye(3, dtype=points.dtype)[:, None, :].expand(3, *points.shape)
+
+    def along(tangent: torch.Tensor) -> torch.Tensor:
+        return torch.func.jvp(lambda x: field_model(latent, x)[0], (points,), (tangent,))[1]
+
+    gradient = vmap(along)(tangents).T  # (P, 3)
+    length = torch.linalg.vector_norm(gradient, dim=-1, keepdim=True)
+    return torch.where(length > 1e-9, gradient / length.clamp(min=1e-12),
+                       torch.zeros_like(gradient))
 
 
 def residual_from_points(points: torch.Tensor, latent: torch.Tensor, active: torch.Tensor,
@@ -192,20 +225,20 @@ def residual_from_points(points: torch.Tensor, latent: torch.Tensor, active: tor
 
 def point_residual(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: torch.Tensor,
                    T_world_cam: torch.Tensor, latent: torch.Tensor, points_cam: torch.Tensor,
-                   active: torch.Tensor, *, field_model: FieldModel, sigma: float,
-                   robust_k: float = ObservationModel.huber_delta) -> torch.Tensor:
-    """Robust residuals (P,) at the perturbation ``delta`` (15,). ``metric_scale`` is taken at
-    the linearisation point (``log_scale``), not at ``delta``: it is a constant of the
-    linearisation, as in the mapper."""
+                   active: torch.Tensor, normals: torch.Tensor, *, field_model: FieldModel,
+                   sigma: float, robust_k: float = ObservationModel.huber_delta) -> torch.Tensor:
+    """Robust residuals (P,) at the perturbation ``delta`` (15,). The metric conversion
+    (``metres_per_unit``) is taken at the linearisation point (``log_scale``), not at
+    ``delta``: it is a constant of the linearisation, as in the mapper."""
     x = canonical_points(delta, T_world_obj, log_scale, T_world_cam, points_cam)
-    return residual_from_points(x, latent, active, metric_scale(log_scale),
+    return residual_from_points(x, latent, active, metres_per_unit(normals, log_scale),
                                 field_model=field_model, sigma=sigma, robust_k=robust_k)
 
 
 def point_residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
                                 T_world_cam: torch.Tensor, latent: torch.Tensor,
-                                points_cam: torch.Tensor, active: torch.Tensor, *,
-                                field_model: FieldModel, sigma: float,
+                                points_cam: torch.Tensor, active: torch.Tensor,
+                                normals: torch.Tensor, *, field_model: FieldModel, sigma: float,
                                 robust_k: float = ObservationModel.huber_delta
                                 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(residual (P,), Jacobian (P, 15)) of ``point_residual`` at delta = 0.
@@ -219,8 +252,8 @@ def point_residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tens
     J_x, x = jacfwd(lambda d: (point_fn(d),) * 2, has_aux=True)(delta)  # (P, 3, 15)
     tangents = torch.eye(3, dtype=torch.float64)[:, None, :].expand(3, *x.shape)
     res_fn = partial(residual_from_points, latent=latent, active=active,
-                     scale_to_metres=metric_scale(log_scale), field_model=field_model, sigma=sigma,
-                     robust_k=robust_k)
+                     scale_to_metres=metres_per_unit(normals, log_scale),
+                     field_model=field_model, sigma=sigma, robust_k=robust_k)
 
     def along(tangent: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return torch.func.jvp(res_fn, (x,), (tangent,))
@@ -231,11 +264,12 @@ def point_residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tens
 
 def point_residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
                         T_world_cam: torch.Tensor, latent: torch.Tensor, points_cam: torch.Tensor,
-                        active: torch.Tensor, *, field_model: FieldModel, sigma: float,
-                        robust_k: float = ObservationModel.huber_delta) -> torch.Tensor:
+                        active: torch.Tensor, normals: torch.Tensor, *, field_model: FieldModel,
+                        sigma: float, robust_k: float = ObservationModel.huber_delta
+                        ) -> torch.Tensor:
     delta = torch.zeros(TANGENT_DIM, dtype=torch.float64)
     return point_residual(delta, T_world_obj, log_scale, T_world_cam, latent, points_cam, active,
-                          field_model=field_model, sigma=sigma, robust_k=robust_k)
+                          normals, field_model=field_model, sigma=sigma, robust_k=robust_k)
 
 
 # ----------------------------------------------------------------------------- the batch
@@ -250,12 +284,26 @@ class PointFactorBatch(BatchedFactors):
                  batched: bool = True) -> None:
         bound = dict(field_model=field_model, sigma=config.sigma, robust_k=config.robust_k)
         linearised = point_linearised(field_model) if config.closed_form_jacobian else field_model
+        self._normal_field = linearised
         super().__init__(field_model, config, batched,
                          jacobian_fn=partial(point_residual_and_jacobian,
                                              **{**bound, "field_model": linearised}),
                          residual_only_fn=partial(point_residual_only, **bound))
         self.residual_fn: Callable[..., torch.Tensor] = partial(point_residual, **bound)
         """The pure error function ``(delta, *inputs) -> (P,)`` of this batch's factors."""
+
+    def with_normals(self, sample: PointSample, latent: torch.Tensor, T_world_obj: np.ndarray,
+                     log_scale: np.ndarray, T_world_cam: np.ndarray) -> PointSample:
+        """``sample`` with the field's canonical normals at its points under these estimates
+        (object pose 4 x 4, log-scale (3,), camera pose 4 x 4): the fixed normals of its metric
+        conversion (module docstring)."""
+        as_t = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
+        x = canonical_points(torch.zeros(TANGENT_DIM, dtype=torch.float64), as_t(T_world_obj),
+                             as_t(log_scale).reshape(3), as_t(T_world_cam), sample.points_cam)
+        with torch.no_grad():
+            sample.normals = sdf_normals(self._normal_field,
+                                         torch.as_tensor(latent, dtype=torch.float64), x)
+        return sample
 
     def residual_dim(self, entry_id: int) -> int:
         return self._entries[entry_id].sample.n_points
@@ -268,7 +316,8 @@ class PointFactorBatch(BatchedFactors):
 
     def _stack_samples(self, samples: list[PointSample]) -> tuple[torch.Tensor, ...]:
         return (torch.stack([s.points_cam for s in samples]),
-                torch.stack([s.active * float(np.sqrt(s.weight)) for s in samples]))
+                torch.stack([s.active * float(np.sqrt(s.weight)) for s in samples]),
+                torch.stack([s.normals for s in samples]))
 
     def _flatten(self, entry: BatchEntry, res: np.ndarray,
                  jac: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
@@ -284,14 +333,32 @@ def weighted_huber_noise(dim: int, k: float, weight: float = 1.0) -> gtsam.noise
 
 
 # ----------------------------------------------------------------------------- builder
+@dataclass(frozen=True)
+class PointEstimate:
+    """The estimates a point factor is built at: they fix its points' canonical normals."""
+
+    T_world_obj: np.ndarray
+    """4 x 4 rigid object pose."""
+    log_scale: np.ndarray
+    """(3,) log half-extents."""
+    T_world_cam: np.ndarray
+    """4 x 4 camera pose."""
+
+
 def point_factor(batch: PointFactorBatch, pose_key: int, scale_key: int, camera_key: int,
                  frame: RGBDFrame, mask: np.ndarray, latent: torch.Tensor,
-                 rng: np.random.Generator | None = None) -> gtsam.CustomFactor | None:
+                 rng: np.random.Generator | None = None,
+                 estimate: PointEstimate | None = None) -> gtsam.CustomFactor | None:
     """The point-to-surface factor of one (object, camera) observation on ``[pose_key,
     scale_key, camera_key]``, on unit noise; None (logged) when the mask
     holds too few depth points. The frame's own pose is not used (points stay in camera
-    coordinates; the camera key carries the pose)."""
+    coordinates; the camera key carries the pose). ``estimate``: the current object and camera
+    estimates, which fix the points' normals of the metric conversion (None: the geometric mean
+    of the half-extents)."""
     sample = sample_points(frame, mask, batch.config, rng)
     if sample is None:
         return None
+    if estimate is not None:
+        sample = batch.with_normals(sample, latent, estimate.T_world_obj, estimate.log_scale,
+                                    estimate.T_world_cam)
     return batch.add(pose_key, scale_key, camera_key, sample, latent)

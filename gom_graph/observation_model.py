@@ -64,6 +64,10 @@ class ObservationModel:
     fitted less closely than near ones."""
     huber_delta: float = 1.0
     """Huber threshold, in sigmas, of the depth, colour and point terms."""
+    point_normal_metric: bool = False
+    """Convert each point's canonical sdf to metres by the field's normal there
+    (``metric_conversion``: ``s_i`` off a face whose normal is box axis i); False: by the
+    geometric mean of the half-extents, one scalar for every point."""
     depth_weight: float = 1.0
     """Weight of the depth term."""
     colour_weight: float = 0.5
@@ -202,12 +206,34 @@ def miss_residual(min_sdf: torch.Tensor, sharpness: float) -> torch.Tensor:
     return torch.sqrt(torch.clamp(2.0 * miss_penalty(min_sdf, sharpness), min=1e-18))
 
 
+def metric_conversion(sdf_gradient: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """Metres per canonical sdf unit at each point (..., detached): ``1 / |n / s|``, with ``n``
+    the unit normal (the canonical sdf gradient ``sdf_gradient`` (..., 3), normalised) and ``s``
+    the half-extents (3,).
+
+    The canonical point is ``x = diag(1 / s) R^T (p - t)``, so the world gradient of the sdf is
+    ``R diag(1 / s) grad`` and, to first order, a point ``sdf`` canonical units off the surface is
+    ``sdf / |diag(1 / s) n|`` metres off it (for a canonical sdf of unit gradient). Off a face
+    whose normal is box axis i that is ``sdf * s_i``: a thin box's broad faces are not measured
+    with its long axes' unit (as one scalar such as the geometric mean of ``s`` would, which
+    makes a point 1 cm off the broad face of a 0.13 m x 0.43 m x 0.77 m box count as 2.7 cm and
+    so rewards growing the thin axis). The value lies in ``[min s, max s]``; where the gradient
+    vanishes the geometric mean is used. Detached: a unit conversion must not reward reshaping
+    the object."""
+    g = sdf_gradient.detach()
+    s = scale.detach().to(g.dtype)
+    length = torch.linalg.vector_norm(g, dim=-1)
+    n = g / length.clamp(min=1e-12)[..., None]
+    per_point = 1.0 / torch.linalg.vector_norm(n / s, dim=-1).clamp(min=1e-12)
+    return torch.where(length > 1e-9, per_point, torch.exp(torch.log(s).mean()))
+
+
 def point_residual(sdf_canonical: torch.Tensor, metric_scale: torch.Tensor,
                    model: ObservationModel, depth_obs: torch.Tensor | None = None) -> torch.Tensor:
     """Whitened point-to-surface residual (before the Huber). ``metric_scale`` converts canonical
-    sdf units to metres (the geometric mean of the half-extents, detached: a unit conversion
-    must not reward shrinking the object). ``depth_obs``: each point's observed z-depth, for
-    ``noise_reference_depth`` (None: every point at the base noise level)."""
+    sdf units to metres, per point (``metric_conversion``, detached) or one scalar.
+    ``depth_obs``: each point's observed z-depth, for ``noise_reference_depth`` (None: every
+    point at the base noise level)."""
     residual = sdf_canonical * metric_scale / model.point_sigma
     if depth_obs is None or model.noise_reference_depth <= 0.0:
         return residual

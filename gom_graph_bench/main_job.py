@@ -75,6 +75,14 @@ def mean_ious(runs: dict[str, RunSummary]) -> tuple[dict[str, float], int]:
     return {name: float(np.mean([iou.get(k, 0.0) for k in truth])) for name, iou in ious.items()}, len(truth)
 
 
+def undone_share(run: RunSummary) -> float:
+    """Share of the run's latent refinements (objects x rounds) that raised the graph's
+    objective and were undone (``BatchProblem.keep_better``; map.json ``stats``)."""
+    stats = run.result.stats
+    done = stats.get("n_objects", 0.0) * stats.get("rounds", 0.0)
+    return stats.get("refinements_undone", float("nan")) / done if done else float("nan")
+
+
 def scene_rows(path: Path, runs: dict[str, RunSummary]) -> list[dict]:
     """One row per pose source of one scene, scored against the scene's reference run."""
     iou, n_truth = mean_ious(runs)
@@ -90,6 +98,7 @@ def scene_rows(path: Path, runs: dict[str, RunSummary]) -> list[dict]:
                      "iou": iou[name], "iou_gt_cameras": iou[REFERENCE],
                      "cd": m.get("mean_chamfer", float("nan")),
                      "cd_gt_cameras": reference.get("mean_chamfer", float("nan")),
+                     "undone": undone_share(run), "undone_gt_cameras": undone_share(runs[REFERENCE]),
                      "seconds": run.seconds})
         rows[-1]["ate_ratio"] = rows[-1]["ate_graph"] / rows[-1]["ate_odometry"]
         rows[-1]["iou_gap"] = rows[-1]["iou_gt_cameras"] - rows[-1]["iou"]
@@ -121,7 +130,7 @@ def summarise_main_job(rows: list[dict]) -> list[dict]:
         mine = [r for r in rows if r["source"] == source]
         mean = {k: float(np.mean([r[k] for r in mine])) for k in
                 ("ate_odometry", "ate_graph", "iou", "iou_gt_cameras", "iou_gap", "cd",
-                 "cd_gt_cameras")}
+                 "cd_gt_cameras", "undone", "undone_gt_cameras")}
         out.append({"source": source, "sequences": len(mine), **mean,
                     "ate_ratio": mean["ate_graph"] / mean["ate_odometry"],
                     "worst_ate_ratio": max(r["ate_ratio"] for r in mine),

@@ -16,7 +16,8 @@ from gom_graph.factors.points import PointFactorBatch
 from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, float64_field, object_samples
 from gom_graph.geometry import rot_z
 from gom_graph.graph.objects import object_field, object_latent, state_pose
-from gom_graph.graph.observation_factors import (ObjectFactorKeys, ObservationFactorConfig,
+from gom_graph.graph.observation_factors import (ObjectEstimate, ObjectFactorKeys,
+                                                 ObservationFactorConfig,
                                                  add_observation_factors, factor_config,
                                                  point_config)
 from gom_graph.mapping.object_mapper import MapperConfig, ObjectMapper
@@ -54,7 +55,8 @@ def mapper_objective(mapper: ObjectMapper, observations, state: ObjectState, n: 
 
 
 def factor_objective(prior, config: MapperConfig, observations, state: ObjectState,
-                     residual_model: str) -> float:
+                     residual_model: str, with_estimate: bool = False,
+                     built: list | None = None) -> float:
     """The object's observation factors' graph error divided by its ``object_scale``."""
     base = RenderFactorConfig(max_pixels=400, residual_model=residual_model)
     render_config = factor_config(base, config)
@@ -67,10 +69,15 @@ def factor_objective(prior, config: MapperConfig, observations, state: ObjectSta
         values.insert(X(i), gtsam.Pose3(obs.frame.T_world_cam))
     views = [(obs.frame, obs.mask) for obs in observations]
     keys = ObjectFactorKeys(O(1), S(1), [X(i) for i in range(len(observations))])
+    estimate = (ObjectEstimate(pose.matrix(), np.asarray(log_scale, dtype=np.float64),
+                               [obs.frame.T_world_cam for obs in observations])
+                if with_estimate else None)
+    points = PointFactorBatch(field, point_config(render_config.model, 256, 0))
+    if built is not None:
+        built.append(points)
     n = add_observation_factors(graph, keys, views, object_latent(prior, state, None),
-                                FactorBatch(field, render_config),
-                                PointFactorBatch(field, point_config(render_config.model, 256, 0)),
-                                ObservationFactorConfig())
+                                FactorBatch(field, render_config), points,
+                                ObservationFactorConfig(), estimate)
     assert n == 2 * len(observations), "a rendering and a point factor per view"
     sampled = sum(s.n_pixels for s in object_samples(views, render_config) if s is not None)
     return graph.error(values) / object_scale(sampled, render_config.observation_weight)
@@ -91,6 +98,30 @@ def test_factor_error_estimates_the_mappers_objective(setup):
     s_near, s_off = (factor_objective(prior, config, observations, s, "surface") for s in (near, off))
     assert abs(s_off - m_off) < 0.1 * m_off, (s_off, m_off)
     assert s_off > 5 * s_near
+
+
+def test_the_point_terms_in_metres_of_each_face_agree_too(setup):
+    """With ``point_normal_metric`` (the mapper's points in metres along the field's normal, the
+    factors' normals fixed at the estimates they are built at) the factors still give the
+    mapper's objective within 10 % at both poses, with unit normals on every point; without the
+    setting the factors' normals stay zero (the geometric mean)."""
+    observations, prior, config, _ = setup
+    normal = dataclasses.replace(config, point_normal_metric=True)
+    mapper = ObjectMapper(prior, normal)
+    z = prior.mean_latent("chair")
+    built: list[PointFactorBatch] = []
+    for pose in (TRUE_POSE, OFF_POSE):
+        state = ObjectState.from_pose(pose, z)
+        m = mapper_objective(mapper, observations, state)
+        f = factor_objective(prior, normal, observations, state, "volume", with_estimate=True,
+                             built=built)
+        assert abs(f - m) < 0.1 * m, (pose, f, m)
+        normals = torch.cat([e.sample.normals for e in built[-1]._entries])
+        np.testing.assert_allclose(torch.linalg.vector_norm(normals, dim=1).numpy(), 1.0,
+                                   atol=1e-6)
+    factor_objective(prior, config, observations, state, "volume", with_estimate=True, built=built)
+    assert not torch.cat([e.sample.normals for e in built[-1]._entries]).any(), \
+        "without point_normal_metric the factors keep the geometric mean"
 
 
 def test_robust_error_value_squares_to_the_huber_penalty():

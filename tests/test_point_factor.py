@@ -13,10 +13,12 @@ import torch
 from gtsam.symbol_shorthand import O, S, X
 
 from gom_graph.errors import InputError
-from gom_graph.factors.points import (PointFactorBatch, PointFactorConfig, PointSample,
-                                      canonical_points, point_factor, sample_points)
+from gom_graph.factors.points import (PointEstimate, PointFactorBatch, PointFactorConfig,
+                                      PointSample, canonical_points, point_factor, sample_points)
 from gom_graph.factors.priors import log_scale_prior, pose_prior
 from gom_graph.mapping.losses import huber
+from gom_graph.mapping.object_mapper import sdf_gradient
+from gom_graph.observation_model import ObservationModel, metric_conversion, point_residual
 from gom_graph.testing import (default_scene, ellipsoid_field, numerical_blocks, perturbed_values,
                                raycast_frame)
 
@@ -59,21 +61,44 @@ def _batch(frames, objects, field=ellipsoid_field, latent=None, config=PointFact
 
 
 # ----------------------------------------------------------------------------- Jacobians
+def _with_estimate_normals(batch, frames, objects, latent, values) -> None:
+    """Give every entry of ``batch`` the normals of ``values`` (as the back-end builds them)."""
+    for entry in range(len(batch)):
+        o, s, c = batch.keys(entry)
+        sample = batch._entries[entry].sample
+        batch.with_normals(sample, batch._entries[entry].latent, values.atPose3(o).matrix(),
+                           values.atVector(s), values.atPose3(c).matrix())
+    batch._cache = None
+
+
 @pytest.mark.parametrize("field_name", ["ellipsoid", "mlp"])
-def test_point_jacobians_match_central_differences(scene, field_name):
-    """Pose blocks equal central differences of the factor's error. The scale block leaves out
-    the derivative of ``metric_scale`` (a constant of the linearisation, as in the mapper): the
-    full difference quotient exceeds it by exactly ``r / 3`` per log-scale component."""
+@pytest.mark.parametrize("normals", [False, True])
+def test_point_jacobians_match_central_differences(scene, field_name, normals):
+    """The blocks equal central differences of the factor's error through Values.retract, less
+    the derivative of the metric conversion ``m`` (a constant of the linearisation, as in the
+    mapper): with ``r = sdf * m / sigma`` that part is ``r * d log m``, which only the scale
+    block has (the normals are fixed): ``1 / 3`` per log-scale without normals (the geometric
+    mean), ``n_i^2 / s_i^2 / sum_j n_j^2 / s_j^2`` with them."""
     frames, objects = scene
     field, latent = (ellipsoid_field, None) if field_name == "ellipsoid" else _mlp_field()
     batch, _ = _batch(frames, objects, field, latent)
     values = perturbed_values(frames, objects)
+    if normals:
+        _with_estimate_normals(batch, frames, objects, latent, values)
     for entry in range(len(batch)):
         r, blocks = batch.linearize_entry(entry, values)
         assert np.abs(r).max() > 0.5, "the perturbed state should leave residuals"
         numeric = numerical_blocks(lambda v: batch.error_entry(entry, v), values,
                                    list(batch.keys(entry)))
-        numeric[1] = numeric[1] - r[:, None] / 3.0
+        n = batch._entries[entry].sample.normals.numpy()
+        if normals:
+            assert np.abs(np.linalg.norm(n, axis=1) - 1.0).max() < 1e-9
+            w = (n / np.exp(values.atVector(S(1)))) ** 2
+            d_log_m = w / w.sum(1, keepdims=True)
+        else:
+            assert not n.any()
+            d_log_m = np.full((len(r), 3), 1.0 / 3.0)
+        numeric[1] = numeric[1] - r[:, None] * d_log_m
         for analytic, num, width in zip(blocks, numeric, (6, 3, 6)):
             assert analytic.shape == (r.shape[0], width)
             scale = max(1.0, np.abs(num).max())
@@ -117,6 +142,29 @@ def test_residual_is_zero_on_the_surface_and_the_scaled_distance_off_it(scene):
     np.testing.assert_allclose(r[20:], 0.2 * metric / 0.01, rtol=1e-9)
 
 
+def test_a_point_off_the_surface_along_a_box_axis_counts_its_metric_distance(scene):
+    """With the normals of the true estimates, a point 0.2 canonical units off the ellipsoid
+    along its axis i is 0.2 s_i metres off the surface, on a thin axis as on a long one; without
+    normals the geometric mean of the half-extents overcounts the thin axis and undercounts the
+    long one."""
+    frames, objects = scene
+    obj, frame = objects[0], frames[0]
+    assert obj.pose.scale.max() > 1.5 * obj.pose.scale.min(), "the test needs an anisotropic box"
+    axes = np.r_[np.eye(3), -np.eye(3)]
+    points = _camera_points_of_canonical(1.2 * axes, obj, frame.T_world_cam)
+    truth = _true_values(frames, objects)
+    batch = PointFactorBatch(ellipsoid_field, PointFactorConfig(sigma=0.01))
+    batch.add(O(1), S(1), X(0), PointSample(torch.as_tensor(points)), torch.ones(3))
+    plain = batch.error_entry(0, truth) * 0.01
+    np.testing.assert_allclose(plain, 0.2 * np.exp(obj.pose.log_scale.mean()), rtol=1e-9)
+    sample = batch.with_normals(PointSample(torch.as_tensor(points)), torch.ones(3),
+                                obj.pose.rigid(), obj.pose.log_scale, frame.T_world_cam)
+    np.testing.assert_allclose(sample.normals.numpy(), axes, atol=1e-9)
+    batch.add(O(1), S(1), X(0), sample, torch.ones(3))
+    metric = batch.error_entry(1, truth) * 0.01
+    np.testing.assert_allclose(metric, 0.2 * np.r_[obj.pose.scale, obj.pose.scale], rtol=1e-9)
+
+
 def test_observed_points_lie_on_the_surface_at_the_true_poses(scene):
     frames, objects = scene
     batch, _ = _batch(frames, objects)
@@ -128,7 +176,7 @@ def test_observed_points_lie_on_the_surface_at_the_true_poses(scene):
 
 
 def test_matches_the_mappers_point_term(scene):
-    """The mapper's canonical points ((p_world - t) @ R / s) and metric scale give the same
+    """The mapper's canonical points ((p_world - t) @ R / s) and metric conversion give the same
     whitened residuals, and the factor's GTSAM error is the sum of their Huber penalties."""
     frames, objects = scene
     frame = frames[0]
@@ -141,12 +189,21 @@ def test_matches_the_mappers_point_term(scene):
     points_world = torch.as_tensor(points_cam @ cam[:3, :3].T + cam[:3, 3])
     R, t = torch.tensor(pose.rotation().matrix()), torch.tensor(pose.translation())
     ls = torch.as_tensor(log_scale)
-    sdf, _ = ellipsoid_field(torch.ones(3, dtype=torch.float64), ((points_world - t) @ R) / torch.exp(ls))
-    mapper_r = (sdf * torch.exp(ls.mean()) / 0.01).numpy()
+    latent = torch.ones(3, dtype=torch.float64)
+    x = ((points_world - t) @ R) / torch.exp(ls)
+    sdf, _ = ellipsoid_field(latent, x)
+    mapper_r = (sdf * torch.exp(ls.mean()) / 0.01).numpy()  # without normals: the geometric mean
     np.testing.assert_allclose(r, mapper_r, rtol=1e-9, atol=1e-9)
     assert np.abs(r).max() > 2.0, "some points must be in Huber's linear range"
     penalty = huber(torch.as_tensor(r), 1.0).sum().item()
     np.testing.assert_allclose(graph.at(0).error(values), penalty, rtol=1e-9)
+    # built at these estimates, the factor's normals are the mapper's (its autograd gradient of
+    # the field, ObjectMapper.observation_losses), and so are the residuals
+    _with_estimate_normals(batch, frames[:1], objects, None, values)
+    metres = metric_conversion(sdf_gradient(lambda p: ellipsoid_field(latent, p), x), torch.exp(ls))
+    mapper_r = point_residual(sdf, metres, ObservationModel(point_sigma=0.01)).numpy()
+    assert np.abs(mapper_r - r).max() > 0.1, "the conversions should differ on this object"
+    np.testing.assert_allclose(batch.error_entry(0, values), mapper_r, rtol=1e-9, atol=1e-9)
 
 
 def test_canonical_points_follow_the_rendering_convention(scene):
@@ -242,7 +299,8 @@ def test_batched_equals_per_factor_and_runs_once_per_linearisation():
 
 
 # ----------------------------------------------------------------------------- wide basin
-def test_wide_basin_pulls_a_drifted_camera_back_without_silhouette_overlap():
+@pytest.mark.parametrize("normals", [False, True])
+def test_wide_basin_pulls_a_drifted_camera_back_without_silhouette_overlap(normals):
     """One analytic ellipsoid held by a tight prior; the camera's only prior is weak and drifted
     by 15 cm and 8 degrees, so its rendered and observed masks hardly overlap. LM on the point
     factor brings the camera back to within 2 cm."""
@@ -259,7 +317,10 @@ def test_wide_basin_pulls_a_drifted_camera_back_without_silhouette_overlap():
 
     batch = PointFactorBatch(ellipsoid_field)
     graph = gtsam.NonlinearFactorGraph()
-    graph.add(point_factor(batch, O(1), S(1), X(0), frame, seen, torch.ones(3)))
+    estimate = (PointEstimate(obj.pose.rigid(), obj.pose.log_scale, T_drift.matrix())
+                if normals else None)  # built at the drifted camera, as the back-end would
+    graph.add(point_factor(batch, O(1), S(1), X(0), frame, seen, torch.ones(3),
+                           estimate=estimate))
     graph.add(pose_prior(O(1), obj.pose.rigid(), 1e-4, 1e-4))
     graph.add(log_scale_prior(S(1), obj.pose.log_scale, 1e-4))
     graph.add(pose_prior(X(0), T_drift, 0.5, 1.0))

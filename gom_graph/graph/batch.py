@@ -29,7 +29,8 @@ from gom_graph.graph.objects import (LatentRefiner, ObjectRecord, default_refine
                                      joint_covariance, make_observation, mapped_object,
                                      object_field, object_latent, object_prior_factors,
                                      object_values, state_pose, with_camera, with_pose)
-from gom_graph.graph.observation_factors import (ObjectFactorKeys, add_observation_factors,
+from gom_graph.graph.observation_factors import (ObjectEstimate, ObjectFactorKeys,
+                                                 add_observation_factors,
                                                  factor_config, point_config)
 from gom_graph.graph.odometry_noise import noise_covariance, robust_odometry, step_noise_models
 from gom_graph.graph.reanchor import anchored_pose, better_pose, mean_correction, needs_reanchor
@@ -124,14 +125,19 @@ class BatchProblem:
         self.observation_factors(record, graph, batches)
 
     def observation_factors(self, record: ObjectRecord, graph: gtsam.NonlinearFactorGraph,
-                            batches: tuple[FactorBatch, PointFactorBatch]) -> int:
-        """Only the object's observation factors (``graph.observation_factors``)."""
+                            batches: tuple[FactorBatch, PointFactorBatch],
+                            pose: tuple[gtsam.Pose3, np.ndarray] | None = None) -> int:
+        """Only the object's observation factors (``graph.observation_factors``), built at
+        ``pose`` (rigid pose, log-scale; default: the record's state) and the current cameras."""
         latent = object_latent(self.prior, record.state, self.detail_spec)
         views = [(self.frames[f], mask) for f, mask in record.observations]
         object_keys = ObjectFactorKeys(record.pose_key, record.scale_key,
                                        [keys.camera_key(f) for f, _ in record.observations])
+        rigid, log_scale = pose if pose is not None else state_pose(record.state)
+        estimate = ObjectEstimate(rigid.matrix(), np.asarray(log_scale, dtype=np.float64),
+                                  [self.cameras[f] for f, _ in record.observations])
         return add_observation_factors(graph, object_keys, views, latent, batches[0], batches[1],
-                                       self.config.observation_factors)
+                                       self.config.observation_factors, estimate)
 
     def new_batches(self) -> tuple[FactorBatch, PointFactorBatch]:
         """Empty rendering and point factor batches on the objects' field."""
@@ -244,7 +250,7 @@ class BatchProblem:
             values.insert(keys.camera_key(f), gtsam.Pose3(self.cameras[f]))
         values.insert(record.pose_key, pose)
         values.insert(record.scale_key, np.asarray(log_scale, dtype=np.float64))
-        self.observation_factors(record, graph, self.new_batches())
+        self.observation_factors(record, graph, self.new_batches(), (pose, log_scale))
         return float(graph.error(values))
 
 

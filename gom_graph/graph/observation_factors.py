@@ -17,8 +17,8 @@ import gtsam
 import numpy as np
 import torch
 
-from gom_graph.factors.points import (PointFactorBatch, PointFactorConfig, sample_points,
-                                      weighted_huber_noise)
+from gom_graph.factors.points import (PointEstimate, PointFactorBatch, PointFactorConfig,
+                                      sample_points, weighted_huber_noise)
 from gom_graph.factors.rendering import FactorBatch, RenderFactorConfig, object_samples
 from gom_graph.observation_model import ObservationModel, object_scale, point_weights
 from gom_graph.types import RGBDFrame
@@ -69,11 +69,31 @@ class ObjectFactorKeys:
     camera_keys: list[int]
 
 
+@dataclass
+class ObjectEstimate:
+    """The object's and its views' cameras' estimates the factors are built at (they fix the
+    point factors' normals of the metric conversion, ``factors.points``)."""
+
+    T_world_obj: np.ndarray
+    """4 x 4 rigid object pose."""
+    log_scale: np.ndarray
+    """(3,) log half-extents."""
+    cameras: list[np.ndarray]
+    """4 x 4 camera pose of each view, in the order of the views."""
+
+    def of_view(self, i: int) -> PointEstimate:
+        return PointEstimate(self.T_world_obj, self.log_scale, self.cameras[i])
+
+
 def add_observation_factors(graph: gtsam.NonlinearFactorGraph, keys: ObjectFactorKeys,
                             views: list[tuple[RGBDFrame, np.ndarray]], latent: torch.Tensor,
                             render_batch: FactorBatch, point_batch: PointFactorBatch | None,
-                            config: ObservationFactorConfig) -> int:
-    """Add one object's rendering and point factors to ``graph``; returns how many."""
+                            config: ObservationFactorConfig,
+                            estimate: ObjectEstimate | None = None) -> int:
+    """Add one object's rendering and point factors to ``graph``; returns how many.
+    ``estimate``: the current object and camera estimates: with the model's
+    ``point_normal_metric`` the point factors' metric conversion reads the field's normals there
+    (None, or without it: the geometric mean of the half-extents)."""
     render_config = render_batch.config
     samples = object_samples(views, render_config)
     n_sampled = sum(s.n_pixels for s in samples if s is not None)
@@ -85,16 +105,19 @@ def add_observation_factors(graph: gtsam.NonlinearFactorGraph, keys: ObjectFacto
                 added += 1
     if config.points and point_batch is not None and render_config.model.points_weight > 0:
         added += _add_point_factors(graph, keys, views, latent, point_batch, render_config,
-                                    n_sampled)
+                                    n_sampled, estimate)
     return added
 
 
 def _add_point_factors(graph: gtsam.NonlinearFactorGraph, keys: ObjectFactorKeys,
                        views: list[tuple[RGBDFrame, np.ndarray]], latent: torch.Tensor,
                        batch: PointFactorBatch, render_config: RenderFactorConfig,
-                       n_sampled_pixels: int) -> int:
+                       n_sampled_pixels: int, estimate: ObjectEstimate | None) -> int:
     rng = np.random.default_rng(batch.config.seed)
     samples = [sample_points(frame, mask, batch.config, rng) for frame, mask in views]
+    if estimate is not None and render_config.model.point_normal_metric:
+        samples = [s if s is None else batch.with_normals(s, latent, **vars(estimate.of_view(i)))
+                   for i, s in enumerate(samples)]
     used = [(s, c, s.pool_size or s.n_points)
             for s, c in zip(samples, keys.camera_keys) if s is not None]
     if not used:

@@ -31,7 +31,7 @@ from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
 from gom_graph.mapping.prior_weighting import annealed_t_range, coverage_weights
 from gom_graph.results import MappedObject
 from gom_graph.mapping.state import ObjectState
-from gom_graph.observation_model import ObservationModel, term_weights
+from gom_graph.observation_model import ObservationModel, metric_conversion, term_weights
 from gom_graph.prior.base import Condition, ShapePrior
 from gom_graph.prior.sizes import SizeDistribution
 from gom_graph.shape.detail import (DetailConfig, DetailField, detail_regulariser, object_code,
@@ -148,6 +148,9 @@ class MapperConfig:
     """Expected colour error (0..1): colour residuals are divided by it."""
     point_sigma: float = ObservationModel.point_sigma
     """Expected point-to-surface distance (metres)."""
+    point_normal_metric: bool = ObservationModel.point_normal_metric
+    """Point term in metres along the field's normal at each point (``1 / |n / s|``, the
+    observation model's ``metric_conversion``) instead of the geometric mean half-extent."""
     noise_reference_depth: float = ObservationModel.noise_reference_depth
     """0: the two noise levels above hold at every depth; above 0 (metres) both grow as
     ``(z / noise_reference_depth)^2`` beyond that observed depth (``ObservationModel``)."""
@@ -176,6 +179,7 @@ class MapperConfig:
         return ObservationModel(
             depth_sigma=self.depth_sigma, colour_sigma=self.colour_sigma,
             point_sigma=self.point_sigma, huber_delta=self.huber_delta,
+            point_normal_metric=self.point_normal_metric,
             noise_reference_depth=self.noise_reference_depth,
             depth_weight=self.depth_weight, colour_weight=self.colour_weight,
             silhouette_weight=self.silhouette_weight, miss_weight=self.miss_weight,
@@ -209,6 +213,15 @@ class MapperConfig:
             raise InputError(f"aspect_weight must be finite and >= 0, got {self.aspect_weight}")
         if self.rays_per_iteration < 1 or self.iterations < 0:
             raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
+
+
+def sdf_gradient(field, points: torch.Tensor) -> torch.Tensor:
+    """The canonical sdf gradient of ``field`` at ``points`` (..., 3), detached (for the point
+    term's ``metric_conversion``); works inside ``torch.no_grad`` too."""
+    with torch.enable_grad():
+        p = points.detach().requires_grad_(True)
+        (gradient,) = torch.autograd.grad(field(p)[0].sum(), p)
+    return gradient.detach()
 
 
 def step_size_factor(final_fraction: float, progress: float) -> float:
@@ -510,7 +523,8 @@ class ObjectMapper:
         sdf_points, _ = field(points_obj)
         points_depth = (torch.as_tensor(batch.points_depth, dtype=sdf_points.dtype)[pick]
                         if model.noise_reference_depth > 0.0 else None)
-        metric = torch.exp(state.log_scale.mean()).detach()
+        metric = (metric_conversion(sdf_gradient(field, points_obj), scale)
+                  if model.point_normal_metric else torch.exp(state.log_scale.mean()).detach())
         return {
             "depth": losses.depth_loss(render, targets, model),
             "colour": losses.colour_loss(render, targets, model),

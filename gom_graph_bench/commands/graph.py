@@ -40,10 +40,12 @@ SCALING_COLUMNS = ["keyframes", "objects", "jacobian", "search_grid", "seed", "r
                    "render_factors", "build_s", "solve_s", "round_s", "cpu_s", "iterations",
                    "error_initial", "error_final", "error_final_reference"]
 MAIN_JOB_COLUMNS = ["sequence", "source", "objects", "ate_odometry", "ate_graph", "ate_ratio",
-                    "iou", "iou_gt_cameras", "iou_gap", "cd", "cd_gt_cameras", "seconds"]
+                    "iou", "iou_gt_cameras", "iou_gap", "cd", "cd_gt_cameras", "undone",
+                    "undone_gt_cameras", "seconds"]
 MAIN_JOB_SUMMARY_COLUMNS = ["source", "sequences", "ate_odometry", "ate_graph", "ate_ratio",
                             "worst_ate_ratio", "iou", "iou_gt_cameras", "iou_gap",
-                            "worst_iou_gap", "cd", "cd_gt_cameras"]
+                            "worst_iou_gap", "cd", "cd_gt_cameras", "undone",
+                            "undone_gt_cameras"]
 TUM_COLUMNS = ["source", "frames", "objects", "ate_odometry", "ate_graph", "ate_reduction",
                "unreliable_steps", "sigma_rot_deg", "sigma_trans", "graph_error_initial",
                "graph_error", "seconds_odometry", "seconds_graph"]
