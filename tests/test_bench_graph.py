@@ -210,3 +210,15 @@ def test_tum_cabinet_graph_missing_data_is_input_error(tmp_path: Path):
 
     with pytest.raises(InputError, match="absent"):
         gb.run_tum_cabinet_graph(gb.TumCabinetGraphConfig(data=tmp_path / "nowhere"))
+
+
+def test_the_scaling_command_passes_rendering_factor_overrides(monkeypatch):
+    from gom_graph_bench.commands import graph as command
+
+    seen = []
+    monkeypatch.setattr(gb, "run_solve_scaling", lambda config, progress=None: seen.append(config) or [])
+    command.main(["scaling", "--keyframes", "4", "--objects", "1", "--min-mask-pixels", "20",
+                  "--set", "residual_model=volume"])
+    measured = seen[-1]  # after the warm-up
+    assert measured.factor.residual_model == "volume"
+    assert measured.factor.model.min_mask_pixels == 20

@@ -77,6 +77,8 @@ def scaling(args: argparse.Namespace) -> None:
     factor = None
     if args.min_mask_pixels is not None:
         factor = RenderFactorConfig(model=ObservationModel(min_mask_pixels=args.min_mask_pixels))
+    if args.set:
+        factor = with_overrides(factor or RenderFactorConfig(), args.set)
     config = gb.SolveScalingConfig(keyframes=tuple(args.keyframes), objects=tuple(args.objects),
                                    field=args.field, lm_iterations=args.lm_iterations,
                                    factor=factor, jacobians=tuple(args.jacobians),
@@ -177,6 +179,7 @@ def main(argv: list[str] | None = None, prog: str = "gom-graph bench graph") -> 
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="back-end overrides (synthetic, tum), e.g. "
                              "observation_factors.points=false odometry_robust_k=null; "
+                             "scaling: rendering-factor overrides, e.g. residual_model=volume; "
                              "main-job: run config overrides, e.g. backend.rounds=2")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
