@@ -342,3 +342,24 @@ def test_object_priors_scale_with_the_observation_weight():
     assert errors[1] == pytest.approx(0.1 * errors[0], rel=1e-9)
     with pytest.raises(InputError, match="weight"):
         object_prior_factors(record, ObjectPriorConfig(), weight=0.0)
+
+
+@pytest.mark.parametrize("normals", [False, True])
+def test_host_plugin_point_factors_carry_normals_with_point_normal_metric(normals):
+    """With the mapper's ``point_normal_metric`` the layer's point factors hold the field's unit
+    normals at the estimates they were built at; without it, zero normals (the geometric mean)."""
+    from gom_graph.mapping.object_mapper import MapperConfig
+
+    frames, objects = default_scene(n_cameras=2, n_objects=2)
+    prior = AnalyticPrior()
+    layer = ObjectLayer(prior, mapper=PerturbedTruthMapper(prior, objects),
+                        mapper_config=MapperConfig(point_normal_metric=normals))
+    for i, f in enumerate(frames):
+        layer.add_keyframe(gtsam.symbol("k", 100 + i), f, f.T_world_cam)
+    stacked = torch.cat([e.sample.normals for e in layer.point_batch._entries])
+    assert len(stacked) > 0
+    if normals:
+        np.testing.assert_allclose(torch.linalg.vector_norm(stacked, dim=1).numpy(), 1.0,
+                                   atol=1e-9)
+    else:
+        assert not stacked.any()

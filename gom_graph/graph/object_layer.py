@@ -35,7 +35,8 @@ from gom_graph.graph.association import AssociationConfig, Associator
 from gom_graph.graph.objects import (LatentRefiner, ObjectPriorConfig, ObjectRecord,
                                      default_refiner, detail_spec, joint_covariance,
                                      make_observation, mapped_object, object_field, object_latent,
-                                     object_prior_factors, object_values, with_camera, with_pose)
+                                     object_prior_factors, object_values, state_pose,
+                                     with_camera, with_pose)
 from gom_graph.graph.refinement import Refinement
 from gom_graph.results import MappedObject
 from gom_graph.types import RGBDFrame
@@ -200,6 +201,10 @@ class ObjectLayer:
         points = sample_points(frame, mask, self.point_batch.config)
         if points is None:
             return
+        if self.factor_config.model.point_normal_metric:  # normals at the current estimates
+            rigid, log_scale = state_pose(obj.record.state)
+            points = self.point_batch.with_normals(points, latent, rigid.matrix(), log_scale,
+                                                   frame.T_world_cam)
         # the view's points weighted as the batch back-end weighs one view (observation_model)
         points.weight = point_weights([points.n_points], [points.n_points], self.factor_config.model,
                                       object_scale(sample.n_pixels, self.factor_config.observation_weight))[0]
