@@ -53,7 +53,7 @@ from gom_graph.factors.rendering import TANGENT_DIM, FieldModel, perturb_pose
 from gom_graph.geometry import backproject
 from gom_graph.factors.rendering import robust_unit_noise
 from gom_graph.observation_model import (ObservationModel, depth_noise_scale, metric_conversion,
-                                         point_residual as model_point_residual)
+                                         point_residual as model_point_residual, sdf_normals)
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -197,21 +197,6 @@ def metres_per_unit(normals: torch.Tensor, log_scale: torch.Tensor) -> torch.Ten
     return metric_conversion(normals, torch.exp(log_scale))
 
 
-def sdf_normals(field_model: FieldModel, latent: torch.Tensor, points: torch.Tensor
-                ) -> torch.Tensor:
-    """(P, 3) unit canonical normals (the normalised sdf gradient; zero where it vanishes) of the
-    field at canonical points (P, 3), by three forward tangents."""
-    tangents = torch.eye(3, dtype=points.dtype)[:, None, :].expand(3, *points.shape)
-
-    def along(tangent: torch.Tensor) -> torch.Tensor:
-        return torch.func.jvp(lambda x: field_model(latent, x)[0], (points,), (tangent,))[1]
-
-    gradient = vmap(along)(tangents).T  # (P, 3)
-    length = torch.linalg.vector_norm(gradient, dim=-1, keepdim=True)
-    return torch.where(length > 1e-9, gradient / length.clamp(min=1e-12),
-                       torch.zeros_like(gradient))
-
-
 def residual_from_points(points: torch.Tensor, latent: torch.Tensor, active: torch.Tensor,
                          scale_to_metres: torch.Tensor, *, field_model: FieldModel,
                          sigma: float, robust_k: float = ObservationModel.huber_delta
@@ -301,8 +286,8 @@ class PointFactorBatch(BatchedFactors):
         x = canonical_points(torch.zeros(TANGENT_DIM, dtype=torch.float64), as_t(T_world_obj),
                              as_t(log_scale).reshape(3), as_t(T_world_cam), sample.points_cam)
         with torch.no_grad():
-            sample.normals = sdf_normals(self._normal_field,
-                                         torch.as_tensor(latent, dtype=torch.float64), x)
+            latent = torch.as_tensor(latent, dtype=torch.float64)
+            sample.normals = sdf_normals(lambda p: self._normal_field(latent, p)[0], x)
         return sample
 
     def residual_dim(self, entry_id: int) -> int:

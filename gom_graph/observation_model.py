@@ -206,6 +206,22 @@ def miss_residual(min_sdf: torch.Tensor, sharpness: float) -> torch.Tensor:
     return torch.sqrt(torch.clamp(2.0 * miss_penalty(min_sdf, sharpness), min=1e-18))
 
 
+def sdf_normals(sdf_fn, points: torch.Tensor) -> torch.Tensor:
+    """(P, 3) unit canonical normals of a field at canonical points (P, 3): its normalised sdf
+    gradient (zero rows where the gradient vanishes), detached. ``sdf_fn``: points -> sdf (P,).
+    Three forward tangents (``torch.func.jvp``), so it also runs under ``vmap`` (the graph's
+    factor batches) and ``torch.no_grad``."""
+    tangents = torch.eye(3, dtype=points.dtype)[:, None, :].expand(3, *points.shape)
+
+    def along(tangent: torch.Tensor) -> torch.Tensor:
+        return torch.func.jvp(sdf_fn, (points.detach(),), (tangent,))[1]
+
+    gradient = torch.func.vmap(along)(tangents).T.detach()  # (P, 3)
+    length = torch.linalg.vector_norm(gradient, dim=-1, keepdim=True)
+    return torch.where(length > 1e-9, gradient / length.clamp(min=1e-12),
+                       torch.zeros_like(gradient))
+
+
 def metric_conversion(sdf_gradient: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
     """Metres per canonical sdf unit at each point (..., detached): ``1 / |n / s|``, with ``n``
     the unit normal (the canonical sdf gradient ``sdf_gradient`` (..., 3), normalised) and ``s``

@@ -17,8 +17,8 @@ from gom_graph.factors.points import (PointEstimate, PointFactorBatch, PointFact
                                       PointSample, canonical_points, point_factor, sample_points)
 from gom_graph.factors.priors import log_scale_prior, pose_prior
 from gom_graph.mapping.losses import huber
-from gom_graph.mapping.object_mapper import sdf_gradient
-from gom_graph.observation_model import ObservationModel, metric_conversion, point_residual
+from gom_graph.observation_model import (ObservationModel, metric_conversion, point_residual,
+                                         sdf_normals)
 from gom_graph.testing import (default_scene, ellipsoid_field, numerical_blocks, perturbed_values,
                                raycast_frame)
 
@@ -197,10 +197,10 @@ def test_matches_the_mappers_point_term(scene):
     assert np.abs(r).max() > 2.0, "some points must be in Huber's linear range"
     penalty = huber(torch.as_tensor(r), 1.0).sum().item()
     np.testing.assert_allclose(graph.at(0).error(values), penalty, rtol=1e-9)
-    # built at these estimates, the factor's normals are the mapper's (its autograd gradient of
-    # the field, ObjectMapper.observation_losses), and so are the residuals
+    # built at these estimates, the factor's normals are the mapper's (its conversion in
+    # ObjectMapper.observation_losses), and so are the residuals
     _with_estimate_normals(batch, frames[:1], objects, None, values)
-    metres = metric_conversion(sdf_gradient(lambda p: ellipsoid_field(latent, p), x), torch.exp(ls))
+    metres = metric_conversion(sdf_normals(lambda p: ellipsoid_field(latent, p)[0], x), torch.exp(ls))
     mapper_r = point_residual(sdf, metres, ObservationModel(point_sigma=0.01)).numpy()
     assert np.abs(mapper_r - r).max() > 0.1, "the conversions should differ on this object"
     np.testing.assert_allclose(batch.error_entry(0, values), mapper_r, rtol=1e-9, atol=1e-9)

@@ -31,7 +31,8 @@ from gom_graph.mapping.observations import (ObjectObservation, ObservationBatch,
 from gom_graph.mapping.prior_weighting import annealed_t_range, coverage_weights
 from gom_graph.results import MappedObject
 from gom_graph.mapping.state import ObjectState
-from gom_graph.observation_model import ObservationModel, metric_conversion, term_weights
+from gom_graph.observation_model import (ObservationModel, metric_conversion, sdf_normals,
+                                         term_weights)
 from gom_graph.prior.base import Condition, ShapePrior
 from gom_graph.prior.sizes import SizeDistribution
 from gom_graph.shape.detail import (DetailConfig, DetailField, detail_regulariser, object_code,
@@ -213,15 +214,6 @@ class MapperConfig:
             raise InputError(f"aspect_weight must be finite and >= 0, got {self.aspect_weight}")
         if self.rays_per_iteration < 1 or self.iterations < 0:
             raise InputError("rays_per_iteration must be >= 1 and iterations >= 0")
-
-
-def sdf_gradient(field, points: torch.Tensor) -> torch.Tensor:
-    """The canonical sdf gradient of ``field`` at ``points`` (..., 3), detached (for the point
-    term's ``metric_conversion``); works inside ``torch.no_grad`` too."""
-    with torch.enable_grad():
-        p = points.detach().requires_grad_(True)
-        (gradient,) = torch.autograd.grad(field(p)[0].sum(), p)
-    return gradient.detach()
 
 
 def step_size_factor(final_fraction: float, progress: float) -> float:
@@ -523,7 +515,7 @@ class ObjectMapper:
         sdf_points, _ = field(points_obj)
         points_depth = (torch.as_tensor(batch.points_depth, dtype=sdf_points.dtype)[pick]
                         if model.noise_reference_depth > 0.0 else None)
-        metric = (metric_conversion(sdf_gradient(field, points_obj), scale)
+        metric = (metric_conversion(sdf_normals(lambda p: field(p)[0], points_obj), scale)
                   if model.point_normal_metric else torch.exp(state.log_scale.mean()).detach())
         return {
             "depth": losses.depth_loss(render, targets, model),
