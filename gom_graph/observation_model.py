@@ -232,8 +232,8 @@ def metric_conversion(sdf_gradient: torch.Tensor, scale: torch.Tensor) -> torch.
     ``sdf / |diag(1 / s) n|`` metres off it (for a canonical sdf of unit gradient). Off a face
     whose normal is box axis i that is ``sdf * s_i``: a thin box's broad faces are not measured
     with its long axes' unit (as one scalar such as the geometric mean of ``s`` would, which
-    makes a point 1 cm off the broad face of a 0.13 m x 0.43 m x 0.77 m box count as 2.7 cm and
-    so rewards growing the thin axis). The value lies in ``[min s, max s]``; where the gradient
+    makes a point 1 cm off the broad face of a box of half-extents 0.13, 0.43 and 0.77 m count
+    as 2.7 cm and so rewards growing the thin axis). The value lies in ``[min s, max s]``; where the gradient
     vanishes the geometric mean is used. Detached: a unit conversion must not reward reshaping
     the object."""
     g = sdf_gradient.detach()
