@@ -73,6 +73,10 @@ class PointFactorConfig:
     noise_reference_depth: float = ObservationModel.noise_reference_depth
     """The observation model's ``noise_reference_depth``: above 0 each point's residual is
     divided by ``depth_noise_scale`` of its depth (through its weight ``active``)."""
+    normal_metric: bool = ObservationModel.point_normal_metric
+    """The observation model's ``point_normal_metric``: ``with_normals`` fixes the field's
+    normals at the estimates a factor is built at (else it leaves the zero normals: the
+    geometric mean of the half-extents)."""
     mask_erosion: int = 1
     """Mask erosion (pixels) before back-projecting: mask borders carry mixed depths. When the
     eroded mask keeps fewer than ``min_points`` depths the mask is used as it is (as the
@@ -281,7 +285,10 @@ class PointFactorBatch(BatchedFactors):
                      log_scale: np.ndarray, T_world_cam: np.ndarray) -> PointSample:
         """``sample`` with the field's canonical normals at its points under these estimates
         (object pose 4 x 4, log-scale (3,), camera pose 4 x 4): the fixed normals of its metric
-        conversion (module docstring)."""
+        conversion (module docstring). Without ``config.normal_metric`` the sample is returned
+        as it is."""
+        if not self.config.normal_metric:
+            return sample
         as_t = lambda x: torch.as_tensor(np.asarray(x), dtype=torch.float64)  # noqa: E731
         x = canonical_points(torch.zeros(TANGENT_DIM, dtype=torch.float64), as_t(T_world_obj),
                              as_t(log_scale).reshape(3), as_t(T_world_cam), sample.points_cam)
@@ -338,8 +345,8 @@ def point_factor(batch: PointFactorBatch, pose_key: int, scale_key: int, camera_
     scale_key, camera_key]``, on unit noise; None (logged) when the mask
     holds too few depth points. The frame's own pose is not used (points stay in camera
     coordinates; the camera key carries the pose). ``estimate``: the current object and camera
-    estimates, which fix the points' normals of the metric conversion (None: the geometric mean
-    of the half-extents)."""
+    estimates, which fix the points' normals of the metric conversion with the batch's
+    ``normal_metric`` (None, or without it: the geometric mean of the half-extents)."""
     sample = sample_points(frame, mask, batch.config, rng)
     if sample is None:
         return None

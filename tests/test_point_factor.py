@@ -81,7 +81,7 @@ def test_point_jacobians_match_central_differences(scene, field_name, normals):
     mean), ``n_i^2 / s_i^2 / sum_j n_j^2 / s_j^2`` with them."""
     frames, objects = scene
     field, latent = (ellipsoid_field, None) if field_name == "ellipsoid" else _mlp_field()
-    batch, _ = _batch(frames, objects, field, latent)
+    batch, _ = _batch(frames, objects, field, latent, PointFactorConfig(normal_metric=normals))
     values = perturbed_values(frames, objects)
     if normals:
         _with_estimate_normals(batch, frames, objects, latent, values)
@@ -153,7 +153,7 @@ def test_a_point_off_the_surface_along_a_box_axis_counts_its_metric_distance(sce
     axes = np.r_[np.eye(3), -np.eye(3)]
     points = _camera_points_of_canonical(1.2 * axes, obj, frame.T_world_cam)
     truth = _true_values(frames, objects)
-    batch = PointFactorBatch(ellipsoid_field, PointFactorConfig(sigma=0.01))
+    batch = PointFactorBatch(ellipsoid_field, PointFactorConfig(sigma=0.01, normal_metric=True))
     batch.add(O(1), S(1), X(0), PointSample(torch.as_tensor(points)), torch.ones(3))
     plain = batch.error_entry(0, truth) * 0.01
     np.testing.assert_allclose(plain, 0.2 * np.exp(obj.pose.log_scale.mean()), rtol=1e-9)
@@ -163,6 +163,10 @@ def test_a_point_off_the_surface_along_a_box_axis_counts_its_metric_distance(sce
     batch.add(O(1), S(1), X(0), sample, torch.ones(3))
     metric = batch.error_entry(1, truth) * 0.01
     np.testing.assert_allclose(metric, 0.2 * np.r_[obj.pose.scale, obj.pose.scale], rtol=1e-9)
+    off = PointFactorBatch(ellipsoid_field).with_normals(
+        PointSample(torch.as_tensor(points)), torch.ones(3), obj.pose.rigid(), obj.pose.log_scale,
+        frame.T_world_cam)
+    assert not off.normals.any(), "without normal_metric the sample keeps the geometric mean"
 
 
 def test_observed_points_lie_on_the_surface_at_the_true_poses(scene):
@@ -180,7 +184,7 @@ def test_matches_the_mappers_point_term(scene):
     whitened residuals, and the factor's GTSAM error is the sum of their Huber penalties."""
     frames, objects = scene
     frame = frames[0]
-    batch, graph = _batch(frames[:1], objects)
+    batch, graph = _batch(frames[:1], objects, config=PointFactorConfig(normal_metric=True))
     values = perturbed_values(frames, objects)
     r = batch.error_entry(0, values)
     pose, log_scale = values.atPose3(O(1)), values.atVector(S(1))
@@ -315,10 +319,10 @@ def test_wide_basin_pulls_a_drifted_camera_back_without_silhouette_overlap(norma
     assert (seen & drifted).sum() / (seen | drifted).sum() < 0.05, "silhouettes should hardly overlap"
     assert np.linalg.norm(T_true.between(T_drift).translation()) > 0.14
 
-    batch = PointFactorBatch(ellipsoid_field)
+    batch = PointFactorBatch(ellipsoid_field, PointFactorConfig(normal_metric=normals))
     graph = gtsam.NonlinearFactorGraph()
-    estimate = (PointEstimate(obj.pose.rigid(), obj.pose.log_scale, T_drift.matrix())
-                if normals else None)  # built at the drifted camera, as the back-end would
+    # built at the drifted camera, as the back-end would (without normal_metric: no normals)
+    estimate = PointEstimate(obj.pose.rigid(), obj.pose.log_scale, T_drift.matrix())
     graph.add(point_factor(batch, O(1), S(1), X(0), frame, seen, torch.ones(3),
                            estimate=estimate))
     graph.add(pose_prior(O(1), obj.pose.rigid(), 1e-4, 1e-4))

@@ -201,10 +201,9 @@ class ObjectLayer:
         points = sample_points(frame, mask, self.point_batch.config)
         if points is None:
             return
-        if self.factor_config.model.point_normal_metric:  # normals at the current estimates
-            rigid, log_scale = state_pose(obj.record.state)
-            points = self.point_batch.with_normals(points, latent, rigid.matrix(), log_scale,
-                                                   frame.T_world_cam)
+        rigid, log_scale = state_pose(obj.record.state)  # normals at the current estimates
+        points = self.point_batch.with_normals(points, latent, rigid.matrix(), log_scale,
+                                               frame.T_world_cam)
         # the view's points weighted as the batch back-end weighs one view (observation_model)
         points.weight = point_weights([points.n_points], [points.n_points], self.factor_config.model,
                                       object_scale(sample.n_pixels, self.factor_config.observation_weight))[0]

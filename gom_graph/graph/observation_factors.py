@@ -56,7 +56,8 @@ def point_config(model: ObservationModel, max_points: int, seed: int,
     rendering factors' setting, so that one switch sets both)."""
     return PointFactorConfig(max_points=max_points, sigma=model.point_sigma,
                              robust_k=model.huber_delta,
-                             noise_reference_depth=model.noise_reference_depth, seed=seed,
+                             noise_reference_depth=model.noise_reference_depth,
+                             normal_metric=model.point_normal_metric, seed=seed,
                              closed_form_jacobian=closed_form_jacobian)
 
 
@@ -115,7 +116,7 @@ def _add_point_factors(graph: gtsam.NonlinearFactorGraph, keys: ObjectFactorKeys
                        n_sampled_pixels: int, estimate: ObjectEstimate | None) -> int:
     rng = np.random.default_rng(batch.config.seed)
     samples = [sample_points(frame, mask, batch.config, rng) for frame, mask in views]
-    if estimate is not None and render_config.model.point_normal_metric:
+    if estimate is not None:
         samples = [s if s is None else batch.with_normals(s, latent, **vars(estimate.of_view(i)))
                    for i, s in enumerate(samples)]
     used = [(s, c, s.pool_size or s.n_points)
