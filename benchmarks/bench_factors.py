@@ -59,7 +59,7 @@ def main() -> None:
     parser.add_argument("--factors", type=int, default=12)
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--models", nargs="+", default=["volume", "surface"])
+    parser.add_argument("--models", nargs="+", default=["volume", "window", "surface"])
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)

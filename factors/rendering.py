@@ -38,7 +38,8 @@ from gom_graph.observation_model import (ObservationModel, ViewSample, colour_re
                                          object_scale, ray_shares, region_counts, sample_weights,
                                          silhouette_residual)
 from gom_graph.shape.field import sample_on_grid, trilinear_gather
-from gom_graph.shape.renderer import RenderConfig, render_rays
+from gom_graph.shape.renderer import (RenderConfig, interval_points, neus_weights,
+                                      ray_box_interval, render_rays)
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -107,12 +108,20 @@ class RenderFactorConfig:
     point tangents through the network instead of forward-mode AD with six ray tangents; the
     same derivatives to rounding, about twice as fast). False, or a field without
     ``point_jacobian``: forward-mode AD through the network."""
-    residual_model: str = "surface"
-    """One of RESIDUAL_MODELS: "surface" (detached search along the ray, two differentiated
-    points per ray: 3-6x cheaper) or "volume" (NeuS volume rendering, every sample
-    differentiated)."""
+    residual_model: str = "window"
+    """One of RESIDUAL_MODELS: "window" (the mapper's volume rendering, differentiated at the
+    ``volume_window`` samples of each ray that hold most of its weight, chosen by a detached
+    search), "volume" (the same, every sample differentiated: about 3x the window's cost) or
+    "surface" (detached search along the ray, two differentiated points per ray: cheaper, but
+    near the optimum its error parts from the mapper's objective, so latent refinements the
+    mapper makes are undone; benchmarks/RESULTS.md "The graph's ray model, windowed")."""
+    volume_window: int = 8
+    """Samples per ray the "window" model differentiates (2 to ``render.n_samples``)."""
 
     def __post_init__(self) -> None:
+        if not 2 <= self.volume_window <= self.render.n_samples:
+            raise InputError(f"volume_window must be 2 to render.n_samples "
+                             f"({self.render.n_samples}), got {self.volume_window}")
         if self.search_grid < 0 or self.search_grid == 1:
             raise InputError(f"search_grid must be 0 (off) or at least 2 vertices per axis, "
                              f"got {self.search_grid}")
@@ -319,10 +328,82 @@ def residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torc
                     active, weights, model, render_config.sharpness)
 
 
+def window_starts(rays: torch.Tensor, latent: torch.Tensor, *, field_model: FieldModel,
+                  render_config: RenderConfig, window: int,
+                  search_model: FieldModel | None = None, coarse_sdf: torch.Tensor | None = None,
+                  grid_bound: float | None = None) -> tuple[torch.Tensor]:
+    """Detached choice of each ray's window for ``window_residual_from_rays``: ((P,) int64 index
+    of its first sample), the ``window`` consecutive samples of ``render_rays``'s own that hold
+    most of the ray's rendering weight, or, on a ray with next to none (a miss), those centred
+    on its smallest sdf. Read in float32 with a ``search_model``, and on the object's sdf grid
+    with a ``coarse_sdf`` (the field's own reads at the grid's crossing and minimum, as the
+    surface search does)."""
+    if search_model is not None:
+        coarse = coarse_sdf.float() if coarse_sdf is not None else None
+        return window_starts(rays.detach().float(), latent.detach().float(),
+                             field_model=search_model, render_config=render_config,
+                             window=window, coarse_sdf=coarse, grid_bound=grid_bound)
+    n = render_config.n_samples
+    if not 2 <= window <= n:
+        raise InputError(f"volume_window must be 2 to render.n_samples ({n}), got {window}")
+    sdf_of = _sdf_of(field_model)
+    with torch.no_grad():
+        o, d = rays[:, :3].detach(), rays[:, 3:].detach()
+        t = _ray_samples(rays, render_config)
+        samples = o[:, None] + t[..., None] * d[:, None]
+        if coarse_sdf is None:
+            sdf = sdf_of(latent, samples)
+        else:
+            sdf = _sdf_on_grid(sdf_of, latent, samples, coarse_sdf,
+                               render_config.box_pad if grid_bound is None else grid_bound)
+        weights = neus_weights(sdf, render_config.sharpness)
+        cumulative = torch.cat([torch.zeros_like(weights[:, :1]), weights.cumsum(-1)], -1)
+        held = cumulative[:, window - 1:] - cumulative[:, :n - window + 1]  # (P, n - window + 1)
+        by_weight = held.argmax(-1)
+        centred = (sdf.argmin(-1) - window // 2).clamp(0, n - window)
+        start = torch.where(weights.sum(-1) > 1e-3, by_weight, centred)
+    return (start,)
+
+
+def window_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_obs: torch.Tensor,
+                              depth_valid: torch.Tensor, mask: torch.Tensor,
+                              colour_obs: torch.Tensor, active: torch.Tensor,
+                              weights: torch.Tensor, *starts: torch.Tensor,
+                              field_model: FieldModel, render_config: RenderConfig,
+                              model: ObservationModel, use_colour: bool, window: int,
+                              search_model: FieldModel | None = None) -> torch.Tensor:
+    """Windowed variant of ``residual_from_rays`` (same columns): the volume rendering of
+    ``render_rays``, at its own samples, but differentiated at the ``window`` consecutive
+    samples of each ray that hold most of its rendering weight (``window_starts``, detached)
+    instead of at all ``render.n_samples``. The intervals left out carry next to no weight, so
+    the residuals follow the mapper's volume-rendered objective, at ``window / n_samples`` of
+    the volume model's differentiated reads; the smallest sdf is the window's.
+
+    ``starts`` is the result of ``window_starts`` for these rays when it was computed already.
+    """
+    if not starts:  # else chosen before (the batch's auxiliaries)
+        starts = window_starts(rays, latent, field_model=field_model, render_config=render_config,
+                               window=window, search_model=search_model)
+    (start,) = starts
+    o, d = rays[:, :3], rays[:, 3:]
+    t_near, t_far, hit = ray_box_interval(o, d, render_config.box_pad, render_config.min_t)
+    steps = torch.linspace(0.0, 1.0, render_config.n_samples, dtype=rays.dtype)
+    index = start[:, None] + torch.arange(window, dtype=start.dtype)
+    t = t_near[:, None] + (t_far - t_near)[:, None] * steps[index]
+    sdf, rgb = field_model(latent, o[:, None] + t[..., None] * d[:, None])
+    w = neus_weights(sdf, render_config.sharpness)
+    w = torch.where(hit[:, None], w, torch.zeros_like(w))
+    t_mid, rgb_mid = interval_points(t, sdf, rgb)
+    opacity = w.sum(-1)
+    depth_hat = (w * t_mid).sum(-1) / opacity.clamp_min(1e-4)
+    colour_hat = (w[..., None] * rgb_mid).sum(-2) if use_colour else None
+    return _columns(opacity, depth_hat, opacity, sdf.amin(-1), colour_hat, depth_obs,
+                    depth_valid, mask, colour_obs, active, weights, model,
+                    render_config.sharpness)
+
+
 def _ray_samples(rays: torch.Tensor, config: RenderConfig) -> torch.Tensor:
     """(P, n) sample parameters over each ray's chord through the padded box (detached)."""
-    from gom_graph.shape.renderer import ray_box_interval
-
     o, d = rays[:, :3].detach(), rays[:, 3:].detach()
     t_near, t_far, _ = ray_box_interval(o, d, config.box_pad, config.min_t)
     steps = torch.linspace(0.0, 1.0, config.n_samples, dtype=rays.dtype)
@@ -488,11 +569,38 @@ def surface_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_o
                     colour_obs, active, weights, model, render_config.sharpness, fade)
 
 
-RESIDUAL_MODELS: dict[str, Callable[..., torch.Tensor]] = {
-    "volume": residual_from_rays,
-    "surface": surface_residual_from_rays,
+def _surface_search(rays: torch.Tensor, latent: torch.Tensor, *, field_model: FieldModel,
+                    render_config: RenderConfig, search_model: FieldModel | None = None,
+                    coarse_sdf: torch.Tensor | None = None,
+                    grid_bound: float | None = None) -> tuple[torch.Tensor, ...]:
+    """``surface_points`` in the keywords of ``RayModel.search``."""
+    return surface_points(field_model, latent, rays, render_config, search_model, coarse_sdf,
+                          grid_bound)
+
+
+@dataclass(frozen=True)
+class RayModel:
+    """One way to turn a factor's canonical rays into the observation model's residual columns."""
+
+    residual: Callable[..., torch.Tensor]
+    """``(rays, latent, *observed, *found, field_model, render_config, model, use_colour,
+    **options) -> (P, n_terms)``; ``found`` is the search's result."""
+    search: Callable[..., tuple[torch.Tensor, ...]] | None = None
+    """Detached search run before the differentiated reads, ``(rays, latent, field_model,
+    render_config, search_model, coarse_sdf, grid_bound, **options) -> found``, whose result
+    the residual and its Jacobian take as given; it may read the field in float32
+    (``float32_search``) and the object's sdf grid (``search_grid``). None: no search."""
+    options: Callable[["RenderFactorConfig"], dict] = lambda config: {}
+    """The model's own keywords, from the factor config."""
+
+
+RESIDUAL_MODELS: dict[str, RayModel] = {
+    "volume": RayModel(residual_from_rays),
+    "surface": RayModel(surface_residual_from_rays, _surface_search),
+    "window": RayModel(window_residual_from_rays, window_starts,
+                       lambda config: {"window": config.volume_window}),
 }
-"""Ray -> residual models by name (``RenderFactorConfig.residual_model``)."""
+"""Ray models by name (``RenderFactorConfig.residual_model``)."""
 
 
 def rendering_residual(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale: torch.Tensor,
@@ -501,13 +609,14 @@ def rendering_residual(delta: torch.Tensor, T_world_obj: torch.Tensor, log_scale
                        colour_obs: torch.Tensor, active: torch.Tensor, weights: torch.Tensor, *,
                        field_model: FieldModel, render_config: RenderConfig,
                        model: ObservationModel, use_colour: bool,
-                       residual_model: str = "volume") -> torch.Tensor:
-    """Residuals (P, n_terms) at the perturbation ``delta`` (15,)."""
+                       residual_model: str = "volume", **options) -> torch.Tensor:
+    """Residuals (P, n_terms) at the perturbation ``delta`` (15,); ``options``: the ray model's
+    own keywords (``window`` for "window")."""
     rays = canonical_rays(delta, T_world_obj, log_scale, T_world_cam, rays_cam)
-    return RESIDUAL_MODELS[residual_model](rays, latent, depth_obs, depth_valid, mask, colour_obs,
-                                           active, weights, field_model=field_model,
-                                           render_config=render_config, model=model,
-                                           use_colour=use_colour)
+    return RESIDUAL_MODELS[residual_model].residual(
+        rays, latent, depth_obs, depth_valid, mask, colour_obs, active, weights,
+        field_model=field_model, render_config=render_config, model=model, use_colour=use_colour,
+        **options)
 
 
 def residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
@@ -535,30 +644,16 @@ def residual_and_jacobian(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
 
 def search_along_rays(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
                       T_world_cam: torch.Tensor, latent: torch.Tensor, rays_cam: torch.Tensor,
-                      *observed: torch.Tensor, field_model: FieldModel, render_config: RenderConfig,
-                      search_model: FieldModel | None = None) -> tuple[torch.Tensor, ...]:
-    """``surface_points`` of one factor's rays at delta = 0 (the surface model's detached
-    search, which its residual and Jacobian then take as given)."""
+                      depth_obs: torch.Tensor, depth_valid: torch.Tensor, mask: torch.Tensor,
+                      colour_obs: torch.Tensor, active: torch.Tensor, weights: torch.Tensor,
+                      *coarse_sdf: torch.Tensor, search: Callable, **keywords
+                      ) -> tuple[torch.Tensor, ...]:
+    """A ray model's detached ``search`` of one factor's rays at delta = 0, whose result its
+    residual and Jacobian then take as given; ``coarse_sdf``: the object's sdf grid where the
+    batch samples one. ``keywords`` go to the search."""
     delta = torch.zeros(TANGENT_DIM, dtype=torch.float64)
     rays = canonical_rays(delta, T_world_obj, log_scale, T_world_cam, rays_cam)
-    return surface_points(field_model, latent, rays, render_config, search_model)
-
-
-def search_along_rays_on_grid(T_world_obj: torch.Tensor, log_scale: torch.Tensor,
-                              T_world_cam: torch.Tensor, latent: torch.Tensor,
-                              rays_cam: torch.Tensor, depth_obs: torch.Tensor,
-                              depth_valid: torch.Tensor, mask: torch.Tensor,
-                              colour_obs: torch.Tensor, active: torch.Tensor,
-                              weights: torch.Tensor, coarse_sdf: torch.Tensor, *,
-                              field_model: FieldModel, render_config: RenderConfig,
-                              grid_bound: float,
-                              search_model: FieldModel | None = None) -> tuple[torch.Tensor, ...]:
-    """``search_along_rays`` whose samples read the object's ``sdf_grid`` ``coarse_sdf`` over
-    ``[-grid_bound, grid_bound]^3``."""
-    delta = torch.zeros(TANGENT_DIM, dtype=torch.float64)
-    rays = canonical_rays(delta, T_world_obj, log_scale, T_world_cam, rays_cam)
-    return surface_points(field_model, latent, rays, render_config, search_model, coarse_sdf,
-                          grid_bound)
+    return search(rays, latent, coarse_sdf=coarse_sdf[0] if coarse_sdf else None, **keywords)
 
 
 def residual_only(T_world_obj: torch.Tensor, log_scale: torch.Tensor, T_world_cam: torch.Tensor,
@@ -585,22 +680,22 @@ class FactorBatch(BatchedFactors):
         if config.residual_model not in RESIDUAL_MODELS:
             raise InputError(f"unknown residual model '{config.residual_model}'; known: "
                              f"{', '.join(RESIDUAL_MODELS)}")
+        ray_model = RESIDUAL_MODELS[config.residual_model]
+        options = ray_model.options(config)
+        searched = ray_model.search is not None
         search = ({"search_model": float32_field(field_model)}
-                  if config.residual_model == "surface" and config.float32_search else {})
-        rays_fn = partial(RESIDUAL_MODELS[config.residual_model], **bound, **search)
+                  if searched and config.float32_search else {})
+        rays_fn = partial(ray_model.residual, **bound, **options, **search)
         linearised = point_linearised(field_model) if config.closed_form_jacobian else field_model
         jac_rays_fn = partial(rays_fn, field_model=linearised)
         self._grid_bound = grid_bound(field_model, config.render.box_pad)
-        self.uses_search_grid = (bool(config.search_grid) and config.residual_model == "surface"
+        self.uses_search_grid = (bool(config.search_grid) and searched
                                  and self._grid_bound is not None)
         """Whether the search reads per-object sdf grids (``RenderFactorConfig.search_grid``;
-        only for fields with a domain, ``grid_bound``)."""
-        if self.uses_search_grid:
-            search_fn = partial(search_along_rays_on_grid, grid_bound=self._grid_bound)
-        else:
-            search_fn = search_along_rays
-        aux_fn = (partial(search_fn, field_model=field_model, render_config=config.render,
-                          **search) if config.residual_model == "surface" else None)
+        only for ray models with a search and fields with a domain, ``grid_bound``)."""
+        aux_fn = (partial(search_along_rays, search=ray_model.search, field_model=field_model,
+                          render_config=config.render, grid_bound=self._grid_bound, **options,
+                          **search) if searched else None)
         search_model = search.get("search_model")
         self._grid_model = search_model if search_model is not None else field_model
         """The field the sdf grids sample: the search's (float32) copy where it has one."""
@@ -615,7 +710,8 @@ class FactorBatch(BatchedFactors):
                          aux_fn=aux_fn)
         self.robust = True
         """False: plain whitened residuals and their exact Jacobians, no Huber (tests)."""
-        self.residual_fn = partial(rendering_residual, residual_model=config.residual_model, **bound)
+        self.residual_fn = partial(rendering_residual, residual_model=config.residual_model,
+                                   **bound, **options)
         """The pure error function ``(delta, *inputs) -> (P, K)`` of this batch's factors."""
 
     def residual_dim(self, entry_id: int) -> int:

@@ -60,7 +60,7 @@ def _pose_errors(obj, truth):
     return dt, dr, ds
 
 
-@pytest.mark.parametrize("residual_model", ["surface", "volume"])
+@pytest.mark.parametrize("residual_model", ["surface", "volume", "window"])
 def test_map_sequence_converges_to_the_truth(residual_model):
     frames, objects = default_scene(n_cameras=3, n_objects=2, width=128, height=96)
     prior = AnalyticPrior()

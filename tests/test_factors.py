@@ -49,7 +49,8 @@ def _batch(frames, objects, config: RenderFactorConfig, field=ellipsoid_field, l
 
 
 @pytest.mark.parametrize("model,use_colour", [("volume", False), ("volume", True),
-                                              ("surface", False), ("surface", True)])
+                                              ("surface", False), ("surface", True),
+                                              ("window", False), ("window", True)])
 def test_rendering_jacobians_match_central_differences(scene, model, use_colour):
     frames, objects = scene
     config = _config(64, use_colour, residual_model=model)
@@ -65,7 +66,7 @@ def test_rendering_jacobians_match_central_differences(scene, model, use_colour)
             scale = max(1.0, np.abs(num).max())
             # the surface model's opacity is an envelope at the detached minimum of the sdf
             # along the ray: far band rays whose minimum sits at the box's edge are approximate
-            tolerance = 2e-3 if model == "volume" else 5e-3
+            tolerance = 5e-3 if model == "surface" else 2e-3
             assert np.abs(analytic - num).max() < tolerance * scale, np.abs(analytic - num).max()
             assert np.abs(num).max() > 1e-2, "each key must influence the residual"
 
@@ -86,7 +87,7 @@ def test_gtsam_linearisation_uses_the_blocks_in_key_order(scene):
     np.testing.assert_allclose(b, -r, atol=1e-9)
 
 
-@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2)])
+@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2), ("window", 2e-3)])
 def test_box_field_jacobians(scene, model, tolerance):
     """A rounded box has kinks in its sdf inside the object; the surface model's detached search
     (parabola at the smallest sdf) is then a close but not exact envelope: looser tolerance."""
@@ -99,6 +100,36 @@ def test_box_field_jacobians(scene, model, tolerance):
     numeric = numerical_blocks(lambda v: batch.error_entry(0, v), values, list(batch._entries[0].keys))
     for analytic, num in zip(blocks, numeric):
         assert np.abs(analytic - num).max() < tolerance * max(1.0, np.abs(num).max())
+
+
+def test_window_model_is_the_volume_model_windowed(scene):
+    """The window model differentiates a window of the volume model's own samples: with the
+    window as long as the ray it is the volume model (residuals and Jacobians), and a longer
+    window comes closer to it (the analytic scene's rays spread their weight over 6-9 samples)."""
+    frames, objects = scene
+    values = perturbed_values(frames, objects)
+    volume, _ = _batch(frames, objects[:1], _config(64, True, residual_model="volume"))
+    reference = [volume.linearize_entry(e, values) for e in range(len(volume))]
+
+    def largest_difference(window: int) -> tuple[float, float]:
+        config = _config(64, True, residual_model="window", volume_window=window)
+        batch, _ = _batch(frames, objects[:1], config)
+        assert batch.uses_search_grid is False, "the analytic field is searched directly"
+        diffs = [(np.abs(r - r_v).max(), max(np.abs(b - b_v).max() for b, b_v in zip(J, J_v)))
+                 for (r, J), (r_v, J_v) in zip((batch.linearize_entry(e, values)
+                                                for e in range(len(batch))), reference)]
+        return max(d[0] for d in diffs), max(d[1] for d in diffs)
+
+    full = largest_difference(32)
+    assert full[0] < 1e-9 and full[1] < 1e-7, full
+    short, longer = largest_difference(8), largest_difference(16)
+    assert longer[0] < 0.1 * short[0], (short, longer)
+
+
+@pytest.mark.parametrize("window", [1, 33])
+def test_window_outside_the_ray_is_an_input_error(window):
+    with pytest.raises(InputError, match="volume_window"):
+        RenderFactorConfig(residual_model="window", volume_window=window)
 
 
 def _assert_same_linearisation(a, b, n: int, atol: float) -> None:
@@ -214,7 +245,7 @@ def _decoder_field_and_code(decoder_weight: float = 0.5):
     return field, code
 
 
-@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2)])
+@pytest.mark.parametrize("model,tolerance", [("volume", 2e-3), ("surface", 1e-2), ("window", 2e-3)])
 def test_combined_field_jacobians(scene, model, tolerance):
     """The factor on the detail field (decoder + sphere base + residual grids, as the mapper
     fits it) still has Jacobians equal to central differences (but at kinks)."""

@@ -100,6 +100,20 @@ def test_factor_error_estimates_the_mappers_objective(setup):
     assert s_off > 5 * s_near
 
 
+def test_the_windowed_volume_model_follows_the_volume_factors(setup):
+    """The "window" ray model (the volume rendering differentiated at the 8 samples of each ray
+    that hold most of its weight) gives the mapper's objective within 10 % at the true pose and
+    the pose off it, and the full volume model's factor error within 5 % at both."""
+    observations, prior, config, mapper = setup
+    z = prior.mean_latent("chair")
+    for state in (ObjectState.from_pose(p, z) for p in (TRUE_POSE, OFF_POSE)):
+        m = mapper_objective(mapper, observations, state)
+        v = factor_objective(prior, config, observations, state, "volume")
+        w = factor_objective(prior, config, observations, state, "window")
+        assert abs(w - m) < 0.1 * m, (w, m)
+        assert abs(w - v) < 0.05 * v, (w, v)
+
+
 def test_the_point_terms_in_metres_of_each_face_agree_too(setup):
     """With ``point_normal_metric`` (the mapper's points in metres along the field's normal, the
     factors' normals fixed at the estimates they are built at) the factors still give the

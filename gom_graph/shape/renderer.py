@@ -88,6 +88,16 @@ def interval_points(t: torch.Tensor, sdf: torch.Tensor,
     return t_rep, rgb_rep
 
 
+def neus_weights(sdf: torch.Tensor, sharpness: float) -> torch.Tensor:
+    """(N, n - 1) rendering weights of the intervals between a ray's samples from the sdf at
+    them (N, n): NeuS's discrete opacity ``alpha_i`` times the transmittance before it."""
+    phi = torch.sigmoid(sharpness * sdf)
+    alpha = ((phi[:, :-1] - phi[:, 1:]) / (phi[:, :-1] + 1e-6)).clamp(0.0, 1.0)
+    transmittance = torch.cumprod(
+        torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-7], -1), -1)[:, :-1]
+    return transmittance * alpha
+
+
 def render_rays(field: FieldFn, rays_o: torch.Tensor, rays_d: torch.Tensor,
                 config: RenderConfig = RenderConfig(),
                 offsets: torch.Tensor | None = None) -> RenderOutput:
@@ -109,12 +119,8 @@ def render_rays(field: FieldFn, rays_o: torch.Tensor, rays_d: torch.Tensor,
     t = t_near[:, None] + (t_far - t_near)[:, None] * steps
     points = rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]
     sdf, rgb = field(points)
-    phi = torch.sigmoid(config.sharpness * sdf)
-    alpha = ((phi[:, :-1] - phi[:, 1:]) / (phi[:, :-1] + 1e-6)).clamp(0.0, 1.0)
-    alpha = torch.where(hit[:, None], alpha, torch.zeros_like(alpha))
-    transmittance = torch.cumprod(
-        torch.cat([torch.ones_like(alpha[:, :1]), 1.0 - alpha + 1e-7], -1), -1)[:, :-1]
-    weights = transmittance * alpha
+    weights = neus_weights(sdf, config.sharpness)
+    weights = torch.where(hit[:, None], weights, torch.zeros_like(weights))
     t_mid, rgb_mid = interval_points(t, sdf, rgb)
     opacity = weights.sum(-1)
     depth = (weights * t_mid).sum(-1) / opacity.clamp_min(1e-4)
