@@ -346,16 +346,8 @@ def window_starts(rays: torch.Tensor, latent: torch.Tensor, *, field_model: Fiel
     n = render_config.n_samples
     if not 2 <= window <= n:
         raise InputError(f"volume_window must be 2 to render.n_samples ({n}), got {window}")
-    sdf_of = _sdf_of(field_model)
     with torch.no_grad():
-        o, d = rays[:, :3].detach(), rays[:, 3:].detach()
-        t = _ray_samples(rays, render_config)
-        samples = o[:, None] + t[..., None] * d[:, None]
-        if coarse_sdf is None:
-            sdf = sdf_of(latent, samples)
-        else:
-            sdf = _sdf_on_grid(sdf_of, latent, samples, coarse_sdf,
-                               render_config.box_pad if grid_bound is None else grid_bound)
+        _, sdf = _sdf_along_rays(field_model, latent, rays, render_config, coarse_sdf, grid_bound)
         weights = neus_weights(sdf, render_config.sharpness)
         cumulative = torch.cat([torch.zeros_like(weights[:, :1]), weights.cumsum(-1)], -1)
         held = cumulative[:, window - 1:] - cumulative[:, :n - window + 1]  # (P, n - window + 1)
@@ -465,6 +457,22 @@ def _sdf_on_grid(sdf_of: Callable, latent: torch.Tensor, samples: torch.Tensor,
     return sdf.scatter(1, at, exact)
 
 
+def _sdf_along_rays(field_model: FieldModel, latent: torch.Tensor, rays: torch.Tensor,
+                    config: RenderConfig, coarse_sdf: torch.Tensor | None = None,
+                    grid_bound: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(t (P, n), sdf (P, n)) at the detached samples along each ray (``_ray_samples``): the
+    field's, or with a ``coarse_sdf`` the grid's with the field's own at its crossing and
+    minimum (``_sdf_on_grid``). The searches' shared first step."""
+    o, d = rays[:, :3].detach(), rays[:, 3:].detach()
+    t = _ray_samples(rays, config)
+    samples = o[:, None] + t[..., None] * d[:, None]
+    sdf_of = _sdf_of(field_model)
+    if coarse_sdf is None:
+        return t, sdf_of(latent, samples)
+    return t, _sdf_on_grid(sdf_of, latent, samples, coarse_sdf,
+                           config.box_pad if grid_bound is None else grid_bound)
+
+
 def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Tensor,
                    config: RenderConfig, search_model: FieldModel | None = None,
                    coarse_sdf: torch.Tensor | None = None, grid_bound: float | None = None
@@ -491,13 +499,7 @@ def surface_points(field_model: FieldModel, latent: torch.Tensor, rays: torch.Te
     sdf_of = _sdf_of(field_model)
     with torch.no_grad():
         o, d = rays[:, :3].detach(), rays[:, 3:].detach()
-        t = _ray_samples(rays, config)
-        samples = o[:, None] + t[..., None] * d[:, None]
-        if coarse_sdf is None:
-            sdf = sdf_of(latent, samples)
-        else:
-            sdf = _sdf_on_grid(sdf_of, latent, samples, coarse_sdf,
-                               config.box_pad if grid_bound is None else grid_bound)
+        t, sdf = _sdf_along_rays(field_model, latent, rays, config, coarse_sdf, grid_bound)
         n = t.shape[1]
         has_hit, first = _first_crossing(sdf)
         i_min = sdf.argmin(-1).clamp(1, n - 2)
