@@ -38,8 +38,8 @@ from gom_graph.observation_model import (ObservationModel, ViewSample, colour_re
                                          object_scale, ray_shares, region_counts, sample_weights,
                                          silhouette_residual)
 from gom_graph.shape.field import sample_on_grid, trilinear_gather
-from gom_graph.shape.renderer import (RenderConfig, interval_points, neus_weights,
-                                      ray_box_interval, render_rays)
+from gom_graph.shape.renderer import (RenderConfig, composite, neus_weights, ray_box_interval,
+                                      render_rays)
 from gom_graph.types import RGBDFrame
 
 log = logging.getLogger(__name__)
@@ -383,15 +383,10 @@ def window_residual_from_rays(rays: torch.Tensor, latent: torch.Tensor, depth_ob
     index = start[:, None] + torch.arange(window, dtype=start.dtype)
     t = t_near[:, None] + (t_far - t_near)[:, None] * steps[index]
     sdf, rgb = field_model(latent, o[:, None] + t[..., None] * d[:, None])
-    w = neus_weights(sdf, render_config.sharpness)
-    w = torch.where(hit[:, None], w, torch.zeros_like(w))
-    t_mid, rgb_mid = interval_points(t, sdf, rgb)
-    opacity = w.sum(-1)
-    depth_hat = (w * t_mid).sum(-1) / opacity.clamp_min(1e-4)
-    colour_hat = (w[..., None] * rgb_mid).sum(-2) if use_colour else None
-    return _columns(opacity, depth_hat, opacity, sdf.amin(-1), colour_hat, depth_obs,
-                    depth_valid, mask, colour_obs, active, weights, model,
-                    render_config.sharpness)
+    out = composite(t, sdf, rgb, hit, render_config.sharpness)
+    return _columns(out.opacity, out.depth, out.opacity, out.min_sdf,
+                    out.colour if use_colour else None, depth_obs, depth_valid, mask, colour_obs,
+                    active, weights, model, render_config.sharpness)
 
 
 def _ray_samples(rays: torch.Tensor, config: RenderConfig) -> torch.Tensor:

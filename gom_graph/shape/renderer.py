@@ -119,7 +119,14 @@ def render_rays(field: FieldFn, rays_o: torch.Tensor, rays_d: torch.Tensor,
     t = t_near[:, None] + (t_far - t_near)[:, None] * steps
     points = rays_o[:, None, :] + t[..., None] * rays_d[:, None, :]
     sdf, rgb = field(points)
-    weights = neus_weights(sdf, config.sharpness)
+    return composite(t, sdf, rgb, hit, config.sharpness)
+
+
+def composite(t: torch.Tensor, sdf: torch.Tensor, rgb: torch.Tensor, hit: torch.Tensor,
+              sharpness: float) -> RenderOutput:
+    """The rendered ray from the field at its samples: ray parameters ``t`` (N, n), ``sdf``
+    (N, n), ``rgb`` (N, n, 3); rays that miss the box (``hit`` False) get no weight."""
+    weights = neus_weights(sdf, sharpness)
     weights = torch.where(hit[:, None], weights, torch.zeros_like(weights))
     t_mid, rgb_mid = interval_points(t, sdf, rgb)
     opacity = weights.sum(-1)
