@@ -7,6 +7,12 @@ Values with one ``vmap`` per chunk and caches the results; the following callbac
 linearisation read their rows (a row is used only if that factor's inputs equal the cached ones
 exactly, so a stale cache can never be served).
 
+The factors of a batch are ordered by sample size and each chunk is padded to its own largest
+sample: every padding row costs a full evaluation, and an object's factors range from a few
+dozen pixels (a small or far mask) to ``max_pixels``. On the graph round of 80 keyframes x 10
+objects (mean 63 of at most 104 pixels) that took the round from 20.7 to 14.2 s
+(benchmarks/RESULTS.md, "Chunks padded to their own largest sample").
+
 A subclass says how to stack its samples (``_stack_samples``), which per-factor residual /
 Jacobian functions to vmap (passed to ``__init__``), how many rows a sample has
 (``_sample_rows``), the factor's default noise (``_default_noise``) and how to flatten a row
@@ -49,13 +55,16 @@ class BatchCache:
     """The results of one batched evaluation."""
 
     index: dict[int, int]
-    """Entry id -> row in the cached arrays."""
+    """Entry id -> row of ``inputs`` (rows are ordered by the entries' sample sizes)."""
     inputs: np.ndarray
     """(F, 35): flattened T_world_obj (16), log-scale (3), T_world_cam (16) of each row."""
-    residuals: np.ndarray
-    """(F, P_max, ...) per-sample-row residuals."""
-    jacobians: np.ndarray | None
-    """(F, P_max, ..., 15), None for an error-only evaluation."""
+    residuals: list[np.ndarray]
+    """Per chunk, (F_chunk, P_chunk, ...) per-sample-row residuals, P_chunk the largest sample
+    of the chunk."""
+    jacobians: list[np.ndarray] | None
+    """Per chunk, (F_chunk, P_chunk, ..., 15); None for an error-only evaluation."""
+    chunk_size: int = 1
+    """Rows per chunk: row r is row ``r % chunk_size`` of chunk ``r // chunk_size``."""
     ids: tuple[int, ...] = ()
     """The entries evaluated, in row order."""
     aux: list[tuple[torch.Tensor, ...]] | None = None
@@ -202,17 +211,22 @@ class BatchedFactors:
         return ids if entry_id in ids else ids + [entry_id]
 
     def _compute(self, ids: list[int], values: gtsam.Values, want_jacobian: bool) -> BatchCache:
+        # Rows ordered by sample size (stable), each chunk padded to its own largest sample:
+        # padding rows cost a full evaluation each, and sizes vary (a 20-pixel mask's factor
+        # next to a 112-pixel one). Each row's result is its own, whatever chunk it is in.
+        sizes = {i: self._sample_rows(self._entries[i].sample) for i in ids}
+        ids = sorted(ids, key=sizes.__getitem__)
         inputs = np.stack([read_inputs(values, self._entries[i].keys) for i in ids])
-        n_rows = max(self._sample_rows(self._entries[i].sample) for i in ids)
         reuse = self._reusable_aux(ids, inputs)
         res_chunks, jac_chunks, aux_chunks = [], [], []
         size = max(1, self.config.chunk_size)
         for n_chunk, start in enumerate(range(0, len(ids), size)):
-            args = self._stack_args(ids[start:start + size], inputs[start:start + size], n_rows)
+            chunk = ids[start:start + size]
+            args = self._stack_args(chunk, inputs[start:start + size], sizes[chunk[-1]])
             with torch.no_grad():
                 if self._aux_fn is not None:
                     aux = (reuse[n_chunk] if reuse is not None else
-                           self._aux_fn(*args, *self._aux_args(ids[start:start + size])))
+                           self._aux_fn(*args, *self._aux_args(chunk)))
                     self.n_aux_calls += reuse is None
                     aux_chunks.append(aux)
                     args = (*args, *aux)
@@ -225,9 +239,9 @@ class BatchedFactors:
         if self.batched:
             self.n_batched_calls += 1
         return BatchCache(index={i: row for row, i in enumerate(ids)}, inputs=inputs,
-                          residuals=np.concatenate(res_chunks),
-                          jacobians=np.concatenate(jac_chunks) if want_jacobian else None,
-                          ids=tuple(ids), aux=aux_chunks if self._aux_fn is not None else None)
+                          residuals=res_chunks, jacobians=jac_chunks if want_jacobian else None,
+                          chunk_size=size, ids=tuple(ids),
+                          aux=aux_chunks if self._aux_fn is not None else None)
 
     def _reusable_aux(self, ids: list[int], inputs: np.ndarray) -> list | None:
         """The cached auxiliaries when the cache holds the same entries at the same inputs."""
@@ -248,8 +262,9 @@ class BatchedFactors:
         cache = self._cache
         assert cache is not None
         P = self._sample_rows(entry.sample)
-        jac = cache.jacobians[row, :P] if want_jacobian else None
-        r, J = self._flatten(entry, cache.residuals[row, :P], jac)
+        chunk, offset = divmod(row, cache.chunk_size)
+        jac = cache.jacobians[chunk][offset, :P] if want_jacobian else None
+        r, J = self._flatten(entry, cache.residuals[chunk][offset, :P], jac)
         if not want_jacobian:
             return r, []
         return r, split_blocks(J, r.shape[0])

@@ -158,6 +158,32 @@ def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
     assert np.isclose(graph.error(values), graph_ref.error(values))
 
 
+
+@pytest.mark.parametrize("model", ["window", "surface"])
+def test_chunks_of_mixed_sample_sizes_are_padded_to_their_own_largest(scene, model):
+    """Factors of 10 to 50 pixels in chunks of two: the batch orders them by size and pads
+    each chunk to its own largest sample, and still linearises as each factor alone."""
+    frames, objects = scene
+    config = _config(50, True, residual_model=model, chunk_size=2)
+    batch = FactorBatch(ellipsoid_field, config)
+    reference = FactorBatch(ellipsoid_field, config, batched=False)
+    graphs = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
+    latent = torch.ones(3, dtype=torch.float64)
+    pairs = [(f, o) for f in frames for o in objects]
+    for pixels, (f, o) in zip((50, 10, 30, 20), pairs):
+        sample = sample_pixels(f, f.instance_mask == o.instance_id,
+                               _config(pixels, True, residual_model=model))
+        assert sample.n_pixels == pixels
+        for b, g in zip((batch, reference), graphs):
+            b.robust = False
+            g.add(b.add(O(o.instance_id), S(o.instance_id), X(f.index), sample, latent))
+    values = perturbed_values(frames, objects)
+    linear = graphs[0].linearize(values)
+    assert batch.n_batched_calls == 1
+    assert [r.shape[1] for r in batch._cache.residuals] == [20, 50], "sorted, padded per chunk"
+    _assert_same_linearisation(linear, graphs[1].linearize(values), graphs[0].size(), 1e-10)
+    assert np.isclose(graphs[0].error(values), graphs[1].error(values), rtol=1e-12)
+
 @pytest.mark.parametrize("kernel", ["huber", "cauchy"])
 def test_robust_kernel_reweights_per_element(kernel):
     """One wild residual element must not down-weight the rest of the factor (Scalar scheme:
