@@ -65,6 +65,13 @@ TERMS = ("depth", "silhouette", "miss", "colour")
 """Residual columns per pixel; colour stands for three (r, g, b)."""
 
 
+def check_window(window: int, n_samples: int) -> None:
+    """InputError unless the window model's ``window`` is 2 to ``n_samples`` samples."""
+    if not 2 <= window <= n_samples:
+        raise InputError(f"volume_window must be 2 to render.n_samples ({n_samples}), "
+                         f"got {window}")
+
+
 @dataclass(frozen=True)
 class RenderFactorConfig:
     """How rendering factors are built. What they compare, with which noise and which pixels,
@@ -119,9 +126,7 @@ class RenderFactorConfig:
     """Samples per ray the "window" model differentiates (2 to ``render.n_samples``)."""
 
     def __post_init__(self) -> None:
-        if not 2 <= self.volume_window <= self.render.n_samples:
-            raise InputError(f"volume_window must be 2 to render.n_samples "
-                             f"({self.render.n_samples}), got {self.volume_window}")
+        check_window(self.volume_window, self.render.n_samples)
         if self.search_grid < 0 or self.search_grid == 1:
             raise InputError(f"search_grid must be 0 (off) or at least 2 vertices per axis, "
                              f"got {self.search_grid}")
@@ -344,8 +349,7 @@ def window_starts(rays: torch.Tensor, latent: torch.Tensor, *, field_model: Fiel
                              field_model=search_model, render_config=render_config,
                              window=window, coarse_sdf=coarse, grid_bound=grid_bound)
     n = render_config.n_samples
-    if not 2 <= window <= n:
-        raise InputError(f"volume_window must be 2 to render.n_samples ({n}), got {window}")
+    check_window(window, n)
     with torch.no_grad():
         _, sdf = _sdf_along_rays(field_model, latent, rays, render_config, coarse_sdf, grid_bound)
         weights = neus_weights(sdf, render_config.sharpness)

@@ -158,7 +158,6 @@ def test_batched_equals_per_factor_and_runs_once_per_linearisation(scene):
     assert np.isclose(graph.error(values), graph_ref.error(values))
 
 
-
 @pytest.mark.parametrize("model", ["window", "surface"])
 def test_chunks_of_mixed_sample_sizes_are_padded_to_their_own_largest(scene, model):
     """Factors of 10 to 50 pixels in chunks of two: the batch orders them by size and pads
@@ -183,6 +182,7 @@ def test_chunks_of_mixed_sample_sizes_are_padded_to_their_own_largest(scene, mod
     assert [r.shape[1] for r in batch._cache.residuals] == [20, 50], "sorted, padded per chunk"
     _assert_same_linearisation(linear, graphs[1].linearize(values), graphs[0].size(), 1e-10)
     assert np.isclose(graphs[0].error(values), graphs[1].error(values), rtol=1e-12)
+
 
 @pytest.mark.parametrize("kernel", ["huber", "cauchy"])
 def test_robust_kernel_reweights_per_element(kernel):
